@@ -1,0 +1,1 @@
+//! CAN protocol: DBC-defined frames, codec, transports (filled in by the CAN issue).

@@ -1,0 +1,624 @@
+//! Configuration: every physical and control parameter of the paper's Tables I
+//! and II, the sensor and object models, and the daemon's runtime settings.
+//!
+//! Files are TOML. Unknown keys are an error; every value is range-checked
+//! after parsing and a bad one is reported with its key, value, allowed range
+//! and `file:line:column`. Defaults equal the paper's values, so an empty file
+//! is the paper's simulation setup.
+
+use serde::{Deserialize, Serialize};
+use std::fmt;
+use std::path::{Path, PathBuf};
+
+/// Why a configuration was rejected.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The file could not be read.
+    #[error("cannot read config {path}: {source}")]
+    Io {
+        /// File that failed.
+        path: PathBuf,
+        /// OS error.
+        source: std::io::Error,
+    },
+    /// TOML syntax error, unknown key or wrong type (position included by `toml`).
+    #[error("{origin}: {message}")]
+    Parse {
+        /// File name or `<string>`.
+        origin: String,
+        /// The parser's message, with line and column.
+        message: String,
+    },
+    /// A value parsed but lies outside its allowed range.
+    #[error("{origin}:{line}:{column}: `{key}` = {value} is invalid: must be {allowed}")]
+    Invalid {
+        /// File name or `<string>`.
+        origin: String,
+        /// Line of the offending value (1-based; 0 if it came from a default or an override).
+        line: usize,
+        /// Column (1-based; 0 if unknown).
+        column: usize,
+        /// Dotted key, e.g. `control.deformation.zeta`.
+        key: String,
+        /// The rejected value as written.
+        value: String,
+        /// Human-readable allowed range.
+        allowed: &'static str,
+    },
+}
+
+/// Physical quantities of the gripper (Table I).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GripperConfig {
+    /// m_j: mass of each finger [kg] (eq. 1).
+    pub finger_mass: f64,
+    /// x_init,j: initial (open) fingertip positions [m]; finger 1 is the right finger (+x).
+    pub x_init: [f64; 2],
+    /// Lower travel limit of each finger [m].
+    pub travel_min: [f64; 2],
+    /// Upper travel limit of each finger [m].
+    pub travel_max: [f64; 2],
+}
+
+impl Default for GripperConfig {
+    fn default() -> Self {
+        Self {
+            finger_mass: 0.5,
+            x_init: [0.11, -0.11],
+            travel_min: [-0.05, -0.13],
+            travel_max: [0.13, 0.05],
+        }
+    }
+}
+
+/// Virtual dynamics 2: simultaneous contact (eqs. 2–3, Table II).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SimultaneousContactConfig {
+    /// M_a,2 [kg].
+    pub m_a2: f64,
+    /// D_a,2 [N·s/m].
+    pub d_a2: f64,
+    /// K_a,2 [N/m].
+    pub k_a2: f64,
+    /// K_s: gain of f_s = K_s tanh((ξ1−ξ2)/(ξ1+ξ2)) [N].
+    pub k_s: f64,
+}
+
+impl Default for SimultaneousContactConfig {
+    fn default() -> Self {
+        Self {
+            m_a2: 1.0,
+            d_a2: 12.0,
+            k_a2: 36.0,
+            k_s: 3.0,
+        }
+    }
+}
+
+/// Virtual dynamics 1: impact reduction (eq. 4, Table II).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ImpactReductionConfig {
+    /// M_a,1 [kg].
+    pub m_a1: f64,
+    /// D_a,1 [N·s/m].
+    pub d_a1: f64,
+    /// K_a,1 [N/m].
+    pub k_a1: f64,
+    /// D_p1, D_p2: gains of f_pj = D_pj ξ̇_j/ξ_j [N·s]; + for the right finger, − for the left.
+    pub d_p: [f64; 2],
+}
+
+impl Default for ImpactReductionConfig {
+    fn default() -> Self {
+        Self {
+            m_a1: 1.0,
+            d_a1: 10.0,
+            k_a1: 25.0,
+            d_p: [0.3, -0.3],
+        }
+    }
+}
+
+/// Layer A: stiffness adaptation for deformation suppression (eqs. 6, 10–12, Table II).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DeformationConfig {
+    /// M_a,A [kg] (eq. 10).
+    pub m_aa: f64,
+    /// D_a,A [N·s/m] (eq. 10).
+    pub d_aa: f64,
+    /// F_d: desired grasping force at static equilibrium [N] (eq. 12).
+    pub f_d: f64,
+    /// ζ_i: damping ratio of the impedance law (eq. 11).
+    pub zeta: f64,
+    /// ε: contact threshold on l_1 + l_2 [m] (eq. 6).
+    pub epsilon: f64,
+    /// D_pd: gain of the virtual force f_pd [N·s] (eq. 6). 0 disables adaptation.
+    pub d_pd: f64,
+    /// Lowest K_i the adaptation may reach [N/m]; K_i never exceeds K_i,init.
+    pub k_i_floor: f64,
+}
+
+impl Default for DeformationConfig {
+    fn default() -> Self {
+        Self {
+            m_aa: 1.0,
+            d_aa: 10.0,
+            f_d: 5.0,
+            zeta: 1.0,
+            epsilon: 0.005,
+            d_pd: 900.0,
+            k_i_floor: 1.0,
+        }
+    }
+}
+
+/// Controller settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ControlConfig {
+    /// Nominal control period [s] (1 kHz). Derivatives use sample times, not this.
+    pub period: f64,
+    /// |u_j| is clamped to this [N].
+    pub force_limit: f64,
+    /// ξ below this is treated as this value before taking ln ξ (keeps ξ̇/ξ finite).
+    pub xi_floor: f64,
+    /// Tolerance on the ε comparison of eq. 6 [m], absorbing O-ToF quantisation.
+    pub epsilon_tolerance: f64,
+    /// Virtual dynamics 2.
+    pub simultaneous_contact: SimultaneousContactConfig,
+    /// Virtual dynamics 1.
+    pub impact_reduction: ImpactReductionConfig,
+    /// Layer A.
+    pub deformation: DeformationConfig,
+}
+
+impl Default for ControlConfig {
+    fn default() -> Self {
+        Self {
+            period: 0.001,
+            force_limit: 50.0,
+            xi_floor: 1e-6,
+            epsilon_tolerance: 1e-6,
+            simultaneous_contact: SimultaneousContactConfig::default(),
+            impact_reduction: ImpactReductionConfig::default(),
+            deformation: DeformationConfig::default(),
+        }
+    }
+}
+
+/// Which O-RLI output model the simulated sensor uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RliModel {
+    /// ξ = a·exp(c·l) (eq. 14), the paper's simulation model.
+    Exponential,
+    /// ξ = G·α·ψ / (l + l_0)^n (eq. 7).
+    Power,
+}
+
+/// Fingertip sensor models (eqs. 7, 14) and O-ToF range.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SensorConfig {
+    /// O-RLI model used by the plant.
+    pub rli_model: RliModel,
+    /// a of eq. 14 (> 0).
+    pub rli_a: f64,
+    /// c of eq. 14 (< 0) [1/m].
+    pub rli_c: f64,
+    /// Sinkage beyond which ξ stops rising (end of the modelling range) [m].
+    pub rli_saturation_sinkage: f64,
+    /// G_ξ·α·ψ of eq. 7.
+    pub power_gain: f64,
+    /// l_0 of eq. 7 [m] (must exceed the saturation sinkage).
+    pub power_l0: f64,
+    /// n of eq. 7.
+    pub power_n: f64,
+    /// O-ToF minimum detectable distance [m]; closer reads as this value with a flag.
+    pub tof_min: f64,
+    /// O-ToF maximum range [m]; farther is reported out of range.
+    pub tof_max: f64,
+    /// Standard deviation of multiplicative O-RLI noise (relative, 0 = none).
+    pub rli_noise: f64,
+    /// Standard deviation of additive O-ToF noise [m] (0 = none).
+    pub tof_noise: f64,
+    /// Seed of the noise generator (deterministic runs).
+    pub noise_seed: u64,
+}
+
+impl Default for SensorConfig {
+    fn default() -> Self {
+        Self {
+            rli_model: RliModel::Exponential,
+            rli_a: 1.4984,
+            rli_c: -62.9326,
+            rli_saturation_sinkage: 0.01,
+            power_gain: 1.0e-4,
+            power_l0: 0.012,
+            power_n: 2.0,
+            tof_min: 0.0025,
+            tof_max: 0.2,
+            rli_noise: 0.0,
+            tof_noise: 0.0,
+            noise_seed: 1,
+        }
+    }
+}
+
+/// The grasped object: a massless elastic body (eq. 13, Table I).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ObjectConfig {
+    /// K: object stiffness [N/m].
+    pub stiffness: f64,
+    /// W: rest width [m].
+    pub width: f64,
+    /// x_m: centre of the object before contact [m].
+    pub center: f64,
+}
+
+impl Default for ObjectConfig {
+    fn default() -> Self {
+        Self {
+            stiffness: 100.0,
+            width: 0.06,
+            center: 0.03,
+        }
+    }
+}
+
+/// Simulation settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SimConfig {
+    /// Simulated grasp duration [s].
+    pub duration: f64,
+    /// RK4 substeps of the plant per control period.
+    pub substeps: u32,
+}
+
+impl Default for SimConfig {
+    fn default() -> Self {
+        Self {
+            duration: 10.0,
+            substeps: 10,
+        }
+    }
+}
+
+/// The whole configuration.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    /// Table I quantities.
+    pub gripper: GripperConfig,
+    /// Table II gains and controller limits.
+    pub control: ControlConfig,
+    /// Sensor models.
+    pub sensor: SensorConfig,
+    /// Object model (simulator only).
+    pub object: ObjectConfig,
+    /// Simulator settings.
+    pub sim: SimConfig,
+}
+
+/// A rule a value must satisfy.
+#[derive(Clone, Copy)]
+enum Rule {
+    Positive,
+    NonNegative,
+    Negative,
+    /// Finite, any sign.
+    Finite,
+}
+
+impl Rule {
+    fn check(self, v: f64) -> bool {
+        match self {
+            Rule::Positive => v.is_finite() && v > 0.0,
+            Rule::NonNegative => v.is_finite() && v >= 0.0,
+            Rule::Negative => v.is_finite() && v < 0.0,
+            Rule::Finite => v.is_finite(),
+        }
+    }
+    fn text(self) -> &'static str {
+        match self {
+            Rule::Positive => "a finite number > 0",
+            Rule::NonNegative => "a finite number >= 0",
+            Rule::Negative => "a finite number < 0",
+            Rule::Finite => "a finite number",
+        }
+    }
+}
+
+/// A validation failure before a source position is attached.
+struct Violation {
+    key: String,
+    value: String,
+    allowed: &'static str,
+}
+
+struct Checker {
+    errors: Vec<Violation>,
+}
+
+impl Checker {
+    fn num(&mut self, key: &str, v: f64, rule: Rule) {
+        if !rule.check(v) {
+            self.fail(key, v, rule.text());
+        }
+    }
+    fn pair(&mut self, key: &str, v: [f64; 2], rule: Rule) {
+        for (i, x) in v.iter().enumerate() {
+            if !rule.check(*x) {
+                self.fail(&format!("{key}[{i}]"), *x, rule.text());
+            }
+        }
+    }
+    fn fail(&mut self, key: &str, v: impl fmt::Display, allowed: &'static str) {
+        self.errors.push(Violation {
+            key: key.to_string(),
+            value: v.to_string(),
+            allowed,
+        });
+    }
+}
+
+impl Config {
+    /// Reads and validates a TOML file.
+    pub fn from_file(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Self::from_toml_str(&text, &path.display().to_string())
+    }
+
+    /// Parses and validates TOML text; `origin` names it in error messages.
+    pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, ConfigError> {
+        let cfg: Config = toml::from_str(text).map_err(|e| ConfigError::Parse {
+            origin: origin.to_string(),
+            message: e.to_string().trim_end().to_string(),
+        })?;
+        match cfg.violations().into_iter().next() {
+            None => Ok(cfg),
+            Some(v) => {
+                let (line, column) = locate(text, &v.key).unwrap_or((0, 0));
+                Err(ConfigError::Invalid {
+                    origin: origin.to_string(),
+                    line,
+                    column,
+                    key: v.key,
+                    value: v.value,
+                    allowed: v.allowed,
+                })
+            }
+        }
+    }
+
+    /// Validates a configuration built in code or changed by overrides.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        match self.violations().into_iter().next() {
+            None => Ok(()),
+            Some(v) => Err(ConfigError::Invalid {
+                origin: "<override>".into(),
+                line: 0,
+                column: 0,
+                key: v.key,
+                value: v.value,
+                allowed: v.allowed,
+            }),
+        }
+    }
+
+    fn violations(&self) -> Vec<Violation> {
+        use Rule::*;
+        let mut c = Checker { errors: Vec::new() };
+        let g = &self.gripper;
+        c.num("gripper.finger_mass", g.finger_mass, Positive);
+        c.pair("gripper.x_init", g.x_init, Finite);
+        c.pair("gripper.travel_min", g.travel_min, Finite);
+        c.pair("gripper.travel_max", g.travel_max, Finite);
+        if g.x_init[0] <= g.x_init[1] {
+            c.fail(
+                "gripper.x_init",
+                format!("{:?}", g.x_init),
+                "[x1, x2] with x1 > x2 (finger 1 is the right finger)",
+            );
+        }
+        for j in 0..2 {
+            if !(g.travel_min[j] < g.travel_max[j]) {
+                c.fail(
+                    &format!("gripper.travel_max[{j}]"),
+                    g.travel_max[j],
+                    "greater than gripper.travel_min",
+                );
+            }
+            if !(g.travel_min[j] <= g.x_init[j] && g.x_init[j] <= g.travel_max[j]) {
+                c.fail(
+                    &format!("gripper.x_init[{j}]"),
+                    g.x_init[j],
+                    "within [travel_min, travel_max] of that finger",
+                );
+            }
+        }
+        let k = &self.control;
+        c.num("control.period", k.period, Positive);
+        if k.period.is_finite() && !(1e-5..=0.1).contains(&k.period) {
+            c.fail("control.period", k.period, "between 1e-5 and 0.1 s");
+        }
+        c.num("control.force_limit", k.force_limit, Positive);
+        c.num("control.xi_floor", k.xi_floor, Positive);
+        c.num("control.epsilon_tolerance", k.epsilon_tolerance, NonNegative);
+        let s = &k.simultaneous_contact;
+        c.num("control.simultaneous_contact.m_a2", s.m_a2, Positive);
+        c.num("control.simultaneous_contact.d_a2", s.d_a2, NonNegative);
+        c.num("control.simultaneous_contact.k_a2", s.k_a2, NonNegative);
+        c.num("control.simultaneous_contact.k_s", s.k_s, NonNegative);
+        let i = &k.impact_reduction;
+        c.num("control.impact_reduction.m_a1", i.m_a1, Positive);
+        c.num("control.impact_reduction.d_a1", i.d_a1, NonNegative);
+        c.num("control.impact_reduction.k_a1", i.k_a1, NonNegative);
+        c.pair("control.impact_reduction.d_p", i.d_p, Finite);
+        let d = &k.deformation;
+        c.num("control.deformation.m_aa", d.m_aa, Positive);
+        c.num("control.deformation.d_aa", d.d_aa, Positive);
+        c.num("control.deformation.f_d", d.f_d, Positive);
+        c.num("control.deformation.zeta", d.zeta, Positive);
+        c.num("control.deformation.epsilon", d.epsilon, NonNegative);
+        c.num("control.deformation.d_pd", d.d_pd, NonNegative);
+        c.num("control.deformation.k_i_floor", d.k_i_floor, Positive);
+        let n = &self.sensor;
+        c.num("sensor.rli_a", n.rli_a, Positive);
+        c.num("sensor.rli_c", n.rli_c, Negative);
+        c.num(
+            "sensor.rli_saturation_sinkage",
+            n.rli_saturation_sinkage,
+            NonNegative,
+        );
+        c.num("sensor.power_gain", n.power_gain, Positive);
+        c.num("sensor.power_l0", n.power_l0, Positive);
+        c.num("sensor.power_n", n.power_n, Positive);
+        if n.rli_model == RliModel::Power && n.power_l0 <= n.rli_saturation_sinkage {
+            c.fail(
+                "sensor.power_l0",
+                n.power_l0,
+                "greater than sensor.rli_saturation_sinkage for the power model",
+            );
+        }
+        c.num("sensor.tof_min", n.tof_min, NonNegative);
+        c.num("sensor.tof_max", n.tof_max, Positive);
+        if n.tof_min.is_finite() && n.tof_max.is_finite() && n.tof_max <= n.tof_min {
+            c.fail("sensor.tof_max", n.tof_max, "greater than sensor.tof_min");
+        }
+        c.num("sensor.rli_noise", n.rli_noise, NonNegative);
+        c.num("sensor.tof_noise", n.tof_noise, NonNegative);
+        let o = &self.object;
+        c.num("object.stiffness", o.stiffness, Positive);
+        c.num("object.width", o.width, Positive);
+        c.num("object.center", o.center, Finite);
+        let m = &self.sim;
+        c.num("sim.duration", m.duration, Positive);
+        if !(1..=1000).contains(&m.substeps) {
+            c.fail("sim.substeps", m.substeps, "an integer from 1 to 1000");
+        }
+        c.errors
+    }
+}
+
+/// Finds `line:column` (1-based) of the value of a dotted key such as
+/// `control.deformation.zeta` or `gripper.x_init[1]` in TOML text.
+fn locate(text: &str, key: &str) -> Option<(usize, usize)> {
+    let doc = toml_edit::ImDocument::parse(text).ok()?;
+    let mut item: &toml_edit::Item = doc.as_item();
+    let (path, index) = match key.find('[') {
+        Some(p) => (&key[..p], key[p + 1..key.len() - 1].parse::<usize>().ok()),
+        None => (key, None),
+    };
+    for part in path.split('.') {
+        item = item.get(part)?;
+    }
+    let span = match (index, item.as_array()) {
+        (Some(i), Some(arr)) => arr.get(i).and_then(|v| v.span()).or_else(|| item.span()),
+        _ => item.span(),
+    }?;
+    let before = &text[..span.start];
+    let line = before.matches('\n').count() + 1;
+    let column = before.len() - before.rfind('\n').map_or(0, |p| p + 1) + 1;
+    Some((line, column))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn empty_file_is_the_paper() {
+        let c = Config::from_toml_str("", "t").unwrap();
+        assert_eq!(c, Config::default());
+        assert_eq!(c.gripper.finger_mass, 0.5);
+        assert_eq!(c.control.deformation.epsilon, 0.005);
+        assert_eq!(c.sensor.rli_c, -62.9326);
+    }
+
+    #[test]
+    fn unknown_key_is_rejected_with_position() {
+        let e = Config::from_toml_str("[object]\nstifness = 3\n", "f.toml").unwrap_err();
+        let s = e.to_string();
+        assert!(s.contains("stifness") && s.contains("line 2"), "{s}");
+    }
+
+    #[test]
+    fn bad_values_name_key_value_range_and_position() {
+        let cases = [
+            (
+                "[gripper]\nfinger_mass = -1.0\n",
+                "gripper.finger_mass",
+                2,
+                15,
+            ),
+            (
+                "[control.deformation]\nzeta = 0.0\n",
+                "control.deformation.zeta",
+                2,
+                8,
+            ),
+            ("[object]\nwidth = -0.06\n", "object.width", 2, 9),
+            (
+                "[control.deformation]\nepsilon = -1e-3\n",
+                "control.deformation.epsilon",
+                2,
+                11,
+            ),
+            ("[object]\nstiffness = nan\n", "object.stiffness", 2, 13),
+            (
+                "[control.impact_reduction]\nd_p = [0.3, inf]\n",
+                "control.impact_reduction.d_p[1]",
+                2,
+                13,
+            ),
+        ];
+        for (text, key, line, col) in cases {
+            match Config::from_toml_str(text, "bad.toml") {
+                Err(ConfigError::Invalid {
+                    key: k,
+                    line: l,
+                    column: c,
+                    ref allowed,
+                    ref origin,
+                    ..
+                }) => {
+                    assert_eq!(k, key);
+                    assert_eq!((l, c), (line, col), "{key}");
+                    assert!(!allowed.is_empty());
+                    assert_eq!(origin, "bad.toml");
+                }
+                other => panic!("{key}: expected Invalid, got {other:?}"),
+            }
+        }
+        let msg = Config::from_toml_str("[control.deformation]\nzeta = 0.0\n", "bad.toml")
+            .unwrap_err()
+            .to_string();
+        assert_eq!(
+            msg,
+            "bad.toml:2:8: `control.deformation.zeta` = 0 is invalid: must be a finite number > 0"
+        );
+    }
+
+    #[test]
+    fn wrong_type_is_a_parse_error() {
+        let e = Config::from_toml_str("[sim]\nsubsteps = \"ten\"\n", "t").unwrap_err();
+        assert!(matches!(e, ConfigError::Parse { .. }), "{e}");
+    }
+
+    #[test]
+    fn validate_catches_overrides() {
+        let mut c = Config::default();
+        c.object.stiffness = 0.0;
+        assert!(c.validate().is_err());
+    }
+}

@@ -1,0 +1,1 @@
+//! The daemon: state machine, safety supervisor, control API (filled in by the daemon issue).

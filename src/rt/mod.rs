@@ -1,0 +1,1 @@
+//! Real-time runtime: scheduling, timing, statistics (filled in by the daemon issue).
