@@ -168,6 +168,12 @@ pub struct ControlConfig {
     pub xi_floor: f64,
     /// Tolerance on the ε comparison of eq. 6 [m], absorbing O-ToF quantisation.
     pub epsilon_tolerance: f64,
+    /// Sanity bound on |ξ̇/ξ| [1/s]; a physical grasp stays far below it
+    /// (|c|·|l̇| ≈ 63·0.1 in the paper's runs), a glitching sensor does not.
+    pub max_log_rate: f64,
+    /// Longest sample interval integrated in one step [s]; a longer gap is
+    /// integrated as this (the daemon faults on such gaps anyway).
+    pub max_sample_gap: f64,
     /// Virtual dynamics 2.
     pub simultaneous_contact: SimultaneousContactConfig,
     /// Virtual dynamics 1.
@@ -183,6 +189,8 @@ impl Default for ControlConfig {
             force_limit: 50.0,
             xi_floor: 1e-6,
             epsilon_tolerance: 1e-6,
+            max_log_rate: 1000.0,
+            max_sample_gap: 0.02,
             simultaneous_contact: SimultaneousContactConfig::default(),
             impact_reduction: ImpactReductionConfig::default(),
             deformation: DeformationConfig::default(),
@@ -240,7 +248,7 @@ impl Default for SensorConfig {
             power_gain: 1.0e-4,
             power_l0: 0.012,
             power_n: 2.0,
-            tof_min: 0.0025,
+            tof_min: 0.0,
             tof_max: 0.2,
             rli_noise: 0.0,
             tof_noise: 0.0,
@@ -431,7 +439,7 @@ impl Config {
             );
         }
         for j in 0..2 {
-            if !(g.travel_min[j] < g.travel_max[j]) {
+            if g.travel_min[j].partial_cmp(&g.travel_max[j]) != Some(std::cmp::Ordering::Less) {
                 c.fail(
                     &format!("gripper.travel_max[{j}]"),
                     g.travel_max[j],
@@ -453,7 +461,20 @@ impl Config {
         }
         c.num("control.force_limit", k.force_limit, Positive);
         c.num("control.xi_floor", k.xi_floor, Positive);
-        c.num("control.epsilon_tolerance", k.epsilon_tolerance, NonNegative);
+        c.num(
+            "control.epsilon_tolerance",
+            k.epsilon_tolerance,
+            NonNegative,
+        );
+        c.num("control.max_log_rate", k.max_log_rate, Positive);
+        c.num("control.max_sample_gap", k.max_sample_gap, Positive);
+        if k.max_sample_gap.is_finite() && k.period.is_finite() && k.max_sample_gap < k.period {
+            c.fail(
+                "control.max_sample_gap",
+                k.max_sample_gap,
+                "at least control.period",
+            );
+        }
         let s = &k.simultaneous_contact;
         c.num("control.simultaneous_contact.m_a2", s.m_a2, Positive);
         c.num("control.simultaneous_contact.d_a2", s.d_a2, NonNegative);
@@ -588,7 +609,7 @@ mod tests {
                     key: k,
                     line: l,
                     column: c,
-                    ref allowed,
+                    allowed,
                     ref origin,
                     ..
                 }) => {

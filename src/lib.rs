@@ -12,11 +12,13 @@
 //! - [`rt`]: SCHED_FIFO loop, deadlines, latency statistics.
 //! - [`daemon`]: the sans-IO daemon core, safety supervisor and control API.
 #![warn(missing_docs)]
+// Loops over the finger index j mirror the paper's subscripts.
+#![allow(clippy::needless_range_loop)]
 
+pub mod can;
 pub mod config;
 pub mod control;
-pub mod plant;
-pub mod sim;
-pub mod can;
 pub mod daemon;
+pub mod plant;
 pub mod rt;
+pub mod sim;

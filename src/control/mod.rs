@@ -1,1 +1,10 @@
-//! (filled in by the controller issue)
+//! MVDC control math (paper §III): virtual dynamics 2 (simultaneous contact),
+//! virtual dynamics 1 (impact reduction), impedance force control (eq. 5) and
+//! layer A, stiffness adaptation for deformation suppression (eqs. 6, 10–12).
+//!
+//! Pure and allocation-free: no clocks, sockets or threads.
+
+pub mod mvdc;
+pub mod vdyn;
+
+pub use mvdc::{GraspGains, Internals, Mvdc, Output, Params, Sample, StartError};

@@ -1,0 +1,467 @@
+//! The MVDC grasp controller with stiffness adaptation (paper §III).
+//!
+//! Sans-IO and allocation-free: [`Mvdc::step`] maps one sampled reading to
+//! the two finger force commands and returns every internal quantity for
+//! telemetry. It reads no clock: time enters as the sample's own timestamp.
+//!
+//! # Signs
+//! The x axis is fixed to the wrist. Finger 1 (index 0) is the right finger
+//! at +x, finger 2 (index 1) the left finger at −x; closing means ẋ₁ < 0,
+//! ẋ₂ > 0. A positive u_j pushes finger j towards +x.
+//! - f_s > 0 when ξ₁ > ξ₂ (object nearer finger 1): virtual object 2 moves +x.
+//! - D_p1 > 0, D_p2 < 0 (Table II: ±0.3): a rising ξ_j pushes virtual object 1
+//!   of finger j outwards, away from the object, which brakes the approach.
+//! - f_pd ≤ 0 while the fingertips sink in (ξ rising), so K_i decreases.
+//!
+//! # Order of one step (sample k, interval [t_{k−1}, t_k])
+//! 1. ξ̇_j/ξ_j = (ln ξ_j,k − ln ξ_j,k−1)/(t_k − t_{k−1}) from the sample times.
+//! 2. Virtual forces f_s, f_pj, f_pd from sample k.
+//! 3. Virtual dynamics 2, 1 and A advance over the interval with those forces held.
+//! 4. u_j from eq. 5 with the updated x_v,j,1, K_i, D_i; clamped to the force limit.
+//!
+//! Using ln ξ makes Σ f_pd·Δt telescope to −D_pd·Δln(ξ₁ξ₂), the discrete
+//! image of ∫ξ̇/ξ dt; no filter is applied to the derivative.
+
+use super::vdyn::{VParams, VState};
+use crate::config::Config;
+
+/// One sampled reading of both fingers.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Sample {
+    /// Sample time [s] (sensor time base, monotonic).
+    pub t: f64,
+    /// Fingertip positions x_j [m].
+    pub x: [f64; 2],
+    /// Fingertip velocities ẋ_j [m/s].
+    pub v: [f64; 2],
+    /// O-RLI outputs ξ_j.
+    pub xi: [f64; 2],
+    /// O-ToF distances l_j [m] (a reading below the minimum range is the minimum).
+    pub l: [f64; 2],
+    /// False where the O-ToF reading is out of range (no object seen).
+    pub l_valid: [bool; 2],
+}
+
+/// Per-grasp gains an operator may choose (validated by the caller).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GraspGains {
+    /// F_d: desired static grasp force [N] (eq. 12).
+    pub f_d: f64,
+    /// D_pd: deformation suppression gain [N·s] (eq. 6).
+    pub d_pd: f64,
+}
+
+/// Why a grasp cannot start.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+pub enum StartError {
+    /// An O-ToF sensor sees no object, so W (eq. 12) is unknown.
+    #[error("O-ToF of finger {finger} sees no object: object width W cannot be measured")]
+    NoObject {
+        /// Finger number, 1 or 2.
+        finger: u8,
+    },
+    /// The measured width is not positive or not finite.
+    #[error("measured object width W = {width} m is not positive")]
+    BadWidth {
+        /// W = (x₁ − x₂) − (l₁ + l₂).
+        width: f64,
+    },
+    /// The gains are out of range.
+    #[error("grasp gains out of range: F_d = {f_d} N (> 0), D_pd = {d_pd} N·s (>= 0)")]
+    BadGains {
+        /// Requested F_d.
+        f_d: f64,
+        /// Requested D_pd.
+        d_pd: f64,
+    },
+    /// A value in the sample is NaN or infinite.
+    #[error("non-finite value in the sample")]
+    NonFinite,
+}
+
+/// Fixed parameters of the controller, derived from [`Config`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Params {
+    /// m_j [kg] (eq. 11).
+    pub m: f64,
+    /// Virtual dynamics 2 (eq. 2).
+    pub vd2: VParams,
+    /// Virtual dynamics 1 (eq. 4).
+    pub vd1: VParams,
+    /// Virtual dynamics A (eq. 10; K = 0).
+    pub vda: VParams,
+    /// K_s [N].
+    pub k_s: f64,
+    /// D_p1, D_p2 [N·s].
+    pub d_p: [f64; 2],
+    /// ζ_i (eq. 11).
+    pub zeta: f64,
+    /// ε [m] (eq. 6).
+    pub epsilon: f64,
+    /// Tolerance added to ε [m].
+    pub epsilon_tolerance: f64,
+    /// K_i floor [N/m].
+    pub k_i_floor: f64,
+    /// |u_j| limit [N].
+    pub force_limit: f64,
+    /// ξ floor before ln.
+    pub xi_floor: f64,
+    /// |ξ̇/ξ| bound [1/s].
+    pub max_log_rate: f64,
+    /// Longest integrated interval [s].
+    pub max_sample_gap: f64,
+    /// Default gains.
+    pub gains: GraspGains,
+}
+
+impl Params {
+    /// Takes the controller's parameters from a validated configuration.
+    pub fn from_config(c: &Config) -> Self {
+        let k = &c.control;
+        let (s, i, d) = (&k.simultaneous_contact, &k.impact_reduction, &k.deformation);
+        Self {
+            m: c.gripper.finger_mass,
+            vd2: VParams {
+                m: s.m_a2,
+                d: s.d_a2,
+                k: s.k_a2,
+            },
+            vd1: VParams {
+                m: i.m_a1,
+                d: i.d_a1,
+                k: i.k_a1,
+            },
+            vda: VParams {
+                m: d.m_aa,
+                d: d.d_aa,
+                k: 0.0,
+            },
+            k_s: s.k_s,
+            d_p: i.d_p,
+            zeta: d.zeta,
+            epsilon: d.epsilon,
+            epsilon_tolerance: k.epsilon_tolerance,
+            k_i_floor: d.k_i_floor,
+            force_limit: k.force_limit,
+            xi_floor: k.xi_floor,
+            max_log_rate: k.max_log_rate,
+            max_sample_gap: k.max_sample_gap,
+            gains: GraspGains {
+                f_d: d.f_d,
+                d_pd: d.d_pd,
+            },
+        }
+    }
+}
+
+/// Everything one step computed, for telemetry and tests.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Internals {
+    /// f_s: simultaneous-contact virtual force [N].
+    pub f_s: f64,
+    /// f_pj: impact-reduction virtual viscous forces [N].
+    pub f_p: [f64; 2],
+    /// f_pd: deformation virtual force [N] (eq. 6).
+    pub f_pd: f64,
+    /// Whether l₁ + l₂ ≤ ε this step.
+    pub gate: bool,
+    /// K_i [N/m].
+    pub k_i: f64,
+    /// K̇_i [N/(m·s)].
+    pub k_i_dot: f64,
+    /// D_i [N·s/m] (eq. 11).
+    pub d_i: f64,
+    /// x_d (eq. 3) [m].
+    pub x_d: f64,
+    /// x_v,2 [m].
+    pub x_v2: f64,
+    /// x_v,j,1 [m].
+    pub x_v1: [f64; 2],
+    /// ξ̇_j/ξ_j [1/s].
+    pub xi_rate: [f64; 2],
+    /// l₁ + l₂ [m].
+    pub l_sum: f64,
+    /// u_j before clamping [N].
+    pub u_raw: [f64; 2],
+    /// Whether a clamp (force limit, K_i bounds or ξ̇/ξ bound) acted this step.
+    pub clamped: bool,
+}
+
+/// Result of one step.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Output {
+    /// Finger force commands u_j [N], |u_j| ≤ force limit.
+    pub u: [f64; 2],
+    /// Internal state for telemetry.
+    pub internals: Internals,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Running {
+    gains: GraspGains,
+    /// Absolute x_v,2 and ẋ_v,2.
+    x_v2: VState,
+    /// x_v,j,1 − x_v,2 and its rate.
+    e1: [VState; 2],
+    /// K_i and K̇_i.
+    k: VState,
+    k_i_init: f64,
+    width: f64,
+    last_t: f64,
+    last_ln_xi: [f64; 2],
+    trigger_t: Option<f64>,
+    impulse_pd: f64,
+}
+
+/// The controller. Create once; [`Mvdc::start`] begins a grasp, [`Mvdc::step`]
+/// runs it, [`Mvdc::stop`] ends it.
+#[derive(Debug, Clone)]
+pub struct Mvdc {
+    p: Params,
+    run: Option<Running>,
+}
+
+fn finite_sample(s: &Sample) -> bool {
+    s.t.is_finite()
+        && s.x.iter().all(|v| v.is_finite())
+        && s.v.iter().all(|v| v.is_finite())
+        && s.xi.iter().all(|v| v.is_finite())
+        && s.l.iter().all(|v| v.is_finite())
+}
+
+impl Mvdc {
+    /// A stopped controller.
+    pub fn new(p: Params) -> Self {
+        Self { p, run: None }
+    }
+
+    /// The parameters in use.
+    pub fn params(&self) -> &Params {
+        &self.p
+    }
+
+    /// Begins a grasp from the pre-grasp sample: measures W with the O-ToF
+    /// (eq. 12: W = (x₁ − x₂) − (l₁ + l₂)), sets K_i = K_i,init = 2F_d/W and
+    /// places the virtual objects at x_d. Returns W.
+    pub fn start(&mut self, s: &Sample, gains: GraspGains) -> Result<f64, StartError> {
+        if !(gains.f_d.is_finite()
+            && gains.f_d > 0.0
+            && gains.d_pd.is_finite()
+            && gains.d_pd >= 0.0)
+        {
+            return Err(StartError::BadGains {
+                f_d: gains.f_d,
+                d_pd: gains.d_pd,
+            });
+        }
+        if !finite_sample(s) {
+            return Err(StartError::NonFinite);
+        }
+        for (j, valid) in s.l_valid.iter().enumerate() {
+            if !valid {
+                return Err(StartError::NoObject {
+                    finger: j as u8 + 1,
+                });
+            }
+        }
+        let width = (s.x[0] - s.x[1]) - (s.l[0] + s.l[1]); // eq. 12
+        if !(width.is_finite() && width > 0.0) {
+            return Err(StartError::BadWidth { width });
+        }
+        let k_i_init = 2.0 * gains.f_d / width; // eq. 12
+        let x_d = 0.5 * (s.x[0] + s.x[1]); // eq. 3
+        self.run = Some(Running {
+            gains,
+            x_v2: VState { pos: x_d, vel: 0.0 },
+            // Virtual objects 1 start at the fingertips: u_j(0) = 0, a bumpless start.
+            e1: [
+                VState {
+                    pos: s.x[0] - x_d,
+                    vel: 0.0,
+                },
+                VState {
+                    pos: s.x[1] - x_d,
+                    vel: 0.0,
+                },
+            ],
+            k: VState {
+                pos: k_i_init.max(self.p.k_i_floor),
+                vel: 0.0,
+            },
+            k_i_init,
+            width,
+            last_t: s.t,
+            last_ln_xi: self.ln_xi(&s.xi),
+            trigger_t: None,
+            impulse_pd: 0.0,
+        });
+        Ok(width)
+    }
+
+    /// Ends the grasp; [`Mvdc::step`] then commands zero force.
+    pub fn stop(&mut self) {
+        self.run = None;
+    }
+
+    /// Whether a grasp is running.
+    pub fn is_running(&self) -> bool {
+        self.run.is_some()
+    }
+
+    /// Changes D_pd of the running grasp (takes effect at the next step).
+    pub fn set_d_pd(&mut self, d_pd: f64) -> Result<(), StartError> {
+        if !(d_pd.is_finite() && d_pd >= 0.0) {
+            return Err(StartError::BadGains { f_d: 0.0, d_pd });
+        }
+        if let Some(r) = &mut self.run {
+            r.gains.d_pd = d_pd;
+        }
+        Ok(())
+    }
+
+    /// K_i,init of the running grasp.
+    pub fn k_i_init(&self) -> Option<f64> {
+        self.run.map(|r| r.k_i_init)
+    }
+
+    /// W measured at start.
+    pub fn width(&self) -> Option<f64> {
+        self.run.map(|r| r.width)
+    }
+
+    /// Sample time at which the f_pd gate (eq. 6) first opened.
+    pub fn trigger_time(&self) -> Option<f64> {
+        self.run.and_then(|r| r.trigger_t)
+    }
+
+    /// ∫f_pd dt so far [N·s].
+    pub fn impulse_pd(&self) -> f64 {
+        self.run.map_or(0.0, |r| r.impulse_pd)
+    }
+
+    fn ln_xi(&self, xi: &[f64; 2]) -> [f64; 2] {
+        [
+            xi[0].max(self.p.xi_floor).ln(),
+            xi[1].max(self.p.xi_floor).ln(),
+        ]
+    }
+
+    /// One control step. Never panics; for any finite sample the output is
+    /// finite with |u_j| ≤ force limit. A non-finite sample or a stopped
+    /// controller yields zero force and leaves the state untouched.
+    pub fn step(&mut self, s: &Sample) -> Output {
+        let p = self.p;
+        if !finite_sample(s) {
+            return Output::default();
+        }
+        let ln_xi = self.ln_xi(&s.xi);
+        let Some(r) = self.run.as_mut() else {
+            return Output::default();
+        };
+        let mut clamped = false;
+
+        // 1. ξ̇/ξ from sample times; a repeated or out-of-order sample has no rate.
+        let dt = s.t - r.last_t;
+        let (rate, dt_int) = if dt > 1e-7 {
+            let mut rate = [0.0; 2];
+            for j in 0..2 {
+                let q = (ln_xi[j] - r.last_ln_xi[j]) / dt;
+                rate[j] = q.clamp(-p.max_log_rate, p.max_log_rate);
+                clamped |= rate[j] != q;
+            }
+            (rate, dt.min(p.max_sample_gap))
+        } else {
+            ([0.0; 2], 0.0)
+        };
+
+        // 2. Virtual forces.
+        let xi = [s.xi[0].max(p.xi_floor), s.xi[1].max(p.xi_floor)];
+        let f_s = p.k_s * ((xi[0] - xi[1]) / (xi[0] + xi[1])).tanh(); // eq. 2 (f_s)
+        let f_p = [p.d_p[0] * rate[0], p.d_p[1] * rate[1]]; // eq. 4 (f_pj)
+        let l_sum = if s.l_valid[0] && s.l_valid[1] {
+            s.l[0] + s.l[1]
+        } else {
+            f64::INFINITY // no object seen: no contact
+        };
+        let gate = l_sum <= p.epsilon + p.epsilon_tolerance; // eq. 6 condition
+        let f_pd = if gate {
+            -r.gains.d_pd * (rate[0] + rate[1]) // eq. 6
+        } else {
+            0.0
+        };
+        if gate && r.trigger_t.is_none() {
+            r.trigger_t = Some(s.t);
+        }
+        let x_d = 0.5 * (s.x[0] + s.x[1]); // eq. 3
+
+        // 3. Virtual dynamics over the interval.
+        if dt_int > 0.0 {
+            let rel = VState {
+                pos: r.x_v2.pos - x_d,
+                vel: r.x_v2.vel, // ẋ_d = 0 (eq. 3)
+            };
+            let rel = p.vd2.step(rel, f_s, dt_int); // eq. 2
+            r.x_v2 = VState {
+                pos: x_d + rel.pos,
+                vel: rel.vel,
+            };
+            for j in 0..2 {
+                r.e1[j] = p.vd1.step(r.e1[j], f_p[j], dt_int); // eq. 4
+            }
+            r.k = p.vda.step(r.k, f_pd, dt_int); // eq. 10
+            r.impulse_pd += f_pd * dt_int;
+            if r.k.pos < p.k_i_floor {
+                r.k = VState {
+                    pos: p.k_i_floor,
+                    vel: r.k.vel.max(0.0),
+                };
+                clamped = true;
+            } else if r.k.pos > r.k_i_init.max(p.k_i_floor) {
+                r.k = VState {
+                    pos: r.k_i_init.max(p.k_i_floor),
+                    vel: r.k.vel.min(0.0),
+                };
+                clamped = true;
+            }
+        }
+        r.last_t = s.t;
+        r.last_ln_xi = ln_xi;
+
+        // 4. Impedance law.
+        let k_i = r.k.pos;
+        let d_i = 2.0 * p.zeta * (p.m * k_i).sqrt(); // eq. 11
+        let mut u = [0.0; 2];
+        let mut u_raw = [0.0; 2];
+        let mut x_v1 = [0.0; 2];
+        for j in 0..2 {
+            x_v1[j] = r.x_v2.pos + r.e1[j].pos;
+            let v_v1 = r.x_v2.vel + r.e1[j].vel;
+            u_raw[j] = -d_i * (s.v[j] - v_v1) - k_i * (s.x[j] - x_v1[j]); // eq. 5
+            u[j] = if u_raw[j].is_finite() {
+                u_raw[j].clamp(-p.force_limit, p.force_limit)
+            } else {
+                0.0
+            };
+            clamped |= u[j] != u_raw[j];
+        }
+        Output {
+            u,
+            internals: Internals {
+                f_s,
+                f_p,
+                f_pd,
+                gate,
+                k_i,
+                k_i_dot: r.k.vel,
+                d_i,
+                x_d,
+                x_v2: r.x_v2.pos,
+                x_v1,
+                xi_rate: rate,
+                l_sum,
+                u_raw,
+                clamped,
+            },
+        }
+    }
+}

@@ -1,0 +1,91 @@
+//! Second-order virtual dynamics `M·ë + D·ė + K·e = f`, integrated with RK4
+//! over one sample interval with `f` held constant (zero-order hold).
+//!
+//! RK4 preserves linear invariants exactly, so for virtual dynamics A
+//! (`K = 0`) the quantity `M·ė + D·e − ∫f dt` is conserved to rounding: the
+//! identity `D_aA·ΔK_i = ∫f_pd dt` of a settled grasp holds in discrete time.
+
+/// Position and velocity of one virtual object (relative coordinates).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct VState {
+    /// Position e.
+    pub pos: f64,
+    /// Velocity ė.
+    pub vel: f64,
+}
+
+/// Mass, viscosity and elasticity of a virtual object.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct VParams {
+    /// M (> 0).
+    pub m: f64,
+    /// D (≥ 0).
+    pub d: f64,
+    /// K (≥ 0).
+    pub k: f64,
+}
+
+impl VParams {
+    #[inline]
+    fn accel(&self, pos: f64, vel: f64, f: f64) -> f64 {
+        (f - self.d * vel - self.k * pos) / self.m
+    }
+
+    /// Advances `s` by `dt` under constant force `f` (classic RK4).
+    #[inline]
+    pub fn step(&self, s: VState, f: f64, dt: f64) -> VState {
+        let (x, v) = (s.pos, s.vel);
+        let k1x = v;
+        let k1v = self.accel(x, v, f);
+        let k2x = v + 0.5 * dt * k1v;
+        let k2v = self.accel(x + 0.5 * dt * k1x, v + 0.5 * dt * k1v, f);
+        let k3x = v + 0.5 * dt * k2v;
+        let k3v = self.accel(x + 0.5 * dt * k2x, v + 0.5 * dt * k2v, f);
+        let k4x = v + dt * k3v;
+        let k4v = self.accel(x + dt * k3x, v + dt * k3v, f);
+        VState {
+            pos: x + dt / 6.0 * (k1x + 2.0 * k2x + 2.0 * k3x + k4x),
+            vel: v + dt / 6.0 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn matches_analytic_spring_damper_step_response() {
+        // ζ = 1 critically damped: e(t) = F/K (1 − (1 + ωt) e^{−ωt}).
+        let p = VParams {
+            m: 1.0,
+            d: 12.0,
+            k: 36.0,
+        };
+        let mut s = VState::default();
+        for _ in 0..1000 {
+            s = p.step(s, 3.0, 1e-3);
+        }
+        let w: f64 = 6.0;
+        let exact = 3.0 / 36.0 * (1.0 - (1.0 + w) * (-w).exp());
+        assert!((s.pos - exact).abs() < 1e-10, "{} vs {exact}", s.pos);
+    }
+
+    #[test]
+    fn linear_invariant_is_conserved_when_k_is_zero() {
+        let p = VParams {
+            m: 1.0,
+            d: 10.0,
+            k: 0.0,
+        };
+        let mut s = VState::default();
+        let mut impulse = 0.0;
+        for i in 0..5000 {
+            let f = ((i as f64) * 0.01).sin() * 50.0;
+            s = p.step(s, f, 1e-3);
+            impulse += f * 1e-3;
+        }
+        let invariant = p.m * s.vel + p.d * s.pos - impulse;
+        assert!(invariant.abs() < 1e-9, "{invariant}");
+    }
+}
