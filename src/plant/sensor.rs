@@ -107,7 +107,10 @@ mod tests {
 
     #[test]
     fn tof_range_flags() {
-        let mut m = SensorModel::new(&SensorConfig::default());
+        let mut m = SensorModel::new(&SensorConfig {
+            tof_min: 0.0025,
+            ..SensorConfig::default()
+        });
         let r = m.read([0.001, 0.5]);
         assert!(r.tof_below_min[0] && r.tof[0] == 0.0025);
         assert!(r.tof_out_of_range[1] && !r.tof_below_min[1]);
