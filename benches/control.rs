@@ -1,0 +1,56 @@
+//! Controller and simulator speed (targets in docs/performance.md):
+//! one MVDC step < 100 ns median; one 10 s grasp < 10 ms; Case 2 sweep < 2 s.
+
+use criterion::{black_box, criterion_group, criterion_main, Criterion};
+use proxgrip::config::Config;
+use proxgrip::control::{GraspGains, Mvdc, Params, Sample};
+use proxgrip::sim::{cases, run_grasp};
+use std::time::Duration;
+
+fn step(c: &mut Criterion) {
+    let cfg = Config::default();
+    let mut ctrl = Mvdc::new(Params::from_config(&cfg));
+    let mut s = Sample {
+        t: 0.0,
+        x: [0.062, -0.001],
+        v: [-0.03, 0.03],
+        xi: [1.2, 1.1],
+        l: [0.002, 0.001],
+        l_valid: [true; 2],
+    };
+    ctrl.start(
+        &s,
+        GraspGains {
+            f_d: 5.0,
+            d_pd: 900.0,
+        },
+    )
+    .unwrap();
+    c.bench_function("mvdc_step", |b| {
+        b.iter(|| {
+            s.t += 1e-3;
+            s.xi[0] *= 1.0001;
+            black_box(ctrl.step(black_box(&s)))
+        })
+    });
+}
+
+fn grasp(c: &mut Criterion) {
+    let cfg = Config::default();
+    c.bench_function("grasp_10s", |b| {
+        b.iter(|| run_grasp(black_box(&cfg), None).unwrap())
+    });
+}
+
+fn sweep(c: &mut Criterion) {
+    let cfg = Config::default();
+    let mut g = c.benchmark_group("sweep");
+    g.sample_size(10).measurement_time(Duration::from_secs(30));
+    g.bench_function("case2_1904_runs", |b| {
+        b.iter(|| cases::case2(black_box(&cfg), true).unwrap())
+    });
+    g.finish();
+}
+
+criterion_group!(benches, step, grasp, sweep);
+criterion_main!(benches);
