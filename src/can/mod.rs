@@ -3,6 +3,8 @@
 //!
 //! - [`spec`]: the DBC as Rust tables; [`codec`]: typed messages ⇄ [`Frame`];
 //!   [`e2e`]: CRC-8 and rolling-counter supervision.
+//! - [`transport`]: the non-blocking [`CanTransport`] trait; [`membus`]: the
+//!   in-memory bus with fault injection (tests, simulator).
 //! - [`CanConfig`]: the `[can]` configuration section.
 //!
 //! The codec never sees a socket or a clock: timestamps arrive inside frames.
@@ -12,10 +14,14 @@ pub mod codec;
 mod config;
 pub mod e2e;
 mod frame;
+pub mod membus;
 pub mod spec;
+pub mod transport;
 
 pub use codec::{Codec, DecodeError, DecodeStats, Decoded, EncodeError, Message};
 pub use config::{CanConfig, CanConfigError};
 pub use e2e::{E2eChecker, E2eMonitor};
 pub use frame::Frame;
+pub use membus::{FaultConfig, MemBus, MemEndpoint};
 pub use spec::{Finger, MessageKind};
+pub use transport::{BusState, CanTransport, ErrorFrame, TransportError, TransportStats};

@@ -1,0 +1,199 @@
+//! The transport trait shared by SocketCAN ([`super::socket`]) and the
+//! in-memory bus ([`super::membus`]), and the bus-state logic both use.
+//!
+//! Every call is non-blocking. A full transmit queue is backpressure: the
+//! frame is counted and dropped, never retried in a loop (the RT loop sends
+//! fresh values next cycle anyway).
+
+use super::frame::Frame;
+
+/// CAN controller fault confinement state, from error frames.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash)]
+pub enum BusState {
+    /// Normal operation.
+    #[default]
+    ErrorActive,
+    /// An error counter passed the warning level (96).
+    ErrorWarning,
+    /// An error counter passed 127: the node may only send passive error flags.
+    ErrorPassive,
+    /// TX error counter passed 255: the controller left the bus.
+    BusOff,
+}
+
+/// Why a transport call failed. `Copy`, so the RT loop can count it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum TransportError {
+    /// Transmit queue full (ENOBUFS / EAGAIN); the frame was dropped and counted.
+    #[error("transmit queue full, frame dropped")]
+    Backpressure,
+    /// The controller is bus-off; the frame was dropped and counted.
+    #[error("bus-off, frame dropped")]
+    BusOff,
+    /// Any other OS error (errno).
+    #[error("I/O error: errno {errno}")]
+    Io {
+        /// `errno` of the failed call.
+        errno: i32,
+    },
+}
+
+/// Running counters of one transport endpoint.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct TransportStats {
+    /// Frames handed to the bus.
+    pub tx: u64,
+    /// Data frames received.
+    pub rx: u64,
+    /// Frames dropped because the transmit queue was full.
+    pub tx_dropped_backpressure: u64,
+    /// Frames dropped because the controller was bus-off.
+    pub tx_dropped_bus_off: u64,
+    /// Error frames received (whatever their class).
+    pub error_frames: u64,
+    /// Receive-side overflows reported by the controller or the bus.
+    pub rx_overflow: u64,
+}
+
+/// A non-blocking CAN endpoint.
+pub trait CanTransport {
+    /// The next received data frame, if one is waiting; never blocks. Error
+    /// frames are consumed here: they update [`CanTransport::bus_state`] and
+    /// the counters but are not returned.
+    fn try_recv(&mut self) -> Result<Option<Frame>, TransportError>;
+
+    /// Queue one frame for sending; never blocks or retries.
+    fn try_send(&mut self, frame: &Frame) -> Result<(), TransportError>;
+
+    /// The controller state as of the last error frame.
+    fn bus_state(&self) -> BusState;
+
+    /// Counters since the endpoint was opened.
+    fn stats(&self) -> TransportStats;
+}
+
+/// A CAN error frame: the class bits of the ID word and the 8 detail bytes
+/// (Linux `linux/can/error.h` layout).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ErrorFrame {
+    /// Error class (`CAN_ERR_*` bits, without `CAN_ERR_FLAG`).
+    pub class: u32,
+    /// Detail bytes; byte 1 holds the controller status (`CAN_ERR_CRTL_*`).
+    pub data: [u8; 8],
+}
+
+const ERR_CRTL: u32 = libc::CAN_ERR_CRTL;
+const ERR_BUSOFF: u32 = libc::CAN_ERR_BUSOFF;
+const ERR_RESTARTED: u32 = libc::CAN_ERR_RESTARTED;
+const CRTL_OVERFLOW: u8 = (libc::CAN_ERR_CRTL_RX_OVERFLOW | libc::CAN_ERR_CRTL_TX_OVERFLOW) as u8;
+const CRTL_WARNING: u8 = (libc::CAN_ERR_CRTL_RX_WARNING | libc::CAN_ERR_CRTL_TX_WARNING) as u8;
+const CRTL_PASSIVE: u8 = (libc::CAN_ERR_CRTL_RX_PASSIVE | libc::CAN_ERR_CRTL_TX_PASSIVE) as u8;
+const CRTL_ACTIVE: u8 = libc::CAN_ERR_CRTL_ACTIVE as u8;
+
+impl ErrorFrame {
+    /// The controller went bus-off.
+    pub const fn bus_off() -> Self {
+        Self {
+            class: ERR_BUSOFF,
+            data: [0; 8],
+        }
+    }
+
+    /// The controller was restarted after bus-off (error-active again).
+    pub const fn restarted() -> Self {
+        Self {
+            class: ERR_RESTARTED,
+            data: [0; 8],
+        }
+    }
+
+    /// Controller status change to error-passive (RX and TX).
+    pub const fn error_passive() -> Self {
+        Self {
+            class: ERR_CRTL,
+            data: [0, CRTL_PASSIVE, 0, 0, 0, 0, 0, 0],
+        }
+    }
+
+    /// Whether the controller reported an RX/TX buffer overflow.
+    pub fn is_overflow(&self) -> bool {
+        self.class & ERR_CRTL != 0 && self.data[1] & CRTL_OVERFLOW != 0
+    }
+
+    /// The bus state after this error frame, starting from `current`.
+    ///
+    /// Bus-off dominates; a restart or an "active" report returns to
+    /// error-active; passive and warning reports move there. Other classes
+    /// (protocol violations, lost arbitration, …) leave the state alone.
+    pub fn next_state(&self, current: BusState) -> BusState {
+        if self.class & ERR_BUSOFF != 0 {
+            return BusState::BusOff;
+        }
+        if self.class & ERR_RESTARTED != 0 {
+            return BusState::ErrorActive;
+        }
+        if self.class & ERR_CRTL != 0 {
+            let s = self.data[1];
+            if s & CRTL_PASSIVE != 0 {
+                return BusState::ErrorPassive;
+            }
+            if s & CRTL_WARNING != 0 {
+                return BusState::ErrorWarning;
+            }
+            if s & CRTL_ACTIVE != 0 {
+                return BusState::ErrorActive;
+            }
+        }
+        current
+    }
+
+    /// Update state and counters for this error frame; logs state changes.
+    pub(crate) fn apply(&self, state: &mut BusState, stats: &mut TransportStats) {
+        stats.error_frames += 1;
+        if self.is_overflow() {
+            stats.rx_overflow += 1;
+        }
+        let next = self.next_state(*state);
+        if next != *state {
+            // Rare (state changes only), so logging here is no hot-path cost.
+            tracing::warn!(from = ?*state, to = ?next, class = self.class, "CAN bus state changed");
+            *state = next;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn state_transitions() {
+        use BusState::*;
+        assert_eq!(ErrorFrame::bus_off().next_state(ErrorActive), BusOff);
+        assert_eq!(ErrorFrame::restarted().next_state(BusOff), ErrorActive);
+        assert_eq!(
+            ErrorFrame::error_passive().next_state(ErrorWarning),
+            ErrorPassive
+        );
+        let warn = ErrorFrame {
+            class: ERR_CRTL,
+            data: [0, 0x08, 0, 0, 0, 0, 0, 0],
+        };
+        assert_eq!(warn.next_state(ErrorActive), ErrorWarning);
+        let prot = ErrorFrame {
+            class: libc::CAN_ERR_PROT,
+            data: [0; 8],
+        };
+        assert_eq!(prot.next_state(ErrorPassive), ErrorPassive);
+        let ovf = ErrorFrame {
+            class: ERR_CRTL,
+            data: [0, 0x01, 0, 0, 0, 0, 0, 0],
+        };
+        let (mut st, mut stats) = (ErrorActive, TransportStats::default());
+        ovf.apply(&mut st, &mut stats);
+        assert_eq!(
+            (st, stats.error_frames, stats.rx_overflow),
+            (ErrorActive, 1, 1)
+        );
+    }
+}
