@@ -4,7 +4,8 @@
 //! - [`spec`]: the DBC as Rust tables; [`codec`]: typed messages ⇄ [`Frame`];
 //!   [`e2e`]: CRC-8 and rolling-counter supervision.
 //! - [`transport`]: the non-blocking [`CanTransport`] trait; [`membus`]: the
-//!   in-memory bus with fault injection (tests, simulator).
+//!   in-memory bus with fault injection (tests, simulator); [`socket`]: SocketCAN
+//!   (the real-time path).
 //! - [`CanConfig`]: the `[can]` configuration section.
 //!
 //! The codec never sees a socket or a clock: timestamps arrive inside frames.
@@ -15,6 +16,7 @@ mod config;
 pub mod e2e;
 mod frame;
 pub mod membus;
+pub mod socket;
 pub mod spec;
 pub mod transport;
 
@@ -23,5 +25,6 @@ pub use config::{CanConfig, CanConfigError};
 pub use e2e::{E2eChecker, E2eMonitor};
 pub use frame::Frame;
 pub use membus::{FaultConfig, MemBus, MemEndpoint};
+pub use socket::SocketCanTransport;
 pub use spec::{Finger, MessageKind};
 pub use transport::{BusState, CanTransport, ErrorFrame, TransportError, TransportStats};

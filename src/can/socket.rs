@@ -1,0 +1,181 @@
+//! SocketCAN transport (the real-time path), via the `socketcan` crate.
+//!
+//! Non-blocking in both directions. Kernel filters pass only our IDs (standard
+//! data frames); all error classes are subscribed and turned into a
+//! [`BusState`]. A full queue on send (ENOBUFS/EAGAIN) is backpressure: the
+//! frame is counted and dropped. `socketcan`'s blocking `transmit` retries in
+//! a loop, so it is never used here. Nothing allocates after [`open`](SocketCanTransport::open).
+//!
+//! Receive timestamps: the kernel stamps frames (`SO_TIMESTAMPNS`) on
+//! `CLOCK_REALTIME`; each is converted to `CLOCK_MONOTONIC` by subtracting its
+//! age from a monotonic reading taken right after the read, so a wall-clock
+//! step only matters if it lands in that microsecond window.
+
+use super::frame::Frame;
+use super::transport::{BusState, CanTransport, ErrorFrame, TransportError, TransportStats};
+use embedded_can::Frame as _;
+use socketcan::{CanFilter, CanFrame, CanSocket, ShouldRetry, Socket, SocketOptions};
+use std::io;
+use std::time::SystemTime;
+
+/// Why a SocketCAN interface could not be set up.
+#[derive(Debug, thiserror::Error)]
+pub enum OpenError {
+    /// `socket`/`bind` failed (no such interface, no AF_CAN in the kernel, …).
+    #[error("cannot open CAN interface {iface}: {source}")]
+    Open {
+        /// Interface name.
+        iface: String,
+        /// OS error.
+        source: io::Error,
+    },
+    /// A socket option could not be set.
+    #[error("cannot configure CAN interface {iface} ({what}): {source}")]
+    Configure {
+        /// Interface name.
+        iface: String,
+        /// Which option.
+        what: &'static str,
+        /// OS error.
+        source: io::Error,
+    },
+}
+
+/// Now on `CLOCK_MONOTONIC` [ns].
+pub fn monotonic_now_ns() -> u64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `ts` is a valid, writable timespec; CLOCK_MONOTONIC always exists on Linux.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+/// A raw CAN socket bound to one interface; implements [`CanTransport`].
+#[derive(Debug)]
+pub struct SocketCanTransport {
+    sock: CanSocket,
+    state: BusState,
+    stats: TransportStats,
+}
+
+impl SocketCanTransport {
+    /// Open `iface` receiving only standard data frames with an ID in `rx_ids`
+    /// (empty: no data frames), plus all error frames.
+    pub fn open(iface: &str, rx_ids: &[u16]) -> Result<Self, OpenError> {
+        let sock = CanSocket::open(iface).map_err(|source| OpenError::Open {
+            iface: iface.into(),
+            source,
+        })?;
+        let cfg = |what, r: io::Result<()>| {
+            r.map_err(|source| OpenError::Configure {
+                iface: iface.into(),
+                what,
+                source,
+            })
+        };
+        cfg("O_NONBLOCK", sock.set_nonblocking(true))?;
+        // Mask includes the EFF and RTR flags, so extended and remote frames
+        // with a matching ID number are rejected by the kernel too.
+        let mask = libc::CAN_SFF_MASK | libc::CAN_EFF_FLAG | libc::CAN_RTR_FLAG;
+        let filters: Vec<CanFilter> = rx_ids
+            .iter()
+            .map(|&id| CanFilter::new(u32::from(id), mask))
+            .collect();
+        if filters.is_empty() {
+            cfg("CAN_RAW_FILTER", sock.set_filter_drop_all())?;
+        } else {
+            cfg("CAN_RAW_FILTER", sock.set_filters(&filters))?;
+        }
+        cfg("CAN_RAW_ERR_FILTER", sock.set_error_filter_accept_all())?;
+        cfg("SO_TIMESTAMPNS", sock.set_recv_timestamp(true))?;
+        tracing::info!(iface, ids = ?rx_ids, "SocketCAN transport open");
+        Ok(Self {
+            sock,
+            state: BusState::ErrorActive,
+            stats: TransportStats::default(),
+        })
+    }
+}
+
+fn errno(e: &io::Error) -> i32 {
+    e.raw_os_error().unwrap_or(0)
+}
+
+impl CanTransport for SocketCanTransport {
+    fn try_recv(&mut self) -> Result<Option<Frame>, TransportError> {
+        loop {
+            let (frame, ts) = match self.sock.read_frame_with_timestamps() {
+                Ok(r) => r,
+                Err(e) if e.should_retry() => return Ok(None),
+                Err(e) if e.kind() == io::ErrorKind::Interrupted => continue,
+                Err(e) => return Err(TransportError::Io { errno: errno(&e) }),
+            };
+            match frame {
+                CanFrame::Data(d) => {
+                    let now = monotonic_now_ns();
+                    let age = ts
+                        .socket
+                        .and_then(|t| SystemTime::now().duration_since(t).ok())
+                        .map_or(0, |a| a.as_nanos() as u64);
+                    // Kernel filters admit classic data frames only, so this always succeeds.
+                    let Some(f) = Frame::new_data(d.id(), d.data()) else {
+                        continue;
+                    };
+                    self.stats.rx += 1;
+                    return Ok(Some(f.with_timestamp(now.saturating_sub(age))));
+                }
+                CanFrame::Error(e) => {
+                    let mut data = [0u8; 8];
+                    let n = e.data().len().min(8);
+                    data[..n].copy_from_slice(&e.data()[..n]);
+                    ErrorFrame {
+                        class: e.error_bits(),
+                        data,
+                    }
+                    .apply(&mut self.state, &mut self.stats);
+                }
+                CanFrame::Remote(_) => {}
+            }
+        }
+    }
+
+    fn try_send(&mut self, frame: &Frame) -> Result<(), TransportError> {
+        let out = if frame.is_remote_frame() {
+            CanFrame::new_remote(frame.id(), frame.dlc())
+        } else {
+            CanFrame::new(frame.id(), frame.data())
+        };
+        // Our Frame has the same limits as a classic CAN frame.
+        let Some(out) = out else {
+            return Err(TransportError::Io {
+                errno: libc::EINVAL,
+            });
+        };
+        match self.sock.write_frame(&out) {
+            Ok(()) => {
+                self.stats.tx += 1;
+                Ok(())
+            }
+            Err(e) if e.should_retry() || e.raw_os_error() == Some(libc::ENOBUFS) => {
+                self.stats.tx_dropped_backpressure += 1;
+                Err(TransportError::Backpressure)
+            }
+            Err(e) if e.raw_os_error() == Some(libc::ENETDOWN) => {
+                // The kernel refuses frames while the controller is bus-off / down.
+                self.stats.tx_dropped_bus_off += 1;
+                Err(TransportError::BusOff)
+            }
+            Err(e) => Err(TransportError::Io { errno: errno(&e) }),
+        }
+    }
+
+    fn bus_state(&self) -> BusState {
+        self.state
+    }
+
+    fn stats(&self) -> TransportStats {
+        self.stats
+    }
+}

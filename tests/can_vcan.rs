@@ -1,0 +1,142 @@
+//! SocketCAN transport on a real (virtual) interface.
+//!
+//! Needs a kernel with CAN and an up interface: `PROXGRIP_IFACE` (default
+//! `vcan0`). Where there is none, every test prints `SKIPPED: …` to stderr
+//! (uncaptured, so it shows in `cargo test` output) and returns; with
+//! `PROXGRIP_REQUIRE_VCAN=1` it fails instead. Each test uses its own base
+//! ID so that the tests can share the bus while running in parallel.
+
+use proxgrip::can::codec::{MotorCommand, SensorSample};
+use proxgrip::can::socket::{monotonic_now_ns, SocketCanTransport};
+use proxgrip::can::{CanTransport, Codec, Finger, Frame, Message, MessageKind, TransportError};
+use std::io::Write;
+use std::time::{Duration, Instant};
+
+fn iface() -> String {
+    std::env::var("PROXGRIP_IFACE").unwrap_or_else(|_| "vcan0".into())
+}
+
+/// Open one transport per ID list on `iface()`, or report the skip once
+/// (or fail if vcan is required).
+fn open<const N: usize>(test: &str, ids: [&[u16]; N]) -> Option<[SocketCanTransport; N]> {
+    let mut out = Vec::with_capacity(N);
+    for list in ids {
+        match SocketCanTransport::open(&iface(), list) {
+            Ok(t) => out.push(t),
+            Err(e) => {
+                if std::env::var("PROXGRIP_REQUIRE_VCAN").as_deref() == Ok("1") {
+                    panic!("{test}: PROXGRIP_REQUIRE_VCAN=1 but {e}");
+                }
+                let line = format!(
+                    "SKIPPED: {test}: not run, no {} (kernel without CAN?): {e}\n",
+                    iface()
+                );
+                // Straight to fd 2 in one write: libtest captures print!/eprint!, not this.
+                let _ = std::io::stderr().lock().write_all(line.as_bytes());
+                return None;
+            }
+        }
+    }
+    out.try_into().ok()
+}
+
+/// Poll until a frame arrives or 1 s passes.
+fn recv(t: &mut SocketCanTransport) -> Option<Frame> {
+    let end = Instant::now() + Duration::from_secs(1);
+    while Instant::now() < end {
+        if let Some(f) = t.try_recv().expect("try_recv") {
+            return Some(f);
+        }
+        std::thread::sleep(Duration::from_micros(100));
+    }
+    None
+}
+
+fn sensor() -> Message {
+    Message::SensorSample(
+        Finger::Right,
+        SensorSample {
+            rli: 0.0015,
+            tof: 0.05,
+            tof_below_min: false,
+            tof_out_of_range: false,
+            rli_saturated: false,
+            sensor_fault: false,
+            sample_time_us: 1234,
+        },
+    )
+}
+
+#[test]
+fn vcan_round_trip_with_monotonic_timestamp() {
+    let codec = Codec::new(0x200, 2);
+    let daemon_ids = [codec.id(MessageKind::SensorSample(Finger::Right))];
+    let Some([mut daemon, mut sensor_node]) = open("vcan_round_trip", [&daemon_ids, &[]]) else {
+        return;
+    };
+    let frame = codec.encode(&sensor(), 3).unwrap();
+    let before = monotonic_now_ns();
+    sensor_node.try_send(&frame).unwrap();
+    let got = recv(&mut daemon).expect("frame on vcan");
+    let after = monotonic_now_ns();
+    assert!(
+        got.timestamp_ns() >= before.saturating_sub(1_000_000) && got.timestamp_ns() <= after,
+        "rx timestamp {} not within [{before}, {after}]",
+        got.timestamp_ns()
+    );
+    let d = codec.decode(&got).unwrap();
+    assert_eq!(d.counter, 3);
+    assert_eq!(d.message.kind(), MessageKind::SensorSample(Finger::Right));
+    assert_eq!((daemon.stats().rx, sensor_node.stats().tx), (1, 1));
+}
+
+#[test]
+fn vcan_kernel_filter_drops_foreign_ids() {
+    let codec = Codec::new(0x210, 2);
+    let wanted = codec.id(MessageKind::MotorCommand(Finger::Left));
+    let Some([mut rx, mut tx]) = open("vcan_filter", [&[wanted], &[]]) else {
+        return;
+    };
+    let cmd = Message::MotorCommand(
+        Finger::Left,
+        MotorCommand {
+            force: -2.5,
+            enable: true,
+            mode: proxgrip::can::codec::DriveMode::Force,
+        },
+    );
+    // Unwanted ID first, then an extended frame with the wanted number, then ours.
+    tx.try_send(&Frame::new_standard(wanted + 1, &[0; 4]).unwrap())
+        .unwrap();
+    tx.try_send(&Frame::from_raw_id(u32::from(wanted), true, &[0; 4]).unwrap())
+        .unwrap();
+    tx.try_send(&codec.encode(&cmd, 0).unwrap()).unwrap();
+    let got = recv(&mut rx).expect("frame");
+    assert_eq!(got.raw_id(), u32::from(wanted));
+    assert!(codec.decode(&got).is_ok());
+    std::thread::sleep(Duration::from_millis(10));
+    assert!(rx.try_recv().unwrap().is_none(), "filtered frames leaked");
+}
+
+#[test]
+fn vcan_non_blocking_and_backpressure() {
+    let Some([mut quiet, mut tx]) = open("vcan_nonblock", [&[0x7FF], &[]]) else {
+        return;
+    };
+    let t0 = Instant::now();
+    assert!(quiet.try_recv().unwrap().is_none());
+    assert!(t0.elapsed() < Duration::from_millis(50), "try_recv blocked");
+    // Flood without any reader draining our queue: the only acceptable
+    // failure is counted backpressure, and no call may block.
+    let f = Frame::new_standard(0x7FE, &[0; 8]).unwrap();
+    let t0 = Instant::now();
+    for _ in 0..20_000 {
+        match tx.try_send(&f) {
+            Ok(()) | Err(TransportError::Backpressure) => {}
+            Err(e) => panic!("unexpected send error {e}"),
+        }
+    }
+    assert!(t0.elapsed() < Duration::from_secs(5), "try_send blocked");
+    let s = tx.stats();
+    assert_eq!(s.tx + s.tx_dropped_backpressure, 20_000);
+}
