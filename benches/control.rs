@@ -12,6 +12,7 @@ fn step(c: &mut Criterion) {
     let mut ctrl = Mvdc::new(Params::from_config(&cfg));
     let mut s = Sample {
         t: 0.0,
+        t_xi: [0.0; 2],
         x: [0.062, -0.001],
         v: [-0.03, 0.03],
         xi: [1.2, 1.1],
@@ -29,6 +30,7 @@ fn step(c: &mut Criterion) {
     c.bench_function("mvdc_step", |b| {
         b.iter(|| {
             s.t += 1e-3;
+            s.t_xi = [s.t; 2];
             s.xi[0] *= 1.0001;
             black_box(ctrl.step(black_box(&s)))
         })

@@ -11,6 +11,7 @@ fn params() -> Params {
 fn open_sample(t: f64) -> Sample {
     Sample {
         t,
+        t_xi: [t, t],
         x: [0.11, -0.11],
         v: [0.0; 2],
         xi: [0.02, 0.001],
@@ -35,7 +36,7 @@ prop_compose! {
                 x in prop::array::uniform2(finite()), v in prop::array::uniform2(finite()),
                 xi in prop::array::uniform2(finite()), l in prop::array::uniform2(finite()),
                 l_valid in prop::array::uniform2(any::<bool>())) -> (f64, Sample) {
-        (dt, Sample { t: 0.0, x, v, xi, l, l_valid })
+        (dt, Sample { t: 0.0, t_xi: [0.0; 2], x, v, xi, l, l_valid })
     }
 }
 
@@ -55,6 +56,7 @@ proptest! {
         for (dt, mut s) in seq {
             t += dt;
             s.t = t;
+            s.t_xi = [t, t];
             let o = c.step(&s);
             for u in o.u {
                 prop_assert!(u.is_finite() && u.abs() <= p.force_limit, "u = {u}");
@@ -118,7 +120,7 @@ fn bumpless_start() {
 
 /// Runs a contact phase where ξ follows a fixed path of ln ξ, sampled at the
 /// given times, and returns the final K_i.
-fn k_i_after(times: &[f64]) -> f64 {
+fn k_i_after(times: &[f64], stale_every: usize) -> f64 {
     let mut c = Mvdc::new(params());
     let g = GraspGains {
         f_d: 5.0,
@@ -130,6 +132,7 @@ fn k_i_after(times: &[f64]) -> f64 {
         let xi = 1.4984 * (62.9326 * sink / 2.0).exp();
         Sample {
             t,
+            t_xi: [t, t],
             x: [0.06 - sink / 2.0, sink / 2.0],
             v: [0.0; 2],
             xi: [xi, xi],
@@ -138,14 +141,24 @@ fn k_i_after(times: &[f64]) -> f64 {
         }
     };
     c.start(&contact(0.0), g).unwrap();
-    for &t in times {
-        c.step(&contact(t));
+    let mut prev = contact(0.0);
+    for (i, &t) in times.iter().enumerate() {
+        let mut s = contact(t);
+        if stale_every > 0 && i % stale_every == 1 {
+            // Finger 2's sensor frame did not arrive: its last sample is reused.
+            s.t_xi[1] = prev.t_xi[1];
+            s.xi[1] = prev.xi[1];
+        }
+        c.step(&s);
+        prev = s;
     }
     // Let K̇ settle with a constant ξ.
     let mut o = None;
     for i in 1..3000 {
+        let t = t_end + i as f64 * 1e-3;
         let s = Sample {
-            t: t_end + i as f64 * 1e-3,
+            t,
+            t_xi: [t, t],
             x: [0.055, 0.005],
             v: [0.0; 2],
             xi: [1.4984 * (62.9326 * 0.005f64).exp(); 2],
@@ -167,8 +180,11 @@ fn derivative_uses_sample_times_not_loop_ticks() {
         .collect();
     jittered[499] = 0.5;
     jittered.insert(100, jittered[100]); // a repeated sample
-    let (a, b) = (k_i_after(&regular), k_i_after(&jittered));
+    let (a, b) = (k_i_after(&regular, 0), k_i_after(&jittered, 0));
     assert!((a - b).abs() < 1e-6, "{a} vs {b}");
+    // A finger whose sample is sometimes stale still contributes its full Δln ξ.
+    let c = k_i_after(&regular, 5);
+    assert!((a - c).abs() < 1e-6, "{a} vs {c}");
     // Expected: ΔK_i = −D_pd/D_aA · Δln(ξ₁ξ₂) = −90 · 62.9326 · 0.01.
     let expected = 2.0 * 5.0 / 0.06 - 90.0 * 62.9326 * 0.01;
     assert!((a - expected).abs() < 1e-6, "{a} vs {expected}");

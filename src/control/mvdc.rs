@@ -14,13 +14,16 @@
 //! - f_pd ≤ 0 while the fingertips sink in (ξ rising), so K_i decreases.
 //!
 //! # Order of one step (sample k, interval [t_{k−1}, t_k])
-//! 1. ξ̇_j/ξ_j = (ln ξ_j,k − ln ξ_j,k−1)/(t_k − t_{k−1}) from the sample times.
+//! 1. ξ̇_j/ξ_j = (ln ξ_j,k − ln ξ_j,k−1)/(t_j,k − t_j,k−1) from each sensor's
+//!    own sample times (two sensor boards, two clocks).
 //! 2. Virtual forces f_s, f_pj, f_pd from sample k.
-//! 3. Virtual dynamics 2, 1 and A advance over the interval with those forces held.
+//! 3. Virtual dynamics 2, 1 and A advance over [t_{k−1}, t_k] with those forces held.
 //! 4. u_j from eq. 5 with the updated x_v,j,1, K_i, D_i; clamped to the force limit.
 //!
-//! Using ln ξ makes Σ f_pd·Δt telescope to −D_pd·Δln(ξ₁ξ₂), the discrete
-//! image of ∫ξ̇/ξ dt; no filter is applied to the derivative.
+//! Eq. 6 integrates exactly: ∫f_pd dt = −D_pd·Σ_j Δln ξ_j, so the applied
+//! f_pd is that impulse spread over the integration interval. With regular
+//! sampling this is −D_pd·Σ ξ̇_j/ξ_j; when a sample is late or lost, the
+//! change of ln ξ is still counted once, in full. No filter is applied.
 
 use super::vdyn::{VParams, VState};
 use crate::config::Config;
@@ -28,8 +31,10 @@ use crate::config::Config;
 /// One sampled reading of both fingers.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Sample {
-    /// Sample time [s] (sensor time base, monotonic).
+    /// Sample time [s] (monotonic): virtual dynamics advance over its differences.
     pub t: f64,
+    /// Sample time of each finger's ξ [s] (same time base); ξ̇/ξ uses these.
+    pub t_xi: [f64; 2],
     /// Fingertip positions x_j [m].
     pub x: [f64; 2],
     /// Fingertip velocities ẋ_j [m/s].
@@ -208,6 +213,7 @@ struct Running {
     k_i_init: f64,
     width: f64,
     last_t: f64,
+    last_t_xi: [f64; 2],
     last_ln_xi: [f64; 2],
     trigger_t: Option<f64>,
     impulse_pd: f64,
@@ -223,6 +229,7 @@ pub struct Mvdc {
 
 fn finite_sample(s: &Sample) -> bool {
     s.t.is_finite()
+        && s.t_xi.iter().all(|v| v.is_finite())
         && s.x.iter().all(|v| v.is_finite())
         && s.v.iter().all(|v| v.is_finite())
         && s.xi.iter().all(|v| v.is_finite())
@@ -291,6 +298,7 @@ impl Mvdc {
             k_i_init,
             width,
             last_t: s.t,
+            last_t_xi: s.t_xi,
             last_ln_xi: self.ln_xi(&s.xi),
             trigger_t: None,
             impulse_pd: 0.0,
@@ -360,19 +368,29 @@ impl Mvdc {
         };
         let mut clamped = false;
 
-        // 1. ξ̇/ξ from sample times; a repeated or out-of-order sample has no rate.
+        // 1. ξ̇/ξ from each finger's sample times. A repeated or out-of-order
+        //    sample has no rate and consumes nothing: its change waits for the next.
         let dt = s.t - r.last_t;
-        let (rate, dt_int) = if dt > 1e-7 {
-            let mut rate = [0.0; 2];
-            for j in 0..2 {
-                let q = (ln_xi[j] - r.last_ln_xi[j]) / dt;
-                rate[j] = q.clamp(-p.max_log_rate, p.max_log_rate);
-                clamped |= rate[j] != q;
-            }
-            (rate, dt.min(p.max_sample_gap))
+        let dt_int = if dt > 1e-7 {
+            dt.min(p.max_sample_gap)
         } else {
-            ([0.0; 2], 0.0)
+            0.0
         };
+        let mut rate = [0.0; 2];
+        let mut d_ln = [0.0; 2];
+        if dt_int > 0.0 {
+            for j in 0..2 {
+                let dt_j = s.t_xi[j] - r.last_t_xi[j];
+                if dt_j > 1e-7 {
+                    let q = (ln_xi[j] - r.last_ln_xi[j]) / dt_j;
+                    rate[j] = q.clamp(-p.max_log_rate, p.max_log_rate);
+                    clamped |= rate[j] != q;
+                    d_ln[j] = rate[j] * dt_j;
+                    r.last_t_xi[j] = s.t_xi[j];
+                    r.last_ln_xi[j] = ln_xi[j];
+                }
+            }
+        }
 
         // 2. Virtual forces.
         let xi = [s.xi[0].max(p.xi_floor), s.xi[1].max(p.xi_floor)];
@@ -384,8 +402,8 @@ impl Mvdc {
             f64::INFINITY // no object seen: no contact
         };
         let gate = l_sum <= p.epsilon + p.epsilon_tolerance; // eq. 6 condition
-        let f_pd = if gate {
-            -r.gains.d_pd * (rate[0] + rate[1]) // eq. 6
+        let f_pd = if gate && dt_int > 0.0 {
+            -r.gains.d_pd * (d_ln[0] + d_ln[1]) / dt_int // eq. 6, as an impulse
         } else {
             0.0
         };
@@ -424,8 +442,9 @@ impl Mvdc {
                 clamped = true;
             }
         }
-        r.last_t = s.t;
-        r.last_ln_xi = ln_xi;
+        if dt_int > 0.0 {
+            r.last_t = s.t;
+        }
 
         // 4. Impedance law.
         let k_i = r.k.pos;

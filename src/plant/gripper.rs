@@ -106,6 +106,7 @@ impl Plant {
         (
             Sample {
                 t,
+                t_xi: [t, t],
                 x: st.x,
                 v: st.v,
                 xi: r.xi,
