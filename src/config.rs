@@ -298,6 +298,106 @@ impl Default for SimConfig {
     }
 }
 
+/// What the drives are told to do in the safe state.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SafeState {
+    /// Drives disabled, zero torque (the fingers are free).
+    ZeroForce,
+    /// Drives open the fingers to their park position on their own (drive mode HoldOpen).
+    HoldOpen,
+}
+
+/// Safety supervisor and grasp state machine settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SafetyConfig {
+    /// Safe state entered on a fault (an e-stop is always zero force).
+    pub safe_state: SafeState,
+    /// E2E/decoding errors on our IDs within one window that latch a fault.
+    pub e2e_error_threshold: u32,
+    /// Length of that window [ms].
+    pub e2e_window_ms: f64,
+    /// |ẋ_j| below this counts as at rest [m/s] (contact → holding).
+    pub settle_velocity: f64,
+    /// Time at rest before the grasp counts as holding [ms].
+    pub settle_time_ms: f64,
+    /// Largest F_d a client may request [N].
+    pub f_d_max: f64,
+    /// Largest D_pd a client may request [N·s].
+    pub d_pd_max: f64,
+    /// Stiffness of the open/hold position loop used in idle and releasing [N/m].
+    pub hold_kp: f64,
+    /// Damping of that loop [N·s/m].
+    pub hold_kd: f64,
+    /// Force limit of that loop [N].
+    pub hold_force_limit: f64,
+    /// Releasing ends when both fingers are within this of the open position [m].
+    pub open_tolerance: f64,
+}
+
+impl Default for SafetyConfig {
+    fn default() -> Self {
+        Self {
+            safe_state: SafeState::ZeroForce,
+            e2e_error_threshold: 5,
+            e2e_window_ms: 100.0,
+            settle_velocity: 0.001,
+            settle_time_ms: 100.0,
+            f_d_max: 20.0,
+            d_pd_max: 5000.0,
+            hold_kp: 200.0,
+            hold_kd: 20.0,
+            hold_force_limit: 10.0,
+            open_tolerance: 0.001,
+        }
+    }
+}
+
+/// Control API (Unix socket, JSON lines).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ApiConfig {
+    /// Socket path.
+    pub socket: PathBuf,
+    /// Socket file mode (octal in TOML: 0o660).
+    pub socket_mode: u32,
+    /// Longest request line [bytes].
+    pub max_request_bytes: usize,
+    /// Most clients connected at once.
+    pub max_clients: usize,
+}
+
+impl Default for ApiConfig {
+    fn default() -> Self {
+        Self {
+            socket: PathBuf::from("/run/proxgrip/proxgripd.sock"),
+            socket_mode: 0o660,
+            max_request_bytes: 4096,
+            max_clients: 16,
+        }
+    }
+}
+
+/// Telemetry leaving the loop.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TelemetryConfig {
+    /// CSV file of every tick's state (none: not recorded).
+    pub csv: Option<PathBuf>,
+    /// Records the lock-free ring holds between loop and writer.
+    pub ring_capacity: usize,
+}
+
+impl Default for TelemetryConfig {
+    fn default() -> Self {
+        Self {
+            csv: None,
+            ring_capacity: 16384,
+        }
+    }
+}
+
 /// The whole configuration.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -312,6 +412,14 @@ pub struct Config {
     pub object: ObjectConfig,
     /// Simulator settings.
     pub sim: SimConfig,
+    /// CAN bus, IDs and timeouts.
+    pub can: crate::can::CanConfig,
+    /// Safety supervisor and state machine.
+    pub safety: SafetyConfig,
+    /// Control API.
+    pub api: ApiConfig,
+    /// Telemetry.
+    pub telemetry: TelemetryConfig,
 }
 
 /// A rule a value must satisfy.
@@ -526,6 +634,64 @@ impl Config {
         c.num("sim.duration", m.duration, Positive);
         if !(1..=1000).contains(&m.substeps) {
             c.fail("sim.substeps", m.substeps, "an integer from 1 to 1000");
+        }
+        let f = &self.safety;
+        c.num("safety.e2e_window_ms", f.e2e_window_ms, Positive);
+        if f.e2e_error_threshold == 0 {
+            c.fail("safety.e2e_error_threshold", 0, "an integer >= 1");
+        }
+        c.num("safety.settle_velocity", f.settle_velocity, Positive);
+        c.num("safety.settle_time_ms", f.settle_time_ms, NonNegative);
+        c.num("safety.f_d_max", f.f_d_max, Positive);
+        c.num("safety.d_pd_max", f.d_pd_max, NonNegative);
+        c.num("safety.hold_kp", f.hold_kp, NonNegative);
+        c.num("safety.hold_kd", f.hold_kd, NonNegative);
+        c.num("safety.hold_force_limit", f.hold_force_limit, Positive);
+        c.num("safety.open_tolerance", f.open_tolerance, Positive);
+        if f.hold_force_limit.is_finite() && f.hold_force_limit > k.force_limit {
+            c.fail(
+                "safety.hold_force_limit",
+                f.hold_force_limit,
+                "at most control.force_limit",
+            );
+        }
+        if d.f_d.is_finite() && f.f_d_max.is_finite() && d.f_d > f.f_d_max {
+            c.fail("control.deformation.f_d", d.f_d, "at most safety.f_d_max");
+        }
+        let a = &self.api;
+        if a.socket.as_os_str().is_empty() {
+            c.fail("api.socket", "\"\"", "a socket path");
+        }
+        if a.socket_mode > 0o777 {
+            c.fail(
+                "api.socket_mode",
+                format!("{:o}", a.socket_mode),
+                "a file mode <= 0o777",
+            );
+        }
+        if !(64..=1 << 20).contains(&a.max_request_bytes) {
+            c.fail(
+                "api.max_request_bytes",
+                a.max_request_bytes,
+                "64 to 1048576",
+            );
+        }
+        if !(1..=1024).contains(&a.max_clients) {
+            c.fail("api.max_clients", a.max_clients, "1 to 1024");
+        }
+        if !(16..=1 << 22).contains(&self.telemetry.ring_capacity) {
+            c.fail(
+                "telemetry.ring_capacity",
+                self.telemetry.ring_capacity,
+                "16 to 4194304",
+            );
+        }
+        if let Err(e) = self.can.validate() {
+            c.errors.push(Violation {
+                key: format!("can.{}", e.key),
+                value: e.value,
+                allowed: e.allowed,
+            });
         }
         c.errors
     }

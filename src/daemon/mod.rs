@@ -1,1 +1,10 @@
-//! The daemon: state machine, safety supervisor, control API (filled in by the daemon issue).
+//! The daemon: sans-IO core (state machine, controller, safety supervisor),
+//! fault codes, and the parts that run it.
+
+pub mod core;
+pub mod fault;
+
+pub use self::core::{
+    Command, CommandError, Core, Counters, GraspReport, Record, Snapshot, TxFrames,
+};
+pub use fault::{Fault, FaultCode};

@@ -5,6 +5,8 @@
 //! sweeps; [`output`] writes CSV files and plots.
 
 pub mod cases;
+pub mod inloop;
+pub mod node;
 pub mod output;
 
 use crate::config::Config;

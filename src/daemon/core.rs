@@ -1,0 +1,791 @@
+//! The sans-IO daemon core: grasp state machine, controller and safety
+//! supervisor as plain functions of (time, received frames, commands).
+//!
+//! Call order, every period (the RT runtime, the in-process simulator and the
+//! tests are three drivers of it):
+//! 1. [`Core::handle_frame`] for each received frame, [`Core::handle_bus_state`]
+//!    when the bus state changes;
+//! 2. [`Core::handle_command`] for each client command (take effect at this
+//!    tick boundary);
+//! 3. [`Core::tick`] once: supervises, steps the controller and returns the
+//!    frames to send plus one telemetry record.
+//!
+//! No clock, socket, lock or allocation inside: `now_ns` is passed in.
+
+use super::fault::{Fault, FaultCode};
+use crate::can::codec::{
+    DaemonState, DaemonStatus, DriveMode, GraspPhase, MotorCommand, MotorFeedback, SensorSample,
+};
+use crate::can::{BusState, Codec, DecodeError, DecodeStats, E2eMonitor, Finger, Frame, Message};
+use crate::config::{Config, SafeState, SafetyConfig};
+use crate::control::{GraspGains, Internals, Mvdc, Params, Sample, StartError};
+
+/// A client command.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Command {
+    /// Start a grasp (from idle), optionally overriding F_d and D_pd.
+    Grasp {
+        /// F_d [N].
+        f_d: Option<f64>,
+        /// D_pd [N·s].
+        d_pd: Option<f64>,
+    },
+    /// Open the fingers to the open position, then idle.
+    Release,
+    /// End the grasp and hold the fingers where they are.
+    Stop,
+    /// Emergency stop: zero torque at once, latched until cleared.
+    EStop,
+    /// Clear a latched fault once its cause is gone.
+    ClearFault,
+    /// Change the default F_d / D_pd (D_pd also applies to a running grasp).
+    SetGains {
+        /// F_d [N].
+        f_d: Option<f64>,
+        /// D_pd [N·s].
+        d_pd: Option<f64>,
+    },
+}
+
+/// Why a command was refused. Nothing changed.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+pub enum CommandError {
+    /// Not all sensor and drive streams have arrived yet.
+    #[error("not ready: waiting for sensor and drive frames")]
+    NotReady,
+    /// The command does not apply in the current state.
+    #[error("not allowed in state {state}")]
+    WrongState {
+        /// Current state name.
+        state: &'static str,
+    },
+    /// A parameter is out of range.
+    #[error("{name} = {value} out of range: allowed {min}..={max}")]
+    OutOfRange {
+        /// Parameter.
+        name: &'static str,
+        /// Requested.
+        value: f64,
+        /// Lowest allowed.
+        min: f64,
+        /// Highest allowed.
+        max: f64,
+    },
+    /// The controller could not start (e.g. no object in O-ToF range).
+    #[error("cannot start grasp: {0}")]
+    Start(StartError),
+    /// The fault's cause is still present.
+    #[error("fault {0:?} persists")]
+    FaultPersists(FaultCode),
+}
+
+/// Name of a state, as the API reports it.
+pub fn state_name(s: DaemonState) -> &'static str {
+    match s {
+        DaemonState::Idle => "idle",
+        DaemonState::Approaching => "approaching",
+        DaemonState::Contact => "contact",
+        DaemonState::Holding => "holding",
+        DaemonState::Releasing => "releasing",
+        DaemonState::Fault => "fault",
+    }
+}
+
+/// Counters kept by the core (monotonic since start).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Counters {
+    /// Ticks run.
+    pub ticks: u64,
+    /// Frames handed to `handle_frame`.
+    pub rx_frames: u64,
+    /// Decode outcomes.
+    pub decode: DecodeStats,
+    /// Bad frames on our IDs (any decode error but a foreign ID).
+    pub bad_frames: u64,
+    /// Frames of our command/status IDs sent by another node.
+    pub foreign_master: u64,
+    /// Frames reported lost by counter gaps.
+    pub lost_frames: u64,
+    /// Faults latched, per [`FaultCode::index`].
+    pub faults: [u64; 9],
+    /// Ticks on which a force command was clamped to the limit.
+    pub force_clamped: u64,
+    /// Commands accepted.
+    pub commands_ok: u64,
+    /// Commands refused.
+    pub commands_rejected: u64,
+    /// Sensor clock re-anchorings (drift or reset of a sensor's time base).
+    pub clock_resyncs: u64,
+    /// Grasps started.
+    pub grasps: u64,
+}
+
+/// One tick's state, for telemetry. `Copy`, fixed size.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Record {
+    /// Loop time [ns].
+    pub t_ns: u64,
+    /// State.
+    pub state: u8,
+    /// Fault code (0 none).
+    pub fault: u8,
+    /// x_j [m].
+    pub x: [f64; 2],
+    /// ẋ_j [m/s].
+    pub v: [f64; 2],
+    /// ξ_j.
+    pub xi: [f64; 2],
+    /// l_j [m].
+    pub l: [f64; 2],
+    /// Force commands u_j [N].
+    pub u: [f64; 2],
+    /// Controller internals (zero when not grasping).
+    pub c: Internals,
+}
+
+/// Frames to send this tick (at most three: two commands and a status).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct TxFrames {
+    frames: [Option<Frame>; 3],
+}
+
+impl TxFrames {
+    fn push(&mut self, f: Frame) {
+        if let Some(slot) = self.frames.iter_mut().find(|s| s.is_none()) {
+            *slot = Some(f);
+        }
+    }
+
+    /// The frames, in send order.
+    pub fn iter(&self) -> impl Iterator<Item = &Frame> {
+        self.frames.iter().flatten()
+    }
+}
+
+/// Outcome of the current or last grasp.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct GraspReport {
+    /// Loop time the grasp started [ns].
+    pub start_ns: u64,
+    /// Loop time f_pd first became active (l₁ + l₂ ≤ ε) [ns].
+    pub contact_ns: Option<u64>,
+    /// Loop time the fingers came to rest [ns].
+    pub holding_ns: Option<u64>,
+    /// W measured at start [m].
+    pub width: f64,
+    /// K_i,init [N/m].
+    pub k_i_init: f64,
+    /// Gains of this grasp.
+    pub f_d: f64,
+    /// Gains of this grasp.
+    pub d_pd: f64,
+    /// K_i now (or when the grasp ended) [N/m].
+    pub k_i: f64,
+    /// Estimated sinkage W − (x₁ − x₂) [m] (≥ 0).
+    pub sinkage: f64,
+    /// Estimated grasp force K_i·(x_v1 − x) magnitude, mean of both fingers [N].
+    pub force: f64,
+}
+
+/// What the API reports; published by the runtime at a low rate.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Snapshot {
+    /// Loop time [ns].
+    pub t_ns: u64,
+    /// State.
+    pub state: DaemonState,
+    /// Latched fault.
+    pub fault: Option<Fault>,
+    /// All streams seen.
+    pub ready: bool,
+    /// Bus state.
+    pub bus: BusState,
+    /// Last telemetry record.
+    pub record: Record,
+    /// Default gains for the next grasp.
+    pub gains: GraspGains,
+    /// Current or last grasp.
+    pub grasp: Option<GraspReport>,
+    /// Counters.
+    pub counters: Counters,
+}
+
+/// Maps a sensor's wrapping 16-bit µs sample time into the loop's ns time base.
+#[derive(Debug, Clone, Copy, Default)]
+struct SampleClock {
+    anchored: bool,
+    last_raw: u16,
+    offset_ns: i128,
+    unwrapped_us: u64,
+}
+
+impl SampleClock {
+    /// Returns the sample time [ns]; re-anchors on drift beyond 5 ms (true if so).
+    fn map(&mut self, raw: u16, rx_ns: u64) -> (u64, bool) {
+        let mut resync = false;
+        if self.anchored {
+            self.unwrapped_us += u64::from(raw.wrapping_sub(self.last_raw));
+            let mapped = self.offset_ns + i128::from(self.unwrapped_us) * 1000;
+            if (mapped - i128::from(rx_ns)).abs() > 5_000_000 {
+                self.anchored = false;
+                resync = true;
+            }
+        }
+        if !self.anchored {
+            self.anchored = true;
+            self.unwrapped_us = u64::from(raw);
+            self.offset_ns = i128::from(rx_ns) - i128::from(self.unwrapped_us) * 1000;
+        }
+        self.last_raw = raw;
+        let t = self.offset_ns + i128::from(self.unwrapped_us) * 1000;
+        (t.max(0) as u64, resync)
+    }
+}
+
+#[derive(Debug, Clone, Copy)]
+struct SensorIn {
+    msg: SensorSample,
+    rx_ns: u64,
+    t_ns: u64,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct FeedbackIn {
+    msg: MotorFeedback,
+    rx_ns: u64,
+}
+
+/// Stream indices of our transmit counters.
+const TX_CMD: [usize; 2] = [0, 1];
+const TX_STATUS: usize = 2;
+
+/// The daemon core for one gripper.
+#[derive(Debug, Clone)]
+pub struct Core {
+    codec: Codec,
+    e2e: E2eMonitor,
+    ctrl: Mvdc,
+    safety: SafetyConfig,
+    travel: ([f64; 2], [f64; 2]),
+    x_open: [f64; 2],
+    sensor_timeout_ns: u64,
+    feedback_timeout_ns: u64,
+    watchdog_grace_ns: u64,
+    status_period_ns: u64,
+    e2e_window_ns: u64,
+
+    state: DaemonState,
+    fault: Option<Fault>,
+    bus: BusState,
+    sensors: [Option<SensorIn>; 2],
+    feedback: [Option<FeedbackIn>; 2],
+    clocks: [SampleClock; 2],
+    ready_since_ns: Option<u64>,
+    gains: GraspGains,
+    hold_target: [f64; 2],
+    settle_since_ns: Option<u64>,
+    grasp: Option<GraspReport>,
+    e2e_window_start_ns: u64,
+    e2e_window_errors: u32,
+    tx_counter: [u8; 3],
+    next_status_ns: u64,
+    counters: Counters,
+    last: Record,
+}
+
+impl Core {
+    /// A core for a validated configuration, idle, waiting for the bus.
+    pub fn new(cfg: &Config) -> Self {
+        let ms = |v: f64| (v * 1e6) as u64;
+        let d = &cfg.control.deformation;
+        Self {
+            codec: Codec::from_config(&cfg.can),
+            e2e: E2eMonitor::new(),
+            ctrl: Mvdc::new(Params::from_config(cfg)),
+            safety: cfg.safety.clone(),
+            travel: (cfg.gripper.travel_min, cfg.gripper.travel_max),
+            x_open: cfg.gripper.x_init,
+            sensor_timeout_ns: ms(cfg.can.sensor_timeout_ms),
+            feedback_timeout_ns: ms(cfg.can.feedback_timeout_ms),
+            watchdog_grace_ns: ms(2.0 * cfg.can.command_watchdog_ms),
+            status_period_ns: ms(cfg.can.status_period_ms),
+            e2e_window_ns: ms(cfg.safety.e2e_window_ms),
+            state: DaemonState::Idle,
+            fault: None,
+            bus: BusState::ErrorActive,
+            sensors: [None; 2],
+            feedback: [None; 2],
+            clocks: [SampleClock::default(); 2],
+            ready_since_ns: None,
+            gains: GraspGains {
+                f_d: d.f_d,
+                d_pd: d.d_pd,
+            },
+            hold_target: cfg.gripper.x_init,
+            settle_since_ns: None,
+            grasp: None,
+            e2e_window_start_ns: 0,
+            e2e_window_errors: 0,
+            tx_counter: [0; 3],
+            next_status_ns: 0,
+            counters: Counters::default(),
+            last: Record::default(),
+        }
+    }
+
+    /// The codec (IDs of this gripper).
+    pub fn codec(&self) -> &Codec {
+        &self.codec
+    }
+
+    /// Current state.
+    pub fn state(&self) -> DaemonState {
+        self.state
+    }
+
+    /// Latched fault.
+    pub fn fault(&self) -> Option<Fault> {
+        self.fault
+    }
+
+    /// All four input streams have arrived at least once.
+    pub fn ready(&self) -> bool {
+        self.ready_since_ns.is_some()
+    }
+
+    /// Counters.
+    pub fn counters(&self) -> &Counters {
+        &self.counters
+    }
+
+    /// Current or last grasp.
+    pub fn grasp(&self) -> Option<GraspReport> {
+        self.grasp
+    }
+
+    /// Everything the API reports.
+    pub fn snapshot(&self) -> Snapshot {
+        Snapshot {
+            t_ns: self.last.t_ns,
+            state: self.state,
+            fault: self.fault,
+            ready: self.ready(),
+            bus: self.bus,
+            record: self.last,
+            gains: self.gains,
+            grasp: self.grasp,
+            counters: self.counters,
+        }
+    }
+
+    /// Takes one received frame (its timestamp is the receive time).
+    pub fn handle_frame(&mut self, now_ns: u64, frame: &Frame) {
+        self.counters.rx_frames += 1;
+        let result = self.codec.decode_checked(frame, &mut self.e2e);
+        self.counters.decode.record(&result);
+        let rx_ns = match frame.timestamp_ns() {
+            0 => now_ns,
+            t => t,
+        };
+        match result {
+            Ok(d) => {
+                self.counters.lost_frames += u64::from(d.lost);
+                match d.message {
+                    Message::SensorSample(f, s) => {
+                        let j = f.index();
+                        let (t_ns, resync) = self.clocks[j].map(s.sample_time_us, rx_ns);
+                        self.counters.clock_resyncs += u64::from(resync);
+                        self.sensors[j] = Some(SensorIn {
+                            msg: s,
+                            rx_ns,
+                            t_ns,
+                        });
+                    }
+                    Message::MotorFeedback(f, m) => {
+                        self.feedback[f.index()] = Some(FeedbackIn { msg: m, rx_ns });
+                    }
+                    Message::MotorCommand(..) | Message::Status(_) => {
+                        // Another node speaks with our master IDs: a misconfigured bus.
+                        self.counters.foreign_master += 1;
+                        self.e2e_error(now_ns);
+                    }
+                }
+                if self.ready_since_ns.is_none()
+                    && self.sensors.iter().all(Option::is_some)
+                    && self.feedback.iter().all(Option::is_some)
+                {
+                    self.ready_since_ns = Some(now_ns);
+                }
+            }
+            Err(DecodeError::UnknownId { .. }) => {} // another device on a shared bus
+            Err(_) => {
+                self.counters.bad_frames += 1;
+                self.e2e_error(now_ns);
+            }
+        }
+    }
+
+    fn e2e_error(&mut self, now_ns: u64) {
+        if now_ns.saturating_sub(self.e2e_window_start_ns) > self.e2e_window_ns {
+            self.e2e_window_start_ns = now_ns;
+            self.e2e_window_errors = 0;
+        }
+        self.e2e_window_errors += 1;
+    }
+
+    /// Takes a bus state change reported by the transport.
+    pub fn handle_bus_state(&mut self, state: BusState) {
+        self.bus = state;
+    }
+
+    fn positions(&self) -> Option<[f64; 2]> {
+        match (&self.feedback[0], &self.feedback[1]) {
+            (Some(a), Some(b)) => Some([a.msg.position, b.msg.position]),
+            _ => None,
+        }
+    }
+
+    /// The controller sample from the latest frames.
+    fn sample(&self) -> Option<Sample> {
+        let (s0, s1) = (self.sensors[0]?, self.sensors[1]?);
+        let (f0, f1) = (self.feedback[0]?, self.feedback[1]?);
+        let t_xi = [s0.t_ns as f64 * 1e-9, s1.t_ns as f64 * 1e-9];
+        Some(Sample {
+            t: t_xi[0].max(t_xi[1]),
+            t_xi,
+            x: [f0.msg.position, f1.msg.position],
+            v: [f0.msg.velocity, f1.msg.velocity],
+            xi: [s0.msg.rli, s1.msg.rli],
+            l: [s0.msg.tof, s1.msg.tof],
+            l_valid: [!s0.msg.tof_out_of_range, !s1.msg.tof_out_of_range],
+        })
+    }
+
+    /// Takes one client command; effective at the next tick.
+    pub fn handle_command(&mut self, now_ns: u64, cmd: Command) -> Result<(), CommandError> {
+        let r = self.command(now_ns, cmd);
+        if r.is_ok() {
+            self.counters.commands_ok += 1;
+        } else {
+            self.counters.commands_rejected += 1;
+        }
+        r
+    }
+
+    fn check_gain(
+        name: &'static str,
+        v: f64,
+        min: f64,
+        max: f64,
+        open_min: bool,
+    ) -> Result<f64, CommandError> {
+        let ok = v.is_finite() && v <= max && if open_min { v > min } else { v >= min };
+        if ok {
+            Ok(v)
+        } else {
+            Err(CommandError::OutOfRange {
+                name,
+                value: v,
+                min,
+                max,
+            })
+        }
+    }
+
+    fn resolve_gains(
+        &self,
+        f_d: Option<f64>,
+        d_pd: Option<f64>,
+    ) -> Result<GraspGains, CommandError> {
+        let f_d = match f_d {
+            Some(v) => Self::check_gain("f_d", v, 0.0, self.safety.f_d_max, true)?,
+            None => self.gains.f_d,
+        };
+        let d_pd = match d_pd {
+            Some(v) => Self::check_gain("d_pd", v, 0.0, self.safety.d_pd_max, false)?,
+            None => self.gains.d_pd,
+        };
+        Ok(GraspGains { f_d, d_pd })
+    }
+
+    fn command(&mut self, now_ns: u64, cmd: Command) -> Result<(), CommandError> {
+        let wrong = |s| CommandError::WrongState {
+            state: state_name(s),
+        };
+        match cmd {
+            Command::EStop => {
+                self.latch(now_ns, FaultCode::EStop, None);
+                Ok(())
+            }
+            Command::ClearFault => {
+                let Some(f) = self.fault else {
+                    return Err(wrong(self.state));
+                };
+                self.e2e_window_errors = 0;
+                if f.code != FaultCode::EStop {
+                    if let Some(p) = self.detect(now_ns) {
+                        return Err(CommandError::FaultPersists(p.code));
+                    }
+                }
+                self.fault = None;
+                self.state = DaemonState::Idle;
+                self.hold_target = self.positions().unwrap_or(self.x_open);
+                self.ready_since_ns = self.ready_since_ns.map(|_| now_ns);
+                Ok(())
+            }
+            Command::SetGains { f_d, d_pd } => {
+                let g = self.resolve_gains(f_d, d_pd)?;
+                if d_pd.is_some() {
+                    // Validated above, so the controller accepts it.
+                    let _ = self.ctrl.set_d_pd(g.d_pd);
+                    if let Some(r) = &mut self.grasp {
+                        r.d_pd = g.d_pd;
+                    }
+                }
+                self.gains = g;
+                Ok(())
+            }
+            Command::Grasp { f_d, d_pd } => {
+                if self.state != DaemonState::Idle {
+                    return Err(wrong(self.state));
+                }
+                if !self.ready() {
+                    return Err(CommandError::NotReady);
+                }
+                let g = self.resolve_gains(f_d, d_pd)?;
+                let s = self.sample().ok_or(CommandError::NotReady)?;
+                let width = self.ctrl.start(&s, g).map_err(CommandError::Start)?;
+                self.counters.grasps += 1;
+                self.grasp = Some(GraspReport {
+                    start_ns: now_ns,
+                    width,
+                    k_i_init: self.ctrl.k_i_init().unwrap_or(0.0),
+                    f_d: g.f_d,
+                    d_pd: g.d_pd,
+                    ..GraspReport::default()
+                });
+                self.settle_since_ns = None;
+                self.state = DaemonState::Approaching;
+                Ok(())
+            }
+            Command::Release => match self.state {
+                DaemonState::Approaching | DaemonState::Contact | DaemonState::Holding => {
+                    self.ctrl.stop();
+                    self.hold_target = self.x_open;
+                    self.state = DaemonState::Releasing;
+                    Ok(())
+                }
+                DaemonState::Idle | DaemonState::Releasing => {
+                    self.hold_target = self.x_open;
+                    self.state = DaemonState::Releasing;
+                    Ok(())
+                }
+                DaemonState::Fault => Err(wrong(self.state)),
+            },
+            Command::Stop => match self.state {
+                DaemonState::Fault => Err(wrong(self.state)),
+                _ => {
+                    self.ctrl.stop();
+                    self.hold_target = self.positions().unwrap_or(self.x_open);
+                    self.state = DaemonState::Idle;
+                    Ok(())
+                }
+            },
+        }
+    }
+
+    /// The first fault condition present now, if any.
+    fn detect(&self, now_ns: u64) -> Option<Fault> {
+        let fault = |code, finger: Option<usize>| {
+            Some(Fault {
+                code,
+                finger: finger.map(|j| j as u8),
+                at_ns: now_ns,
+            })
+        };
+        if self.bus == BusState::BusOff {
+            return fault(FaultCode::BusOff, None);
+        }
+        if self.e2e_window_errors >= self.safety.e2e_error_threshold
+            && now_ns.saturating_sub(self.e2e_window_start_ns) <= self.e2e_window_ns
+        {
+            return fault(FaultCode::E2eErrors, None);
+        }
+        let ready_since = self.ready_since_ns?;
+        for j in 0..2 {
+            let s = self.sensors[j]?;
+            if now_ns.saturating_sub(s.rx_ns) > self.sensor_timeout_ns {
+                return fault(FaultCode::SensorTimeout, Some(j));
+            }
+            if s.msg.sensor_fault {
+                return fault(FaultCode::SensorFault, Some(j));
+            }
+            let f = self.feedback[j]?;
+            if now_ns.saturating_sub(f.rx_ns) > self.feedback_timeout_ns {
+                return fault(FaultCode::FeedbackTimeout, Some(j));
+            }
+            let st = f.msg.status;
+            let watchdog =
+                st.watchdog_tripped && now_ns.saturating_sub(ready_since) > self.watchdog_grace_ns;
+            if st.fault || st.overcurrent || watchdog {
+                return fault(FaultCode::DriveFault, Some(j));
+            }
+            let x = f.msg.position;
+            if x < self.travel.0[j] || x > self.travel.1[j] {
+                return fault(FaultCode::TravelLimit, Some(j));
+            }
+        }
+        None
+    }
+
+    fn latch(&mut self, now_ns: u64, code: FaultCode, finger: Option<u8>) {
+        if self.fault.is_none() {
+            self.fault = Some(Fault {
+                code,
+                finger,
+                at_ns: now_ns,
+            });
+            self.counters.faults[code.index()] += 1;
+        }
+        self.ctrl.stop();
+        self.state = DaemonState::Fault;
+    }
+
+    fn hold(&self, x: [f64; 2], v: [f64; 2]) -> [f64; 2] {
+        let s = &self.safety;
+        let mut u = [0.0; 2];
+        for j in 0..2 {
+            let raw = -s.hold_kp * (x[j] - self.hold_target[j]) - s.hold_kd * v[j];
+            u[j] = raw.clamp(-s.hold_force_limit, s.hold_force_limit);
+        }
+        u
+    }
+
+    fn next_counter(&mut self, stream: usize) -> u8 {
+        let c = self.tx_counter[stream];
+        self.tx_counter[stream] = (c + 1) & 0x0F;
+        c
+    }
+
+    fn encode(&mut self, stream: usize, msg: &Message, out: &mut TxFrames) {
+        let counter = self.next_counter(stream);
+        if let Ok(f) = self.codec.encode(msg, counter) {
+            out.push(f);
+        }
+    }
+
+    /// One period: supervise, control, and the frames to send.
+    pub fn tick(&mut self, now_ns: u64) -> (TxFrames, Record) {
+        self.counters.ticks += 1;
+        if self.fault.is_none() {
+            if let Some(f) = self.detect(now_ns) {
+                self.latch(now_ns, f.code, f.finger);
+            }
+        }
+        let sample = self.sample();
+        let mut rec = Record {
+            t_ns: now_ns,
+            ..Record::default()
+        };
+        if let Some(s) = &sample {
+            rec.x = s.x;
+            rec.v = s.v;
+            rec.xi = s.xi;
+            rec.l = s.l;
+        }
+        // (mode, enable, u)
+        let mut cmd = (DriveMode::Disabled, false, [0.0; 2]);
+        match (self.state, sample) {
+            (DaemonState::Fault, _) => {
+                let estop = self.fault.map(|f| f.code) == Some(FaultCode::EStop);
+                if self.safety.safe_state == SafeState::HoldOpen && !estop {
+                    cmd = (DriveMode::HoldOpen, true, [0.0; 2]);
+                }
+            }
+            (_, None) => {} // not ready: zero torque
+            (DaemonState::Idle | DaemonState::Releasing, Some(s)) => {
+                cmd = (DriveMode::Force, true, self.hold(s.x, s.v));
+                if self.state == DaemonState::Releasing
+                    && (0..2).all(|j| (s.x[j] - self.x_open[j]).abs() < self.safety.open_tolerance)
+                {
+                    self.state = DaemonState::Idle;
+                }
+            }
+            (DaemonState::Approaching | DaemonState::Contact | DaemonState::Holding, Some(s)) => {
+                let out = self.ctrl.step(&s);
+                rec.c = out.internals;
+                let raw = out.internals.u_raw;
+                if !(raw[0].is_finite() && raw[1].is_finite() && out.internals.k_i.is_finite()) {
+                    self.latch(now_ns, FaultCode::NonFinite, None);
+                } else {
+                    if out.u != raw {
+                        self.counters.force_clamped += 1;
+                    }
+                    cmd = (DriveMode::Force, true, out.u);
+                    self.advance_grasp(now_ns, &s, &out.internals);
+                }
+            }
+        }
+        rec.u = cmd.2;
+        rec.state = self.state as u8;
+        rec.fault = self.fault.map_or(0, |f| f.code.code());
+
+        let mut out = TxFrames::default();
+        for f in Finger::ALL {
+            let m = Message::MotorCommand(
+                f,
+                MotorCommand {
+                    force: cmd.2[f.index()],
+                    enable: cmd.1,
+                    mode: cmd.0,
+                },
+            );
+            self.encode(TX_CMD[f.index()], &m, &mut out);
+        }
+        if now_ns >= self.next_status_ns {
+            self.next_status_ns = now_ns + self.status_period_ns;
+            let phase = match self.state {
+                DaemonState::Approaching => GraspPhase::PreContact,
+                DaemonState::Contact | DaemonState::Holding => GraspPhase::PostContact,
+                _ => GraspPhase::Inactive,
+            };
+            let m = Message::Status(DaemonStatus {
+                state: self.state,
+                phase,
+                fault_code: rec.fault,
+                k_i: rec.c.k_i.clamp(0.0, 2000.0),
+            });
+            self.encode(TX_STATUS, &m, &mut out);
+        }
+        self.last = rec;
+        (out, rec)
+    }
+
+    fn advance_grasp(&mut self, now_ns: u64, s: &Sample, c: &Internals) {
+        let Some(g) = &mut self.grasp else { return };
+        g.k_i = c.k_i;
+        g.sinkage = (g.width - (s.x[0] - s.x[1])).max(0.0);
+        g.force =
+            0.5 * ((c.k_i * (c.x_v1[0] - s.x[0])).abs() + (c.k_i * (c.x_v1[1] - s.x[1])).abs());
+        match self.state {
+            DaemonState::Approaching if c.gate => {
+                g.contact_ns = Some(now_ns);
+                self.state = DaemonState::Contact;
+            }
+            DaemonState::Contact => {
+                let still = s.v.iter().all(|v| v.abs() < self.safety.settle_velocity);
+                match (still, self.settle_since_ns) {
+                    (false, _) => self.settle_since_ns = None,
+                    (true, None) => self.settle_since_ns = Some(now_ns),
+                    (true, Some(t0)) => {
+                        if now_ns - t0 >= (self.safety.settle_time_ms * 1e6) as u64 {
+                            g.holding_ns = Some(now_ns);
+                            self.state = DaemonState::Holding;
+                        }
+                    }
+                }
+            }
+            _ => {}
+        }
+    }
+}

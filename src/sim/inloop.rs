@@ -1,0 +1,96 @@
+//! Daemon core and simulated gripper connected through the in-memory bus,
+//! in deterministic virtual time: every frame is really encoded, sent,
+//! (optionally) faulted, received and decoded.
+//!
+//! Per period at time t: the bus clock moves to t; the simulated gripper takes
+//! the commands that arrived and ticks (plant up to t, samples out); the daemon
+//! takes the samples, its queued commands, and ticks (commands out).
+
+use crate::can::{CanTransport, MemBus, MemEndpoint};
+use crate::config::Config;
+use crate::daemon::{Command, CommandError, Core, Record};
+use crate::sim::node::SimGripper;
+
+/// Node names on the in-memory bus.
+pub const DAEMON_NODE: &str = "proxgripd";
+/// Node name of the simulated gripper.
+pub const GRIPPER_NODE: &str = "gripper";
+
+/// A daemon and a simulated gripper on one in-memory bus.
+pub struct InLoop {
+    /// The bus (fault injection, clock).
+    pub bus: MemBus,
+    daemon_ep: MemEndpoint,
+    gripper_ep: MemEndpoint,
+    /// The daemon core under test.
+    pub core: Core,
+    /// The simulated gripper.
+    pub gripper: SimGripper,
+    now_ns: u64,
+    period_ns: u64,
+}
+
+impl InLoop {
+    /// A fresh pair for a validated configuration; time starts at 1 s.
+    pub fn new(cfg: &Config) -> Self {
+        let bus = MemBus::with_seed(cfg.sensor.noise_seed);
+        let daemon_ep = bus.endpoint(DAEMON_NODE);
+        let gripper_ep = bus.endpoint(GRIPPER_NODE);
+        Self {
+            bus,
+            daemon_ep,
+            gripper_ep,
+            core: Core::new(cfg),
+            gripper: SimGripper::new(cfg),
+            now_ns: 1_000_000_000,
+            period_ns: (cfg.control.period * 1e9).round() as u64,
+        }
+    }
+
+    /// Virtual time [ns].
+    pub fn now_ns(&self) -> u64 {
+        self.now_ns
+    }
+
+    /// Queues a client command at the current tick boundary.
+    pub fn command(&mut self, cmd: Command) -> Result<(), CommandError> {
+        self.core.handle_command(self.now_ns, cmd)
+    }
+
+    /// One control period.
+    pub fn step(&mut self) -> Record {
+        self.now_ns += self.period_ns;
+        let now = self.now_ns;
+        self.bus.set_now(now);
+        while let Ok(Some(f)) = self.gripper_ep.try_recv() {
+            self.gripper.handle_frame(now, &f);
+        }
+        for f in self.gripper.tick(now).iter().flatten() {
+            let _ = self.gripper_ep.try_send(f);
+        }
+        while let Ok(Some(f)) = self.daemon_ep.try_recv() {
+            self.core.handle_frame(now, &f);
+        }
+        self.core.handle_bus_state(self.daemon_ep.bus_state());
+        let (frames, rec) = self.core.tick(now);
+        for f in frames.iter() {
+            let _ = self.daemon_ep.try_send(f);
+        }
+        rec
+    }
+
+    /// Steps until `done` holds or `max_steps` ran; returns the steps taken.
+    pub fn run_until(
+        &mut self,
+        max_steps: u64,
+        mut done: impl FnMut(&Self, &Record) -> bool,
+    ) -> u64 {
+        for i in 1..=max_steps {
+            let r = self.step();
+            if done(self, &r) {
+                return i;
+            }
+        }
+        max_steps
+    }
+}

@@ -1,0 +1,276 @@
+//! The simulated gripper as bus nodes: two motor drives and two fingertip
+//! sensor boards around the [`Plant`], speaking the DBC frames.
+//!
+//! Sans-IO like the daemon core: [`SimGripper::handle_frame`] takes motor
+//! commands, [`SimGripper::tick`] integrates the plant up to `now` with the
+//! commands held and returns the sensor and feedback frames. The same node
+//! runs in virtual time (tests, `proxgripd --sim`) and on vcan0
+//! (`proxgrip-sim run`).
+//!
+//! Each drive has a command watchdog like a real drive: without a valid
+//! command for `can.command_watchdog_ms` it applies zero torque and sets
+//! `WatchdogTripped` until the next valid command arrives.
+
+use crate::can::codec::{DriveMode, DriveStatus, MotorCommand, MotorFeedback, SensorSample};
+use crate::can::{Codec, E2eMonitor, Finger, Frame, Message};
+use crate::config::Config;
+use crate::plant::{Plant, SensorReading};
+use rand::{Rng, SeedableRng};
+use rand_pcg::Pcg64;
+
+/// Faults the simulated gripper can inject, per finger where it applies.
+/// All off by default; rates are probabilities per frame.
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SimFaults {
+    /// Probability that a sensor frame starts a loss burst.
+    pub sensor_drop_rate: f64,
+    /// Further sensor frames lost after the first of a burst.
+    pub sensor_drop_burst: u32,
+    /// Sensor board j sends nothing.
+    pub sensor_silent: [bool; 2],
+    /// Drive j sends no feedback.
+    pub feedback_silent: [bool; 2],
+    /// Sensor j repeats its last reading (fresh counter and time, stale value).
+    pub sensor_stuck: [bool; 2],
+    /// Sensor j raises its SensorFault flag.
+    pub sensor_fault_flag: [bool; 2],
+    /// Drive j reports a drive fault.
+    pub drive_fault: [bool; 2],
+    /// Drive j ignores commands (applies zero torque) but still reports.
+    pub motor_unresponsive: [bool; 2],
+    /// Probability that a sent frame's CRC byte is corrupted.
+    pub corrupt_rate: f64,
+}
+
+/// Counters of the simulated nodes.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct NodeCounters {
+    /// Valid commands received.
+    pub commands: u64,
+    /// Frames rejected by the drives' decoder (CRC, counter, DLC…).
+    pub rejected: u64,
+    /// Watchdog trips (rising edges).
+    pub watchdog_trips: u64,
+}
+
+/// Two drives and two sensor boards.
+#[derive(Debug, Clone)]
+pub struct SimGripper {
+    plant: Plant,
+    codec: Codec,
+    e2e: E2eMonitor,
+    command: [Option<(MotorCommand, u64)>; 2],
+    tripped: [bool; 2],
+    watchdog_ns: u64,
+    hold_open: [f64; 2],
+    hold_gains: (f64, f64, f64),
+    last_ns: Option<u64>,
+    tx_counter: [u8; 4],
+    /// Last applied motor forces [N].
+    applied: [f64; 2],
+    counters: NodeCounters,
+    last_reading: SensorReading,
+    faults: SimFaults,
+    rng: Pcg64,
+    burst_left: u32,
+}
+
+impl SimGripper {
+    /// The gripper of a validated configuration, fingers open, drives tripped
+    /// until the first command (as after power-up).
+    pub fn new(cfg: &Config) -> Self {
+        let s = &cfg.safety;
+        Self {
+            plant: Plant::new(cfg),
+            codec: Codec::from_config(&cfg.can),
+            e2e: E2eMonitor::new(),
+            command: [None; 2],
+            tripped: [true; 2],
+            watchdog_ns: (cfg.can.command_watchdog_ms * 1e6) as u64,
+            hold_open: cfg.gripper.x_init,
+            hold_gains: (s.hold_kp, s.hold_kd, s.hold_force_limit),
+            last_ns: None,
+            tx_counter: [0; 4],
+            applied: [0.0; 2],
+            counters: NodeCounters::default(),
+            last_reading: SensorReading::default(),
+            faults: SimFaults::default(),
+            rng: Pcg64::seed_from_u64(cfg.sensor.noise_seed ^ 0x5eed),
+            burst_left: 0,
+        }
+    }
+
+    /// Replaces the injected faults.
+    pub fn set_faults(&mut self, f: SimFaults) {
+        self.faults = f;
+    }
+
+    /// The injected faults.
+    pub fn faults(&self) -> SimFaults {
+        self.faults
+    }
+
+    fn sensor_dropped(&mut self) -> bool {
+        if self.burst_left > 0 {
+            self.burst_left -= 1;
+            return true;
+        }
+        let p = self.faults.sensor_drop_rate;
+        if p > 0.0 && self.rng.gen_bool(p.min(1.0)) {
+            self.burst_left = self.faults.sensor_drop_burst;
+            return true;
+        }
+        false
+    }
+
+    fn corrupt(&mut self, f: Option<Frame>) -> Option<Frame> {
+        let p = self.faults.corrupt_rate;
+        match f {
+            Some(mut f) if p > 0.0 && self.rng.gen_bool(p.min(1.0)) => {
+                f.data_mut()[0] ^= 0x5A;
+                Some(f)
+            }
+            other => other,
+        }
+    }
+
+    /// The plant (ground truth for tests).
+    pub fn plant(&self) -> &Plant {
+        &self.plant
+    }
+
+    /// Counters.
+    pub fn counters(&self) -> NodeCounters {
+        self.counters
+    }
+
+    /// Forces the drives apply now [N].
+    pub fn applied(&self) -> [f64; 2] {
+        self.applied
+    }
+
+    /// Whether drive j's watchdog has tripped (zero torque).
+    pub fn tripped(&self, j: usize) -> bool {
+        self.tripped[j]
+    }
+
+    /// Takes one frame from the bus; only motor commands matter to the drives.
+    pub fn handle_frame(&mut self, now_ns: u64, frame: &Frame) {
+        let Some(kind) = self.codec.kind_of(frame.raw_id() as u16) else {
+            return;
+        };
+        if !matches!(kind, crate::can::MessageKind::MotorCommand(_)) {
+            return;
+        }
+        match self.codec.decode_checked(frame, &mut self.e2e) {
+            Ok(d) => {
+                if let Message::MotorCommand(f, c) = d.message {
+                    let j = f.index();
+                    self.command[j] = Some((c, now_ns));
+                    self.tripped[j] = false;
+                    self.counters.commands += 1;
+                }
+            }
+            Err(_) => self.counters.rejected += 1,
+        }
+    }
+
+    fn force(&mut self, j: usize, now_ns: u64) -> f64 {
+        let st = self.plant.state();
+        let fresh = match self.command[j] {
+            Some((c, at)) if now_ns.saturating_sub(at) <= self.watchdog_ns => Some(c),
+            _ => None,
+        };
+        let Some(c) = fresh else {
+            if !self.tripped[j] {
+                self.tripped[j] = true;
+                self.counters.watchdog_trips += 1;
+            }
+            return 0.0;
+        };
+        if self.faults.motor_unresponsive[j] {
+            return 0.0;
+        }
+        match (c.enable, c.mode) {
+            (true, DriveMode::Force) => c.force,
+            (true, DriveMode::HoldOpen) => {
+                let (kp, kd, lim) = self.hold_gains;
+                (-kp * (st.x[j] - self.hold_open[j]) - kd * st.v[j]).clamp(-lim, lim)
+            }
+            _ => 0.0,
+        }
+    }
+
+    fn next_counter(&mut self, stream: usize) -> u8 {
+        let c = self.tx_counter[stream];
+        self.tx_counter[stream] = (c + 1) & 0x0F;
+        c
+    }
+
+    /// Integrates the plant up to `now_ns` with the newest commands, then
+    /// samples: two sensor frames and two feedback frames.
+    pub fn tick(&mut self, now_ns: u64) -> [Option<Frame>; 4] {
+        // A drive applies a command as soon as it arrives, so the newest one
+        // acts over the whole interval since the last tick (in lockstep
+        // virtual time this is exactly the offline simulator's timing).
+        self.applied = [self.force(0, now_ns), self.force(1, now_ns)];
+        if let Some(last) = self.last_ns {
+            let dt = now_ns.saturating_sub(last) as f64 * 1e-9;
+            if dt > 0.0 {
+                self.plant.step(self.applied, dt.min(0.1));
+            }
+        }
+        self.last_ns = Some(now_ns);
+        let mut r = self.plant.read_sensors();
+        for j in 0..2 {
+            if self.faults.sensor_stuck[j] {
+                r.xi[j] = self.last_reading.xi[j];
+                r.tof[j] = self.last_reading.tof[j];
+            }
+        }
+        self.last_reading = r;
+        let st = self.plant.state();
+        let mut out = [None; 4];
+        for f in Finger::ALL {
+            let j = f.index();
+            let s = Message::SensorSample(
+                f,
+                SensorSample {
+                    rli: r.xi[j],
+                    tof: r.tof[j],
+                    tof_below_min: r.tof_below_min[j],
+                    tof_out_of_range: r.tof_out_of_range[j],
+                    rli_saturated: r.rli_saturated[j],
+                    sensor_fault: self.faults.sensor_fault_flag[j],
+                    sample_time_us: (now_ns / 1000) as u16,
+                },
+            );
+            let c = self.next_counter(j);
+            let frame = self.codec.encode(&s, c).ok();
+            let dropped = self.sensor_dropped();
+            if !self.faults.sensor_silent[j] && !dropped {
+                out[j] = self.corrupt(frame);
+            }
+            let fb = Message::MotorFeedback(
+                f,
+                MotorFeedback {
+                    position: st.x[j],
+                    velocity: st.v[j],
+                    status: DriveStatus {
+                        enabled: self.command[j].is_some_and(|(c, _)| c.enable) && !self.tripped[j],
+                        watchdog_tripped: self.tripped[j],
+                        overcurrent: false,
+                        fault: self.faults.drive_fault[j],
+                    },
+                },
+            );
+            let c = self.next_counter(2 + j);
+            let frame = self.codec.encode(&fb, c).ok();
+            if !self.faults.feedback_silent[j] {
+                out[2 + j] = self.corrupt(frame);
+            }
+        }
+        out
+    }
+}

@@ -1,0 +1,337 @@
+//! The daemon core against the simulated gripper through the in-memory bus,
+//! in virtual time: the grasp outcome, the state machine and every safety
+//! reaction (fault code, counter, safe state within one tick, latching).
+
+use proxgrip::can::codec::DaemonState;
+use proxgrip::can::{ErrorFrame, FaultConfig};
+use proxgrip::config::{Config, SafeState};
+use proxgrip::daemon::{Command, CommandError, FaultCode, Record};
+use proxgrip::sim::inloop::{InLoop, DAEMON_NODE};
+use proxgrip::sim::node::SimFaults;
+use proxgrip::sim::run_grasp;
+
+fn ready(cfg: &Config) -> InLoop {
+    let mut l = InLoop::new(cfg);
+    let n = l.run_until(100, |l, _| l.core.ready());
+    assert!(n < 100, "daemon never became ready");
+    l.run_until(20, |_, _| false);
+    l
+}
+
+fn grasp() -> Command {
+    Command::Grasp {
+        f_d: None,
+        d_pd: None,
+    }
+}
+
+/// Runs a grasp for `secs` and returns (K_i, true force, true sinkage).
+fn grasp_outcome(cfg: &Config, secs: f64) -> (f64, f64, f64, InLoop) {
+    let mut l = ready(cfg);
+    l.command(grasp()).unwrap();
+    let mut last = Record::default();
+    for _ in 0..(secs * 1000.0) as u64 {
+        last = l.step();
+    }
+    let p = l.gripper.plant();
+    (last.c.k_i, p.contact_force(), p.sinkage(), l)
+}
+
+fn rel(a: f64, b: f64) -> f64 {
+    ((a - b) / b).abs()
+}
+
+#[test]
+fn in_loop_grasp_equals_offline_simulation() {
+    for d_pd in [0.0, 900.0] {
+        let mut cfg = Config::default();
+        cfg.control.deformation.d_pd = d_pd;
+        let off = run_grasp(&cfg, None).unwrap();
+        let (k_i, force, sinkage, l) = grasp_outcome(&cfg, 10.0);
+        assert!(
+            rel(k_i, off.k_i_final) < 0.02,
+            "K_i {k_i} vs {}",
+            off.k_i_final
+        );
+        assert!(
+            rel(force, off.force_n) < 0.02,
+            "force {force} vs {}",
+            off.force_n
+        );
+        assert!(
+            rel(sinkage, off.sinkage_m) < 0.02,
+            "sinkage {sinkage} vs {}",
+            off.sinkage_m
+        );
+        assert_eq!(l.core.state(), DaemonState::Holding);
+        let c = l.core.counters();
+        assert_eq!(c.bad_frames + c.lost_frames, 0, "{c:?}");
+        let g = l.core.grasp().unwrap();
+        assert!(g.contact_ns.is_some() && g.holding_ns.is_some());
+    }
+}
+
+#[test]
+fn release_opens_then_idles_and_grasps_again() {
+    let (_, _, _, mut l) = grasp_outcome(&Config::default(), 4.0);
+    l.command(Command::Release).unwrap();
+    assert_eq!(l.core.state(), DaemonState::Releasing);
+    let n = l.run_until(5000, |l, _| l.core.state() == DaemonState::Idle);
+    assert!(n < 5000, "never reopened");
+    assert!((l.gripper.plant().state().x[0] - 0.11).abs() < 0.001);
+    l.command(grasp()).unwrap();
+    assert_eq!(l.core.state(), DaemonState::Approaching);
+}
+
+#[test]
+fn commands_are_validated() {
+    let mut l = InLoop::new(&Config::default());
+    assert_eq!(l.command(grasp()), Err(CommandError::NotReady));
+    let mut l = ready(&Config::default());
+    for (f_d, d_pd) in [
+        (Some(-1.0), None),
+        (Some(f64::NAN), None),
+        (Some(1e6), None),
+        (None, Some(-3.0)),
+    ] {
+        let e = l.command(Command::Grasp { f_d, d_pd }).unwrap_err();
+        assert!(matches!(e, CommandError::OutOfRange { .. }), "{e}");
+    }
+    assert_eq!(l.core.state(), DaemonState::Idle);
+    assert!(matches!(
+        l.command(Command::ClearFault),
+        Err(CommandError::WrongState { .. })
+    ));
+    l.command(grasp()).unwrap();
+    assert!(matches!(
+        l.command(grasp()),
+        Err(CommandError::WrongState { .. })
+    ));
+    assert_eq!(l.core.counters().commands_rejected, 6);
+}
+
+#[test]
+fn live_d_pd_change_takes_effect_in_running_grasp() {
+    let mut cfg = Config::default();
+    cfg.control.deformation.d_pd = 0.0;
+    let mut l = ready(&cfg);
+    l.command(grasp()).unwrap();
+    l.run_until(1300, |_, _| false);
+    l.command(Command::SetGains {
+        f_d: None,
+        d_pd: Some(900.0),
+    })
+    .unwrap();
+    let mut r = Record::default();
+    for _ in 0..5000 {
+        r = l.step();
+    }
+    assert!(r.c.k_i < 100.0, "K_i {}", r.c.k_i);
+}
+
+/// Asserts the fault is latched with its code and counter, and that the tick
+/// that detected it already commanded the safe state.
+fn expect_fault(l: &mut InLoop, code: FaultCode, within_ticks: u64) -> Record {
+    let mut rec = Record::default();
+    let n = l.run_until(within_ticks, |l, r| {
+        rec = *r;
+        l.core.fault().is_some()
+    });
+    let f = l
+        .core
+        .fault()
+        .unwrap_or_else(|| panic!("no fault within {n} ticks, expected {code:?}"));
+    assert_eq!(f.code, code);
+    assert_eq!(l.core.state(), DaemonState::Fault);
+    assert_eq!(rec.fault, code.code());
+    assert_eq!(rec.u, [0.0, 0.0], "safe state in the detecting tick");
+    assert_eq!(l.core.counters().faults[code.index()], 1);
+    rec
+}
+
+fn assert_latched_then_cleared(l: &mut InLoop) {
+    l.run_until(50, |_, _| false);
+    assert_eq!(l.core.state(), DaemonState::Fault, "fault latches");
+    l.command(Command::ClearFault).unwrap();
+    assert_eq!(l.core.state(), DaemonState::Idle);
+    l.run_until(50, |_, _| false);
+    assert!(l.core.fault().is_none());
+    l.command(grasp()).unwrap();
+    l.run_until(500, |_, _| false);
+    assert!(l.core.fault().is_none());
+}
+
+#[test]
+fn sensor_timeout_faults_within_timeout_and_recovers_after_clear() {
+    let (_, _, _, mut l) = grasp_outcome(&Config::default(), 1.0);
+    l.gripper.set_faults(SimFaults {
+        sensor_silent: [false, true],
+        ..SimFaults::default()
+    });
+    // 5 ms timeout at 1 kHz: detected on the 6th tick without a frame.
+    expect_fault(&mut l, FaultCode::SensorTimeout, 7);
+    assert_eq!(l.core.fault().unwrap().finger, Some(1));
+    assert!(matches!(
+        l.command(Command::ClearFault),
+        Err(CommandError::FaultPersists(FaultCode::SensorTimeout))
+    ));
+    l.gripper.set_faults(SimFaults::default());
+    assert_latched_then_cleared(&mut l);
+}
+
+#[test]
+fn feedback_timeout_faults() {
+    let mut l = ready(&Config::default());
+    l.gripper.set_faults(SimFaults {
+        feedback_silent: [true, false],
+        ..SimFaults::default()
+    });
+    expect_fault(&mut l, FaultCode::FeedbackTimeout, 7);
+    l.gripper.set_faults(SimFaults::default());
+    assert_latched_then_cleared(&mut l);
+}
+
+#[test]
+fn bus_off_faults_then_recovers_when_bus_returns() {
+    let (_, _, _, mut l) = grasp_outcome(&Config::default(), 0.5);
+    l.bus.inject_error(DAEMON_NODE, ErrorFrame::bus_off());
+    expect_fault(&mut l, FaultCode::BusOff, 2);
+    assert!(matches!(
+        l.command(Command::ClearFault),
+        Err(CommandError::FaultPersists(FaultCode::BusOff))
+    ));
+    l.bus.inject_error(DAEMON_NODE, ErrorFrame::restarted());
+    l.run_until(20, |_, _| false);
+    assert_latched_then_cleared(&mut l);
+}
+
+#[test]
+fn corrupted_frames_above_threshold_fault() {
+    let mut l = ready(&Config::default());
+    l.gripper.set_faults(SimFaults {
+        corrupt_rate: 1.0,
+        ..SimFaults::default()
+    });
+    // Four bad frames a tick, threshold 5: the second tick latches.
+    expect_fault(&mut l, FaultCode::E2eErrors, 3);
+    assert!(l.core.counters().decode.checksum >= 5);
+    l.gripper.set_faults(SimFaults::default());
+    l.run_until(200, |_, _| false);
+    assert_latched_then_cleared(&mut l);
+}
+
+#[test]
+fn occasional_bad_frames_below_threshold_are_counted_not_fatal() {
+    let mut l = ready(&Config::default());
+    l.bus.set_faults(
+        DAEMON_NODE,
+        FaultConfig {
+            corrupt_rate: 0.002,
+            ..FaultConfig::default()
+        },
+    );
+    l.command(grasp()).unwrap();
+    l.run_until(3000, |_, _| false);
+    assert!(l.core.fault().is_none(), "{:?}", l.core.fault());
+    assert!(l.core.counters().bad_frames > 0);
+}
+
+#[test]
+fn sensor_and_drive_fault_flags_fault() {
+    for (faults, code) in [
+        (
+            SimFaults {
+                sensor_fault_flag: [true, false],
+                ..SimFaults::default()
+            },
+            FaultCode::SensorFault,
+        ),
+        (
+            SimFaults {
+                drive_fault: [false, true],
+                ..SimFaults::default()
+            },
+            FaultCode::DriveFault,
+        ),
+    ] {
+        let mut l = ready(&Config::default());
+        l.gripper.set_faults(faults);
+        expect_fault(&mut l, code, 3);
+        l.gripper.set_faults(SimFaults::default());
+        assert_latched_then_cleared(&mut l);
+    }
+}
+
+#[test]
+fn travel_limit_stops_the_grasp() {
+    let mut cfg = Config::default();
+    cfg.gripper.travel_min[0] = 0.07; // finger 1 may not reach the object surface (0.06)
+    let mut l = ready(&cfg);
+    l.command(grasp()).unwrap();
+    expect_fault(&mut l, FaultCode::TravelLimit, 3000);
+    assert_eq!(l.core.fault().unwrap().finger, Some(0));
+}
+
+#[test]
+fn force_commands_are_clamped_to_the_limit() {
+    let mut cfg = Config::default();
+    cfg.control.force_limit = 1.0;
+    cfg.safety.hold_force_limit = 1.0;
+    let mut l = ready(&cfg);
+    l.command(grasp()).unwrap();
+    let mut max_u = 0.0f64;
+    l.run_until(3000, |_, r| {
+        max_u = max_u.max(r.u[0].abs()).max(r.u[1].abs());
+        false
+    });
+    assert!(max_u <= 1.0 && max_u > 0.99, "max |u| = {max_u}");
+    assert!(l.core.counters().force_clamped > 0);
+    assert!(l.gripper.applied().iter().all(|u| u.abs() <= 1.0 + 0.002));
+}
+
+#[test]
+fn estop_is_zero_torque_at_once_even_with_hold_open_safe_state() {
+    let mut cfg = Config::default();
+    cfg.safety.safe_state = SafeState::HoldOpen;
+    let (_, _, _, mut l) = grasp_outcome(&cfg, 2.0);
+    l.command(Command::EStop).unwrap();
+    let r = l.step();
+    assert_eq!(r.u, [0.0, 0.0]);
+    assert_eq!(l.core.fault().unwrap().code, FaultCode::EStop);
+    l.step(); // the drives apply it on their next tick
+    assert_eq!(l.gripper.applied(), [0.0, 0.0]);
+    assert_latched_then_cleared(&mut l);
+}
+
+#[test]
+fn hold_open_safe_state_opens_the_fingers() {
+    let mut cfg = Config::default();
+    cfg.safety.safe_state = SafeState::HoldOpen;
+    let (_, _, _, mut l) = grasp_outcome(&cfg, 3.0);
+    l.gripper.set_faults(SimFaults {
+        sensor_silent: [true, true],
+        ..SimFaults::default()
+    });
+    expect_fault(&mut l, FaultCode::SensorTimeout, 7);
+    l.run_until(3000, |_, _| false);
+    let x = l.gripper.plant().state().x;
+    assert!(
+        (x[0] - 0.11).abs() < 0.002 && (x[1] + 0.11).abs() < 0.002,
+        "{x:?}"
+    );
+}
+
+#[test]
+fn drive_watchdog_zeroes_torque_when_daemon_stops_sending() {
+    let (_, _, _, mut l) = grasp_outcome(&Config::default(), 2.0);
+    assert!(l.gripper.applied().iter().any(|u| u.abs() > 0.1));
+    // The daemon falls silent (as after kill -9): only the gripper ticks.
+    l.bus.silence(DAEMON_NODE, true);
+    let mut ticks = 0;
+    while !(l.gripper.tripped(0) && l.gripper.tripped(1)) {
+        l.step();
+        ticks += 1;
+        assert!(ticks <= 22, "watchdog did not trip within 20 ms");
+    }
+    assert_eq!(l.gripper.applied(), [0.0, 0.0]);
+}
