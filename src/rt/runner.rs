@@ -1,0 +1,262 @@
+//! The loop runner: a dedicated `proxgrip-rt` thread that applies the RT
+//! settings and calls the tick callback at absolute deadlines.
+//!
+//! Per tick: sleep to the deadline → read the clock (wake) → call the
+//! callback → read the clock (finish) → record latency (wake − deadline) and
+//! compute time (finish − wake) → bump the heartbeat → advance the deadline
+//! (skipping missed periods on overrun) → every ~100 ms publish the stats
+//! snapshot. None of this allocates, locks, logs or makes a syscall other
+//! than `clock_gettime` and `clock_nanosleep`.
+
+use super::clock::{now_ns, Deadline};
+use super::config::RtConfig;
+use super::error::RtError;
+use super::sched::{apply_current_thread, RtApplied};
+use super::stats::{LoopStats, StatsCell};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{mpsc, Arc};
+use std::thread::JoinHandle;
+
+/// Name of the loop thread (visible in `ps -L`, `top -H`).
+pub const THREAD_NAME: &str = "proxgrip-rt";
+/// Interval between stats snapshots published to readers [ns].
+pub const PUBLISH_INTERVAL_NS: u64 = 100_000_000;
+/// Stack of the loop thread beyond `prefault_stack_bytes` [bytes].
+const STACK_MARGIN: usize = 1 << 20;
+
+/// What the callback is told about the current tick.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct TickInfo {
+    /// Index of this call, from 0; increments by one per call.
+    pub tick: u64,
+    /// The absolute deadline this tick was scheduled for [ns, CLOCK_MONOTONIC].
+    pub deadline_ns: u64,
+    /// When the thread actually woke [ns, CLOCK_MONOTONIC].
+    pub wake_ns: u64,
+    /// Grid points skipped right before this tick (overrun of the previous
+    /// tick); 0 normally. Time since the previous deadline is `(1 + skipped) · period`.
+    pub skipped: u64,
+}
+
+impl TickInfo {
+    /// Wake-up latency of this tick [ns].
+    #[inline]
+    pub fn latency_ns(&self) -> u64 {
+        self.wake_ns.saturating_sub(self.deadline_ns)
+    }
+}
+
+/// The callback's verdict.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LoopControl {
+    /// Keep running.
+    Continue,
+    /// Leave the loop after this tick.
+    Stop,
+}
+
+/// Tick counter of a running loop, for a supervisor (systemd `WATCHDOG=1`
+/// only while it advances).
+#[derive(Debug, Clone)]
+pub struct Heartbeat(Arc<AtomicU64>);
+
+impl Heartbeat {
+    /// Ticks completed so far.
+    pub fn ticks(&self) -> u64 {
+        self.0.load(Ordering::Acquire)
+    }
+}
+
+/// Requests a loop to stop from any thread (takes effect before the next sleep).
+#[derive(Debug, Clone)]
+pub struct Stopper(Arc<AtomicBool>);
+
+impl Stopper {
+    /// Asks the loop to stop.
+    pub fn stop(&self) {
+        self.0.store(true, Ordering::Release);
+    }
+}
+
+/// Final result of a loop run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct LoopReport {
+    /// The real-time settings that were in effect.
+    pub applied: RtApplied,
+    /// Final statistics.
+    pub stats: LoopStats,
+}
+
+/// Handle to a running loop.
+#[derive(Debug)]
+pub struct LoopHandle {
+    thread: JoinHandle<Result<LoopStats, RtError>>,
+    applied: RtApplied,
+    stop: Stopper,
+    heartbeat: Heartbeat,
+    stats: Arc<StatsCell>,
+}
+
+impl LoopHandle {
+    /// The real-time settings in effect on the loop thread.
+    pub fn applied(&self) -> RtApplied {
+        self.applied
+    }
+
+    /// A clonable tick counter.
+    pub fn heartbeat(&self) -> Heartbeat {
+        self.heartbeat.clone()
+    }
+
+    /// A clonable stop request.
+    pub fn stopper(&self) -> Stopper {
+        self.stop.clone()
+    }
+
+    /// Asks the loop to stop (see [`Self::join`]).
+    pub fn request_stop(&self) {
+        self.stop.stop();
+    }
+
+    /// The latest published stats (at most [`PUBLISH_INTERVAL_NS`] old while running).
+    pub fn stats(&self) -> LoopStats {
+        self.stats.read()
+    }
+
+    /// Whether the loop thread has exited.
+    pub fn is_finished(&self) -> bool {
+        self.thread.is_finished()
+    }
+
+    /// Waits for the loop to end (callback returned [`LoopControl::Stop`] or a
+    /// stop was requested).
+    pub fn join(self) -> Result<LoopReport, RtError> {
+        let stats = self.thread.join().map_err(|_| RtError::Panicked)??;
+        Ok(LoopReport {
+            applied: self.applied,
+            stats,
+        })
+    }
+
+    /// [`Self::request_stop`] then [`Self::join`].
+    pub fn stop_and_join(self) -> Result<LoopReport, RtError> {
+        self.request_stop();
+        self.join()
+    }
+}
+
+/// Spawns the `proxgrip-rt` thread, applies `cfg` to it (see
+/// [`apply_current_thread`]) and runs `tick` every `cfg.period_ns` at absolute
+/// deadlines, the first one period after start.
+///
+/// Returns once the RT settings are applied, or their error. `tick` must
+/// return within the period and must not block, allocate or log; it runs at
+/// SCHED_FIFO and must never busy-wait.
+pub fn spawn<F>(cfg: &RtConfig, tick: F) -> Result<LoopHandle, RtError>
+where
+    F: FnMut(TickInfo) -> LoopControl + Send + 'static,
+{
+    cfg.validate()?;
+    let cfg = *cfg;
+    let stop = Stopper(Arc::new(AtomicBool::new(false)));
+    let heartbeat = Heartbeat(Arc::new(AtomicU64::new(0)));
+    let stats = Arc::new(StatsCell::new());
+    let (setup_tx, setup_rx) = mpsc::sync_channel(1);
+    let thread = {
+        let (stop, heartbeat, stats) = (stop.clone(), heartbeat.clone(), stats.clone());
+        std::thread::Builder::new()
+            .name(THREAD_NAME.into())
+            .stack_size(cfg.prefault_stack_bytes + STACK_MARGIN)
+            .spawn(move || {
+                let applied = match apply_current_thread(&cfg) {
+                    Ok(a) => a,
+                    Err(e) => {
+                        let _ = setup_tx.send(Err(e.clone()));
+                        return Err(e);
+                    }
+                };
+                let _ = setup_tx.send(Ok(applied));
+                drop(setup_tx);
+                run(&cfg, tick, &stop.0, &heartbeat.0, &stats)
+            })
+            .map_err(|e| RtError::Spawn {
+                errno: e.raw_os_error().unwrap_or(0),
+            })?
+    };
+    let applied = match setup_rx.recv() {
+        Ok(Ok(a)) => a,
+        Ok(Err(e)) => {
+            let _ = thread.join();
+            return Err(e);
+        }
+        Err(_) => {
+            let _ = thread.join();
+            return Err(RtError::Panicked);
+        }
+    };
+    tracing::info!(
+        fifo_priority = ?applied.fifo_priority,
+        cpu = ?applied.cpu,
+        memory_locked = applied.memory_locked,
+        period_ns = cfg.period_ns,
+        "real-time loop started"
+    );
+    Ok(LoopHandle {
+        thread,
+        applied,
+        stop,
+        heartbeat,
+        stats,
+    })
+}
+
+/// The loop body, on the RT thread after setup.
+fn run<F>(
+    cfg: &RtConfig,
+    mut tick: F,
+    stop: &AtomicBool,
+    heartbeat: &AtomicU64,
+    cell: &StatsCell,
+) -> Result<LoopStats, RtError>
+where
+    F: FnMut(TickInfo) -> LoopControl,
+{
+    let publish_every = (PUBLISH_INTERVAL_NS / cfg.period_ns).max(1);
+    let mut stats = LoopStats::default();
+    let mut deadline = Deadline::start_now(cfg.period_ns);
+    let mut skipped = 0;
+    let result = loop {
+        if stop.load(Ordering::Acquire) {
+            break Ok(());
+        }
+        if let Err(e) = deadline.sleep() {
+            break Err(e);
+        }
+        let wake_ns = now_ns();
+        let info = TickInfo {
+            tick: stats.ticks,
+            deadline_ns: deadline.deadline_ns(),
+            wake_ns,
+            skipped,
+        };
+        let control = tick(info);
+        let finish_ns = now_ns();
+        stats.latency.record(info.latency_ns());
+        stats.compute.record(finish_ns.saturating_sub(wake_ns));
+        stats.ticks += 1;
+        heartbeat.store(stats.ticks, Ordering::Release);
+        skipped = deadline.advance(finish_ns);
+        if skipped > 0 {
+            stats.overruns += 1;
+            stats.skipped_periods += skipped;
+        }
+        if stats.ticks % publish_every == 0 {
+            cell.publish(&stats);
+        }
+        if control == LoopControl::Stop {
+            break Ok(());
+        }
+    };
+    cell.publish(&stats);
+    result.map(|()| stats)
+}
