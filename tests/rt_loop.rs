@@ -79,13 +79,24 @@ fn stop_flag_heartbeat_and_live_stats() {
     assert_eq!(report.stats.ticks, beat.ticks());
 }
 
+/// First CPU this process may run on (CI cpusets need not include CPU 0).
+fn first_allowed_cpu() -> usize {
+    let status = std::fs::read_to_string("/proc/self/status").unwrap();
+    status
+        .lines()
+        .find_map(|l| l.strip_prefix("Cpus_allowed_list:"))
+        .and_then(|v| v.trim().split([',', '-']).next()?.parse().ok())
+        .unwrap_or(0)
+}
+
 #[test]
 fn fifo_and_affinity_apply_to_the_loop_thread_only() {
     let before = current_thread_scheduler();
+    let cpu = first_allowed_cpu();
     let seen = Arc::new(AtomicU64::new(0));
     let s = seen.clone();
     let cfg = RtConfig {
-        cpu: Some(0),
+        cpu: Some(cpu),
         prefault_stack_bytes: 64 << 10,
         ..test_cfg(1_000_000)
     };
@@ -99,7 +110,7 @@ fn fifo_and_affinity_apply_to_the_loop_thread_only() {
     .unwrap();
     let applied = handle.applied();
     handle.join().unwrap();
-    assert_eq!(applied.cpu, Some(0));
+    assert_eq!(applied.cpu, Some(cpu));
     assert_eq!(applied.stack_prefaulted, 64 << 10);
     let v = seen.load(Ordering::Relaxed);
     assert!(v & (1 << 8) != 0, "thread name");
