@@ -16,7 +16,7 @@ static ALLOC: CountingAllocator = CountingAllocator;
 fn counter_really_counts() {
     assert!(alloc_count::is_installed());
     let (v, n) = alloc_count::measure(|| {
-        let mut v = Vec::new();
+        let mut v: Vec<u32> = black_box(Vec::new());
         v.push(black_box(1u32));
         v
     });
