@@ -16,6 +16,7 @@ mod config;
 pub mod e2e;
 mod frame;
 pub mod membus;
+pub mod ringbus;
 pub mod socket;
 pub mod spec;
 pub mod transport;

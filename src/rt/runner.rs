@@ -123,6 +123,11 @@ impl LoopHandle {
         self.stats.read()
     }
 
+    /// The published statistics, shareable with non-RT threads (API, supervisor).
+    pub fn stats_cell(&self) -> Arc<StatsCell> {
+        self.stats.clone()
+    }
+
     /// Whether the loop thread has exited.
     pub fn is_finished(&self) -> bool {
         self.thread.is_finished()
