@@ -6,11 +6,13 @@
 //! - [`transport`]: the non-blocking [`CanTransport`] trait; [`membus`]: the
 //!   in-memory bus with fault injection (tests, simulator); [`socket`]: SocketCAN
 //!   (the real-time path).
+//! - [`candump`]: can-utils log files and `proxgripctl decode`.
 //! - [`CanConfig`]: the `[can]` configuration section.
 //!
 //! The codec never sees a socket or a clock: timestamps arrive inside frames.
 //! See `docs/can-protocol.md` for the protocol itself.
 
+pub mod candump;
 pub mod codec;
 mod config;
 pub mod e2e;
