@@ -107,6 +107,14 @@ mod tests {
     }
 
     #[test]
+    fn toml_section_parses_strictly() {
+        let c: CanConfig = toml::from_str("interface = \"vcan0\"\nbase_id = 0x110\n").unwrap();
+        assert_eq!((c.interface.as_str(), c.base_id), ("vcan0", 0x110));
+        assert_eq!(c.sensor_timeout_ms, 5.0, "unset keys keep their defaults");
+        assert!(toml::from_str::<CanConfig>("base_idd = 1").is_err());
+    }
+
+    #[test]
     fn bad_values_name_their_key() {
         type Edit = fn(&mut CanConfig);
         let cases: [(&str, Edit); 5] = [
