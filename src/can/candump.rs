@@ -6,8 +6,8 @@
 use super::codec::{Codec, DecodeError, DecodeStats};
 use super::e2e::E2eMonitor;
 use super::frame::Frame;
-use super::spec::{MessageKind, SignalSpec, SENSOR_RLI_LN};
-use super::transport::ErrorFrame;
+use super::spec::{MessageKind, SignalSpec, COUNTER, CRC, SENSOR_RLI_LN};
+use super::transport::{BusState, ErrorFrame};
 use super::CanConfig;
 use embedded_can::Frame as _;
 use std::io::{self, BufRead, Write};
@@ -205,12 +205,13 @@ fn decimals(s: &SignalSpec) -> usize {
 
 fn write_signals(w: &mut impl Write, kind: MessageKind, frame: &Frame) -> io::Result<()> {
     let word = u64::from_le_bytes(*frame.data8());
-    for s in kind
+    // The E2E header is printed as `ctr=` by the caller.
+    let payload = kind
         .spec()
         .signals
         .iter()
-        .filter(|s| s.name != "Crc" && s.name != "Counter")
-    {
+        .filter(|s| **s != CRC && **s != COUNTER);
+    for s in payload {
         let raw = s.extract(word);
         if let Some(name) = s.value_name(raw) {
             write!(w, " {}={name}", s.name)?;
@@ -239,6 +240,7 @@ pub fn decode_log(
     let codec = Codec::from_config(cfg);
     let mut e2e = E2eMonitor::new();
     let mut sum = LogSummary::default();
+    let mut bus_state = BusState::default();
     for line in reader.lines() {
         let line = line?;
         let line = line.trim();
@@ -268,8 +270,8 @@ pub fn decode_log(
                 if e.is_overflow() {
                     write!(writer, " (controller overflow)")?;
                 }
-                let state = e.next_state(Default::default());
-                write!(writer, " state->{state:?}")?;
+                bus_state = e.next_state(bus_state);
+                write!(writer, " state->{bus_state:?}")?;
             }
             Ok(LogRecord {
                 entry: LogEntry::Data(frame),
