@@ -420,6 +420,8 @@ pub struct Config {
     pub api: ApiConfig,
     /// Telemetry.
     pub telemetry: TelemetryConfig,
+    /// Real-time loop thread.
+    pub rt: crate::rt::RtConfig,
 }
 
 /// A rule a value must satisfy.
@@ -684,6 +686,20 @@ impl Config {
                 "telemetry.ring_capacity",
                 self.telemetry.ring_capacity,
                 "16 to 4194304",
+            );
+        }
+        if let Err(e) = self.rt.validate() {
+            c.errors.push(Violation {
+                key: e.key.to_string(),
+                value: e.value,
+                allowed: e.allowed,
+            });
+        }
+        if k.period.is_finite() && self.rt.period_ns != (k.period * 1e9).round() as u64 {
+            c.fail(
+                "rt.period_ns",
+                self.rt.period_ns,
+                "equal to control.period (the loop runs at the controller's period)",
             );
         }
         if let Err(e) = self.can.validate() {

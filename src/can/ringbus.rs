@@ -83,6 +83,7 @@ impl CanTransport for RingEndpoint {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use embedded_can::Frame as _;
 
     #[test]
     fn frames_cross_both_ways_and_overflow_is_backpressure() {

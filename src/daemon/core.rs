@@ -288,6 +288,7 @@ pub struct Core {
     e2e_window_start_ns: u64,
     e2e_window_errors: u32,
     tx_counter: [u8; 3],
+    last_enable: [bool; 2],
     next_status_ns: u64,
     counters: Counters,
     last: Record,
@@ -327,6 +328,7 @@ impl Core {
             e2e_window_start_ns: 0,
             e2e_window_errors: 0,
             tx_counter: [0; 3],
+            last_enable: [false; 2],
             next_status_ns: 0,
             counters: Counters::default(),
             last: Record::default(),
@@ -732,11 +734,17 @@ impl Core {
 
         let mut out = TxFrames::default();
         for f in Finger::ALL {
+            let j = f.index();
+            // Re-enable handshake: a tripped drive resumes on an Enable 0 → 1
+            // edge only, so alternate while it reports the trip.
+            let tripped = self.feedback[j].is_some_and(|fb| fb.msg.status.watchdog_tripped);
+            let enable = cmd.1 && !(tripped && self.last_enable[j]);
+            self.last_enable[j] = enable;
             let m = Message::MotorCommand(
                 f,
                 MotorCommand {
-                    force: cmd.2[f.index()],
-                    enable: cmd.1,
+                    force: if enable { cmd.2[j] } else { 0.0 },
+                    enable,
                     mode: cmd.0,
                 },
             );

@@ -3,6 +3,7 @@
 
 pub mod core;
 pub mod fault;
+pub mod runtime;
 
 pub use self::core::{
     Command, CommandError, Core, Counters, GraspReport, Record, Snapshot, TxFrames,

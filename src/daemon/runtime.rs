@@ -133,7 +133,7 @@ impl<T: CanTransport> RtTask<T> {
         if self.telem_tx.push(rec).is_err() {
             self.telem_dropped.fetch_add(1, Ordering::Relaxed);
         }
-        if tick % SNAPSHOT_EVERY == 0 {
+        if tick.is_multiple_of(SNAPSHOT_EVERY) {
             let _ = self.snap_tx.push(LiveSnapshot {
                 core: self.core.snapshot(),
                 transport: self.transport.stats(),
@@ -167,7 +167,11 @@ struct Outer {
 }
 
 /// Builds an [`RtTask`] and the other ends of its rings.
-fn task<T: CanTransport>(cfg: &Config, transport: T, stop: Arc<AtomicBool>) -> (RtTask<T>, Outer, Arc<AtomicU64>) {
+fn task<T: CanTransport>(
+    cfg: &Config,
+    transport: T,
+    stop: Arc<AtomicBool>,
+) -> (RtTask<T>, Outer, Arc<AtomicU64>) {
     let (cmd_tx, cmd_rx) = RingBuffer::new(COMMAND_RING);
     let (reply_tx, reply_rx) = RingBuffer::new(COMMAND_RING);
     let (telem_tx, telem_rx) = RingBuffer::new(cfg.telemetry.ring_capacity);
@@ -427,9 +431,16 @@ fn fault_name(code: u8) -> &'static str {
 
 fn state_name_u8(s: u8) -> &'static str {
     use crate::can::codec::DaemonState as S;
-    let st = [S::Idle, S::Approaching, S::Contact, S::Holding, S::Releasing, S::Fault]
-        .into_iter()
-        .find(|x| *x as u8 == s);
+    let st = [
+        S::Idle,
+        S::Approaching,
+        S::Contact,
+        S::Holding,
+        S::Releasing,
+        S::Fault,
+    ]
+    .into_iter()
+    .find(|x| *x as u8 == s);
     st.map_or("unknown", state_name)
 }
 
@@ -445,7 +456,11 @@ fn log_change(prev: (u8, u8), r: &Record) {
         tracing::warn!("fault cleared");
     }
     if r.state != prev.0 {
-        tracing::info!(state = state_name_u8(r.state), k_i = r.c.k_i, "state change");
+        tracing::info!(
+            state = state_name_u8(r.state),
+            k_i = r.c.k_i,
+            "state change"
+        );
     }
 }
 
@@ -473,7 +488,10 @@ impl Daemon {
     where
         T: CanTransport + Send + 'static,
     {
-        let csv_path = opts.telemetry_csv.clone().or_else(|| cfg.telemetry.csv.clone());
+        let csv_path = opts
+            .telemetry_csv
+            .clone()
+            .or_else(|| cfg.telemetry.csv.clone());
         let csv = match &csv_path {
             Some(p) => {
                 let f = File::create(p).map_err(|source| RuntimeError::Telemetry {
@@ -514,7 +532,11 @@ impl Daemon {
             .spawn(move || hk.run())
             .map_err(RuntimeError::Spawn)?;
         let applied = loop_handle.applied();
-        tracing::info!(?applied, period_ns = rtc.period_ns, "real-time loop running");
+        tracing::info!(
+            ?applied,
+            period_ns = rtc.period_ns,
+            "real-time loop running"
+        );
         Ok(Daemon {
             loop_handle,
             housekeeping,

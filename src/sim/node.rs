@@ -9,7 +9,8 @@
 //!
 //! Each drive has a command watchdog like a real drive: without a valid
 //! command for `can.command_watchdog_ms` it applies zero torque and sets
-//! `WatchdogTripped` until the next valid command arrives.
+//! `WatchdogTripped`; it resumes only after valid commands with an Enable
+//! 0 → 1 edge. Drives power up tripped.
 
 use crate::can::codec::{DriveMode, DriveStatus, MotorCommand, MotorFeedback, SensorSample};
 use crate::can::{Codec, E2eMonitor, Finger, Frame, Message};
@@ -62,6 +63,7 @@ pub struct SimGripper {
     e2e: E2eMonitor,
     command: [Option<(MotorCommand, u64)>; 2],
     tripped: [bool; 2],
+    armed: [bool; 2],
     watchdog_ns: u64,
     hold_open: [f64; 2],
     hold_gains: (f64, f64, f64),
@@ -87,6 +89,7 @@ impl SimGripper {
             e2e: E2eMonitor::new(),
             command: [None; 2],
             tripped: [true; 2],
+            armed: [false; 2],
             watchdog_ns: (cfg.can.command_watchdog_ms * 1e6) as u64,
             hold_open: cfg.gripper.x_init,
             hold_gains: (s.hold_kp, s.hold_kd, s.hold_force_limit),
@@ -168,7 +171,16 @@ impl SimGripper {
                 if let Message::MotorCommand(f, c) = d.message {
                     let j = f.index();
                     self.command[j] = Some((c, now_ns));
-                    self.tripped[j] = false;
+                    // A tripped drive resumes only on an Enable 0 → 1 edge
+                    // (docs/can-protocol.md), never on a stale enabled stream.
+                    if self.tripped[j] {
+                        if !c.enable {
+                            self.armed[j] = true;
+                        } else if self.armed[j] {
+                            self.tripped[j] = false;
+                            self.armed[j] = false;
+                        }
+                    }
                     self.counters.commands += 1;
                 }
             }
@@ -182,7 +194,7 @@ impl SimGripper {
             Some((c, at)) if now_ns.saturating_sub(at) <= self.watchdog_ns => Some(c),
             _ => None,
         };
-        let Some(c) = fresh else {
+        let Some(c) = fresh.filter(|_| !self.tripped[j]) else {
             if !self.tripped[j] {
                 self.tripped[j] = true;
                 self.counters.watchdog_trips += 1;
