@@ -1,1 +1,343 @@
-fn main() {}
+//! `proxgripd`: the gripper daemon. A thin front end over
+//! [`proxgrip::daemon::runtime`]; see `docs/operations.md`.
+
+use clap::Parser;
+use proxgrip::can::codec::DaemonState;
+use proxgrip::can::{ringbus, SocketCanTransport};
+use proxgrip::config::Config;
+use proxgrip::daemon::runtime::{Daemon, LiveSnapshot, StartOptions, SubmitError};
+use proxgrip::daemon::Command;
+use proxgrip::sim::{output, realtime, run_grasp};
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+#[derive(Parser)]
+#[command(version, about = "Real-time driver daemon for the proxgrip gripper")]
+struct Cli {
+    /// Configuration file (TOML). Without it the built-in defaults are used.
+    #[arg(long, short)]
+    config: Option<PathBuf>,
+    /// CAN interface (overrides `can.interface`).
+    #[arg(long)]
+    iface: Option<String>,
+    /// Run against the built-in simulated gripper (in-process, in real time).
+    #[arg(long)]
+    sim: bool,
+    /// With --sim: perform one grasp, print the outcome, write telemetry and a plot, exit.
+    #[arg(long, requires = "sim")]
+    grasp: bool,
+    /// With --grasp: how long to run the grasp [s].
+    #[arg(long, default_value_t = 10.0)]
+    hold: f64,
+    /// With --grasp: output directory for telemetry.csv and grasp.png/svg.
+    #[arg(long, default_value = "out/sim-grasp")]
+    out: PathBuf,
+    /// Telemetry CSV of every tick (overrides `telemetry.csv`).
+    #[arg(long)]
+    telemetry: Option<PathBuf>,
+    /// Validate a configuration file and exit (0 valid, 2 invalid).
+    #[arg(long, value_name = "FILE")]
+    check_config: Option<PathBuf>,
+    /// Log filter (tracing EnvFilter syntax), e.g. `info` or `proxgrip=debug`.
+    #[arg(long, default_value = "info")]
+    log: String,
+}
+
+fn load(cli: &Cli) -> Result<Config, String> {
+    let mut cfg = match &cli.config {
+        Some(p) => Config::from_file(p).map_err(|e| e.to_string())?,
+        None => {
+            let mut c = Config::default();
+            if cli.sim {
+                // The built-in simulation runs on developer machines and VMs:
+                // without RT privileges (warns once) and with timeouts that
+                // tolerate a non-PREEMPT_RT host's scheduling hiccups.
+                c.rt.require_realtime = false;
+                c.can.sensor_timeout_ms = 50.0;
+                c.can.feedback_timeout_ms = 50.0;
+                c.can.command_watchdog_ms = 100.0;
+            }
+            c
+        }
+    };
+    if let Some(i) = &cli.iface {
+        cfg.can.interface = i.clone();
+    }
+    cfg.validate().map_err(|e| e.to_string())?;
+    Ok(cfg)
+}
+
+fn wait_state(
+    d: &Daemon,
+    timeout: Duration,
+    want: impl Fn(&LiveSnapshot) -> bool,
+) -> Option<LiveSnapshot> {
+    let t0 = Instant::now();
+    while t0.elapsed() < timeout {
+        if let Some(s) = d.control().snapshot().filter(|s| want(s)) {
+            return Some(s);
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    None
+}
+
+fn pct(a: f64, b: f64) -> f64 {
+    100.0 * (a - b) / b
+}
+
+/// `--sim --grasp`: one grasp against the in-process simulated gripper.
+fn sim_grasp(cli: &Cli, cfg: &Config) -> Result<bool, Box<dyn std::error::Error>> {
+    std::fs::create_dir_all(&cli.out)?;
+    let (daemon_end, gripper_end) = ringbus::link(256);
+    let gripper = realtime::spawn(cfg, gripper_end, (cfg.rt.priority - 5).max(1))?;
+    // Half a period later, so samples arrive mid-period for the daemon.
+    std::thread::sleep(Duration::from_secs_f64(cfg.control.period / 2.0));
+    let opts = StartOptions {
+        telemetry_csv: Some(cli.out.join("telemetry.csv")),
+        capture: true,
+        notify: false,
+    };
+    let daemon = Daemon::start(cfg, daemon_end, opts)?;
+    if !daemon.wait_ready(Duration::from_secs(2)) {
+        return Err("simulated gripper did not come up within 2 s".into());
+    }
+    let ctl = daemon.control();
+    let grasp = Command::Grasp {
+        f_d: None,
+        d_pd: None,
+    };
+    ctl.submit(grasp, Duration::from_millis(200))
+        .map_err(|e: SubmitError| format!("grasp refused: {e}"))?;
+    let t0 = Instant::now();
+    let holding = wait_state(&daemon, Duration::from_secs_f64(cli.hold), |s| {
+        matches!(s.core.state, DaemonState::Holding | DaemonState::Fault)
+    });
+    std::thread::sleep(Duration::from_secs_f64(cli.hold).saturating_sub(t0.elapsed()));
+    let down = daemon.shutdown()?;
+    gripper.handle.request_stop();
+    let truth = {
+        let g = gripper.gripper.lock().unwrap_or_else(|p| p.into_inner());
+        (g.plant().contact_force(), g.plant().sinkage())
+    };
+    let _ = gripper.handle.join();
+
+    let last = down.last.ok_or("no snapshot from the loop")?;
+    let core = last.core;
+    let g = core.grasp.ok_or("no grasp report")?;
+    let secs = |t: Option<u64>| t.map(|t| (t - g.start_ns) as f64 * 1e-9);
+    let mut off_cfg = cfg.clone();
+    off_cfg.sim.duration = cli.hold;
+    let off = run_grasp(&off_cfg, None)?;
+    let lat = down.loop_stats.latency.summary();
+    let comp = down.loop_stats.compute.summary();
+
+    println!(
+        "proxgripd --sim --grasp: K = {} N/m, F_d = {} N, D_pd = {} N·s",
+        cfg.object.stiffness, g.f_d, g.d_pd
+    );
+    println!(
+        "  state {:?}{}",
+        core.state,
+        core.fault
+            .map_or(String::new(), |f| format!(", fault {}", f.code.name()))
+    );
+    println!(
+        "  W measured {:.2} mm, K_i,init {:.2} N/m",
+        g.width * 1e3,
+        g.k_i_init
+    );
+    println!(
+        "  contact (f_pd active) at {} s, holding at {} s",
+        secs(g.contact_ns).map_or("-".into(), |t| format!("{t:.3}")),
+        secs(g.holding_ns).map_or("-".into(), |t| format!("{t:.3}"))
+    );
+    println!("                 in-loop    offline   diff");
+    println!(
+        "  K_i [N/m]   {:10.3} {:10.3} {:+6.2} %",
+        g.k_i,
+        off.k_i_final,
+        pct(g.k_i, off.k_i_final)
+    );
+    println!(
+        "  force [N]   {:10.4} {:10.4} {:+6.2} %",
+        truth.0,
+        off.force_n,
+        pct(truth.0, off.force_n)
+    );
+    println!(
+        "  sinkage [mm]{:10.3} {:10.3} {:+6.2} %",
+        truth.1 * 1e3,
+        off.sinkage_m * 1e3,
+        pct(truth.1, off.sinkage_m)
+    );
+    println!(
+        "  (force and sinkage from the simulated plant; the daemon estimates force {:.4} N)",
+        g.force
+    );
+    println!(
+        "  loop: {} ticks, {} overruns; wake-up latency p50 {:.1} µs p99 {:.1} µs max {:.1} µs; tick compute p50 {:.2} µs p99 {:.2} µs",
+        down.loop_stats.ticks,
+        down.loop_stats.overruns,
+        lat.p50 as f64 / 1e3,
+        lat.p99 as f64 / 1e3,
+        lat.max as f64 / 1e3,
+        comp.p50 as f64 / 1e3,
+        comp.p99 as f64 / 1e3
+    );
+    let c = core.counters;
+    println!(
+        "  frames: {} received, {} bad, {} lost; telemetry {} written, {} dropped",
+        c.rx_frames,
+        c.bad_frames,
+        c.lost_frames,
+        down.housekeeping.written,
+        ctl.telemetry_dropped()
+    );
+    plot(cli, &down.housekeeping.captured, g.start_ns)?;
+    println!(
+        "  wrote {}/telemetry.csv, grasp.png, grasp.svg",
+        cli.out.display()
+    );
+    Ok(holding.is_some_and(|s| s.core.state == DaemonState::Holding) && core.fault.is_none())
+}
+
+fn plot(
+    cli: &Cli,
+    recs: &[proxgrip::daemon::Record],
+    start_ns: u64,
+) -> Result<(), output::OutputError> {
+    use plotters::prelude::*;
+    let t = |r: &proxgrip::daemon::Record| (r.t_ns as f64 - start_ns as f64) * 1e-9;
+    let pts = |f: &dyn Fn(&proxgrip::daemon::Record) -> f64| {
+        recs.iter()
+            .filter(|r| r.t_ns >= start_ns)
+            .step_by(5)
+            .map(|r| (t(r), f(r)))
+            .collect::<Vec<_>>()
+    };
+    let series = vec![
+        output::Series {
+            label: "K_i / 100 [N/m]".into(),
+            points: pts(&|r| r.c.k_i / 100.0),
+            color: BLUE.to_rgba(),
+            dashed: false,
+        },
+        output::Series {
+            label: "x1 × 10 [m]".into(),
+            points: pts(&|r| r.x[0] * 10.0),
+            color: RED.to_rgba(),
+            dashed: false,
+        },
+        output::Series {
+            label: "x2 × 10 [m]".into(),
+            points: pts(&|r| r.x[1] * 10.0),
+            color: GREEN.to_rgba(),
+            dashed: false,
+        },
+        output::Series {
+            label: "u1 [N]".into(),
+            points: pts(&|r| r.u[0]),
+            color: BLACK.to_rgba(),
+            dashed: true,
+        },
+    ];
+    output::plot(
+        &cli.out.join("grasp"),
+        "proxgripd --sim: one grasp (real time, in-memory CAN)",
+        ("time since grasp command [s]", "value"),
+        &series,
+    )
+}
+
+fn serve(cli: &Cli, cfg: &Config) -> Result<(), Box<dyn std::error::Error>> {
+    let stop = Arc::new(AtomicBool::new(false));
+    signal_hook::flag::register(signal_hook::consts::SIGTERM, stop.clone())?;
+    signal_hook::flag::register(signal_hook::consts::SIGINT, stop.clone())?;
+    let opts = StartOptions {
+        telemetry_csv: cli.telemetry.clone(),
+        capture: false,
+        notify: true,
+    };
+    let mut sim = None;
+    let daemon = if cli.sim {
+        let (d, g) = ringbus::link(256);
+        sim = Some(realtime::spawn(cfg, g, (cfg.rt.priority - 5).max(1))?);
+        std::thread::sleep(Duration::from_secs_f64(cfg.control.period / 2.0));
+        Daemon::start(cfg, d, opts)?
+    } else {
+        let codec = proxgrip::can::Codec::from_config(&cfg.can);
+        let ids: Vec<u16> = proxgrip::can::MessageKind::ALL
+            .iter()
+            .map(|k| codec.id(*k))
+            .collect();
+        let t = SocketCanTransport::open(&cfg.can.interface, &ids)?;
+        tracing::info!(iface = %cfg.can.interface, base_id = cfg.can.base_id, "CAN open");
+        Daemon::start(cfg, t, opts)?
+    };
+    while !stop.load(Ordering::Relaxed) && daemon.is_running() {
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let running = daemon.is_running();
+    let down = daemon.shutdown()?;
+    if let Some(s) = sim {
+        s.handle.request_stop();
+        let _ = s.handle.join();
+    }
+    let lat = down.loop_stats.latency.summary();
+    tracing::info!(
+        ticks = down.loop_stats.ticks,
+        overruns = down.loop_stats.overruns,
+        p99_latency_ns = lat.p99,
+        "stopped"
+    );
+    if !running {
+        return Err("the real-time loop stopped unexpectedly".into());
+    }
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::new(&cli.log))
+        .with_writer(std::io::stderr)
+        .init();
+    if let Some(p) = &cli.check_config {
+        return match Config::from_file(p) {
+            Ok(_) => {
+                println!("OK: {}", p.display());
+                ExitCode::SUCCESS
+            }
+            Err(e) => {
+                eprintln!("proxgripd: {e}");
+                ExitCode::from(2)
+            }
+        };
+    }
+    let cfg = match load(&cli) {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("proxgripd: {e}");
+            return ExitCode::from(2);
+        }
+    };
+    let r = if cli.grasp {
+        sim_grasp(&cli, &cfg).map(|ok| {
+            if ok {
+                ExitCode::SUCCESS
+            } else {
+                ExitCode::FAILURE
+            }
+        })
+    } else {
+        serve(&cli, &cfg).map(|_| ExitCode::SUCCESS)
+    };
+    r.unwrap_or_else(|e| {
+        eprintln!("proxgripd: {e}");
+        ExitCode::FAILURE
+    })
+}

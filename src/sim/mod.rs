@@ -8,6 +8,7 @@ pub mod cases;
 pub mod inloop;
 pub mod node;
 pub mod output;
+pub mod realtime;
 
 use crate::config::Config;
 use crate::control::{GraspGains, Internals, Mvdc, Params, StartError};

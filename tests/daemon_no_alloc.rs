@@ -1,0 +1,90 @@
+//! The daemon's real-time loop body allocates nothing: thousands of ticks of
+//! [`RtTask::tick`] — receive, decode, command, control, supervise, encode,
+//! send, telemetry and snapshot rings — through a full grasp, under a
+//! counting global allocator. The simulated gripper runs on the same thread
+//! between ticks, outside the counted region.
+
+use proxgrip::can::codec::DaemonState;
+use proxgrip::can::{ringbus, CanTransport};
+use proxgrip::config::Config;
+use proxgrip::daemon::runtime::test_task;
+use proxgrip::daemon::Command;
+use proxgrip::rt::alloc_count::{self, AllocStats, CountingAllocator};
+use proxgrip::sim::node::SimGripper;
+use std::hint::black_box;
+
+#[global_allocator]
+static ALLOC: CountingAllocator = CountingAllocator;
+
+#[test]
+fn grasp_ticks_allocate_nothing() {
+    assert!(alloc_count::is_installed());
+    let cfg = Config::default();
+    let (d, g) = ringbus::link(64);
+    let (d, mut g) = (d.keep_timestamps(), g.keep_timestamps());
+    let (mut task, mut ends) = test_task(&cfg, d);
+    let mut sim = SimGripper::new(&cfg);
+    let mut counted = AllocStats::default();
+    let mut states = Vec::with_capacity(8);
+    let mut tick = |task: &mut proxgrip::daemon::runtime::RtTask<_>, k: u64, measure: bool| {
+        let now = 1_000_000_000 + k * 1_000_000;
+        while let Ok(Some(f)) = g.try_recv() {
+            sim.handle_frame(now, &f);
+        }
+        for f in sim.tick(now).iter().flatten() {
+            let _ = g.try_send(f);
+        }
+        if measure {
+            alloc_count::start();
+            black_box(task.tick(k, now));
+            let n = alloc_count::stop();
+            counted.allocs += n.allocs;
+            counted.bytes += n.bytes;
+        } else {
+            task.tick(k, now);
+        }
+    };
+    for k in 0..100 {
+        tick(&mut task, k, false);
+        ends.drain();
+    }
+    assert!(task.core().ready());
+    ends.command(Command::Grasp {
+        f_d: None,
+        d_pd: None,
+    });
+    for k in 100..6100 {
+        if k == 3000 {
+            ends.command(Command::SetGains {
+                f_d: None,
+                d_pd: Some(600.0),
+            });
+        }
+        tick(&mut task, k, true);
+        if states.last() != Some(&task.core().state()) {
+            states.push(task.core().state());
+        }
+        if k % 100 == 0 {
+            ends.drain();
+        }
+    }
+    assert_eq!(
+        states,
+        [
+            DaemonState::Approaching,
+            DaemonState::Contact,
+            DaemonState::Holding
+        ],
+        "the measured ticks cover the whole grasp"
+    );
+    assert!(task.core().fault().is_none());
+    assert_eq!(
+        counted.allocs, 0,
+        "{} bytes allocated in the loop",
+        counted.bytes
+    );
+
+    // The counter is live in this binary: an allocation is seen.
+    let (_, n) = alloc_count::measure(|| black_box(vec![1u8; 16]));
+    assert!(n.allocs >= 1);
+}
