@@ -293,7 +293,7 @@ impl Default for SimConfig {
     fn default() -> Self {
         Self {
             duration: 10.0,
-            substeps: 10,
+            substeps: 4,
         }
     }
 }

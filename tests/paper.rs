@@ -101,3 +101,23 @@ fn k_i_change_equals_impulse_of_f_pd() {
         assert!(s.impulse_pd < 0.0);
     }
 }
+
+#[test]
+fn plant_integration_has_converged_at_the_default_substeps() {
+    // The default (4 RK4 substeps per 1 ms period) agrees with a 50-substep
+    // reference, so the figures above do not depend on the integrator.
+    for k in [50.0, 1000.0] {
+        let mut c = Config::default();
+        c.object.stiffness = k;
+        let a = run_grasp(&c, None).unwrap();
+        c.sim.substeps = 50;
+        let b = run_grasp(&c, None).unwrap();
+        for (name, x, y) in [
+            ("K_i", a.k_i_final, b.k_i_final),
+            ("force", a.force_n, b.force_n),
+            ("sinkage", a.sinkage_m, b.sinkage_m),
+        ] {
+            assert!(((x - y) / y).abs() < 1e-5, "K={k} {name}: {x} vs {y}");
+        }
+    }
+}

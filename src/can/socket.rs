@@ -41,16 +41,8 @@ pub enum OpenError {
     },
 }
 
-/// Now on `CLOCK_MONOTONIC` [ns].
-pub fn monotonic_now_ns() -> u64 {
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: `ts` is a valid, writable timespec; CLOCK_MONOTONIC always exists on Linux.
-    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
-    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
-}
+/// Now on `CLOCK_MONOTONIC` [ns] (the loop's clock; kernel receive stamps are moved onto it).
+pub use crate::rt::clock::now_ns as monotonic_now_ns;
 
 /// A raw CAN socket bound to one interface; implements [`CanTransport`].
 #[derive(Debug)]
