@@ -1,6 +1,7 @@
 //! The daemon: sans-IO core (state machine, controller, safety supervisor),
 //! fault codes, and the parts that run it.
 
+pub mod api;
 pub mod core;
 pub mod fault;
 

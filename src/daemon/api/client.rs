@@ -1,0 +1,174 @@
+//! A blocking client: connect, send a request, read its reply line, with
+//! timeouts. For `proxgripctl`, the tests and the HIL suite.
+
+use std::io::{self, BufReader, Write};
+use std::os::unix::net::UnixStream;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use serde_json::Value;
+
+use super::protocol::{read_line_bounded, ErrorKind, LineRead, Reply, Request};
+
+/// Longest reply line the client accepts [bytes].
+pub const MAX_REPLY_BYTES: usize = 1 << 20;
+
+/// Why a request did not produce a result.
+#[derive(Debug, thiserror::Error)]
+pub enum ClientError {
+    /// The socket could not be connected.
+    #[error("cannot connect to {path}: {source}")]
+    Connect {
+        /// Socket path.
+        path: PathBuf,
+        /// OS error.
+        source: io::Error,
+    },
+    /// No reply within the timeout.
+    #[error("no reply from {path} within {after:?}")]
+    Timeout {
+        /// Socket path.
+        path: PathBuf,
+        /// The timeout that fired.
+        after: Duration,
+    },
+    /// Reading or writing the socket failed.
+    #[error("I/O error on {path}: {source}")]
+    Io {
+        /// Socket path.
+        path: PathBuf,
+        /// OS error.
+        source: io::Error,
+    },
+    /// The daemon closed the connection without a reply.
+    #[error("{path}: the daemon closed the connection")]
+    Closed {
+        /// Socket path.
+        path: PathBuf,
+    },
+    /// The reply was not a valid reply line.
+    #[error("{path}: bad reply: {message}")]
+    BadReply {
+        /// Socket path.
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
+    /// The daemon refused the request.
+    #[error("{kind}: {message}")]
+    Refused {
+        /// Error class.
+        kind: ErrorKind,
+        /// The daemon's reason.
+        message: String,
+    },
+}
+
+/// One connection to the control API.
+pub struct ApiClient {
+    path: PathBuf,
+    stream: BufReader<UnixStream>,
+    timeout: Duration,
+    next_id: u64,
+    line: Vec<u8>,
+}
+
+impl ApiClient {
+    /// Connects; `timeout` bounds every later write and reply read.
+    pub fn connect(path: impl AsRef<Path>, timeout: Duration) -> Result<Self, ClientError> {
+        let path = path.as_ref().to_path_buf();
+        let s = UnixStream::connect(&path).map_err(|source| ClientError::Connect {
+            path: path.clone(),
+            source,
+        })?;
+        let set = s
+            .set_read_timeout(Some(timeout))
+            .and_then(|()| s.set_write_timeout(Some(timeout)));
+        if let Err(source) = set {
+            return Err(ClientError::Io { path, source });
+        }
+        Ok(Self {
+            path,
+            stream: BufReader::new(s),
+            timeout,
+            next_id: 1,
+            line: Vec::new(),
+        })
+    }
+
+    /// The socket path.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// Sends `req` and returns its `result`; a refusal is [`ClientError::Refused`].
+    pub fn request(&mut self, req: &Request) -> Result<Value, ClientError> {
+        let reply = self.send(req)?;
+        match (reply.ok, reply.result, reply.error) {
+            (true, r, _) => Ok(r.unwrap_or(Value::Null)),
+            (false, _, Some(e)) => Err(ClientError::Refused {
+                kind: e.kind,
+                message: e.message,
+            }),
+            (false, _, None) => Err(self.bad("not ok, but no error".into())),
+        }
+    }
+
+    /// Sends `req` with a fresh `id` and returns the whole reply. A reply
+    /// with a null `id` is accepted (the daemon could not read ours).
+    pub fn send(&mut self, req: &Request) -> Result<Reply, ClientError> {
+        let id = self.next_id;
+        self.next_id += 1;
+        let mut line = req.to_line(Some(id));
+        line.push('\n');
+        self.send_raw(line.as_bytes())?;
+        let reply = self.read_reply()?;
+        match reply.id {
+            Some(got) if got != id => Err(self.bad(format!("id {got}, expected {id}"))),
+            _ => Ok(reply),
+        }
+    }
+
+    /// Writes raw bytes (tests: malformed requests).
+    pub fn send_raw(&mut self, bytes: &[u8]) -> Result<(), ClientError> {
+        self.stream
+            .get_mut()
+            .write_all(bytes)
+            .map_err(|e| self.io(e))
+    }
+
+    /// Reads one reply line.
+    pub fn read_reply(&mut self) -> Result<Reply, ClientError> {
+        let r = read_line_bounded(&mut self.stream, &mut self.line, MAX_REPLY_BYTES)
+            .map_err(|e| self.io(e))?;
+        match r {
+            LineRead::Line => serde_json::from_slice(&self.line)
+                .map_err(|e| self.bad(format!("{e}: {}", String::from_utf8_lossy(&self.line)))),
+            LineRead::Eof => Err(ClientError::Closed {
+                path: self.path.clone(),
+            }),
+            LineRead::TooLong => Err(self.bad(format!("longer than {MAX_REPLY_BYTES} bytes"))),
+        }
+    }
+
+    fn io(&self, source: io::Error) -> ClientError {
+        let path = self.path.clone();
+        match source.kind() {
+            io::ErrorKind::WouldBlock | io::ErrorKind::TimedOut => ClientError::Timeout {
+                path,
+                after: self.timeout,
+            },
+            io::ErrorKind::ConnectionReset | io::ErrorKind::BrokenPipe => {
+                ClientError::Closed { path }
+            }
+            _ => ClientError::Io { path, source },
+        }
+    }
+
+    fn bad(&self, message: String) -> ClientError {
+        ClientError::BadReply {
+            path: self.path.clone(),
+            message,
+        }
+    }
+}

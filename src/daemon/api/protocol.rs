@@ -1,0 +1,397 @@
+//! The wire format: one JSON object per line each way (`docs/api.md`).
+//!
+//! A request line is `{"id": <optional u64>, "cmd": "<name>", ...args}`; the
+//! `id` is an envelope field, checked here, and the rest must be exactly one
+//! [`Request`]. A reply echoes the `id` and carries either `result` or `error`.
+
+use std::io::{self, BufRead};
+
+use serde::{Deserialize, Serialize};
+use serde_json::{Map, Value};
+
+use super::BackendError;
+use crate::daemon::CommandError;
+
+/// One client request (without its `id`). Unknown fields are refused.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "cmd", rename_all = "snake_case", deny_unknown_fields)]
+pub enum Request {
+    /// Liveness check; never touches the loop.
+    Ping {},
+    /// The daemon's state ([`super::StatusView`]).
+    Status {},
+    /// Runtime statistics (loop timing, frame and error counters).
+    Stats {},
+    /// Start a grasp from idle, optionally overriding F_d [N] and D_pd [N·s].
+    Grasp {
+        /// F_d [N].
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        f_d: Option<f64>,
+        /// D_pd [N·s].
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        d_pd: Option<f64>,
+    },
+    /// Open the fingers, then idle.
+    Release {},
+    /// End the grasp and hold the fingers where they are.
+    Stop {},
+    /// Emergency stop: zero torque, latched until `clear`.
+    Estop {},
+    /// Clear a latched fault once its cause is gone.
+    Clear {},
+    /// Change the default F_d / D_pd (D_pd also applies to a running grasp).
+    SetGains {
+        /// F_d [N].
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        f_d: Option<f64>,
+        /// D_pd [N·s].
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        d_pd: Option<f64>,
+    },
+}
+
+impl Request {
+    /// The `cmd` name on the wire.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Request::Ping {} => "ping",
+            Request::Status {} => "status",
+            Request::Stats {} => "stats",
+            Request::Grasp { .. } => "grasp",
+            Request::Release {} => "release",
+            Request::Stop {} => "stop",
+            Request::Estop {} => "estop",
+            Request::Clear {} => "clear",
+            Request::SetGains { .. } => "set_gains",
+        }
+    }
+
+    /// The request line (without the newline) with `id` attached.
+    pub fn to_line(&self, id: Option<u64>) -> String {
+        let mut v = serde_json::to_value(self).expect("a Request always serializes");
+        if let (Some(id), Value::Object(m)) = (id, &mut v) {
+            m.insert("id".into(), id.into());
+        }
+        v.to_string()
+    }
+}
+
+/// Machine-readable error class of a reply.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ErrorKind {
+    /// Not JSON, not an object, not UTF-8, unknown `cmd`, unknown field or wrong type.
+    BadRequest,
+    /// The line exceeded `api.max_request_bytes`; the connection is closed.
+    TooLarge,
+    /// `api.max_clients` clients are connected; the connection is closed.
+    Busy,
+    /// Sensor and drive frames have not all arrived yet.
+    NotReady,
+    /// The command does not apply in the current state.
+    WrongState,
+    /// A parameter is outside its allowed range.
+    OutOfRange,
+    /// The controller could not start the grasp (e.g. no object in O-ToF range).
+    StartFailed,
+    /// `clear` refused: the fault's cause is still present.
+    FaultPersists,
+    /// The control loop did not answer in time.
+    Timeout,
+    /// The daemon is shutting down.
+    ShuttingDown,
+    /// A kind this client does not know (a newer daemon).
+    #[serde(other)]
+    Unknown,
+}
+
+impl ErrorKind {
+    /// The snake_case name on the wire.
+    pub fn name(self) -> &'static str {
+        match self {
+            ErrorKind::BadRequest => "bad_request",
+            ErrorKind::TooLarge => "too_large",
+            ErrorKind::Busy => "busy",
+            ErrorKind::NotReady => "not_ready",
+            ErrorKind::WrongState => "wrong_state",
+            ErrorKind::OutOfRange => "out_of_range",
+            ErrorKind::StartFailed => "start_failed",
+            ErrorKind::FaultPersists => "fault_persists",
+            ErrorKind::Timeout => "timeout",
+            ErrorKind::ShuttingDown => "shutting_down",
+            ErrorKind::Unknown => "unknown",
+        }
+    }
+}
+
+impl std::fmt::Display for ErrorKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl From<&CommandError> for ErrorKind {
+    fn from(e: &CommandError) -> Self {
+        match e {
+            CommandError::NotReady => ErrorKind::NotReady,
+            CommandError::WrongState { .. } => ErrorKind::WrongState,
+            CommandError::OutOfRange { .. } => ErrorKind::OutOfRange,
+            CommandError::Start(_) => ErrorKind::StartFailed,
+            CommandError::FaultPersists(_) => ErrorKind::FaultPersists,
+        }
+    }
+}
+
+impl From<&BackendError> for ErrorKind {
+    fn from(e: &BackendError) -> Self {
+        match e {
+            BackendError::Rejected(c) => c.into(),
+            BackendError::Timeout => ErrorKind::Timeout,
+            BackendError::ShuttingDown => ErrorKind::ShuttingDown,
+        }
+    }
+}
+
+/// The `error` object of a failed reply.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ErrorBody {
+    /// Class.
+    pub kind: ErrorKind,
+    /// Human-readable reason.
+    pub message: String,
+}
+
+/// One reply line: `ok` with `result`, or not `ok` with `error`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Reply {
+    /// The request's `id` (null if it had none or it could not be read).
+    #[serde(default)]
+    pub id: Option<u64>,
+    /// Whether the request succeeded.
+    pub ok: bool,
+    /// The result when `ok`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub result: Option<Value>,
+    /// The error when not `ok`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub error: Option<ErrorBody>,
+}
+
+impl Reply {
+    /// A success.
+    pub fn ok(id: Option<u64>, result: Value) -> Self {
+        Self {
+            id,
+            ok: true,
+            result: Some(result),
+            error: None,
+        }
+    }
+
+    /// A failure.
+    pub fn err(id: Option<u64>, kind: ErrorKind, message: impl Into<String>) -> Self {
+        Self {
+            id,
+            ok: false,
+            result: None,
+            error: Some(ErrorBody {
+                kind,
+                message: message.into(),
+            }),
+        }
+    }
+
+    /// The reply line, newline included.
+    pub fn to_line(&self) -> String {
+        let mut s = serde_json::to_string(self).expect("a Reply always serializes");
+        s.push('\n');
+        s
+    }
+}
+
+/// A request line that could not be turned into a [`Request`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct BadRequest {
+    /// The `id`, if it could be read.
+    pub id: Option<u64>,
+    /// What is wrong.
+    pub message: String,
+}
+
+/// Parses one request line (UTF-8 checked, trailing whitespace allowed).
+pub fn parse_request(line: &[u8]) -> Result<(Option<u64>, Request), BadRequest> {
+    let bad = |id, message: String| BadRequest { id, message };
+    let text = std::str::from_utf8(line).map_err(|e| {
+        bad(
+            None,
+            format!("request is not valid UTF-8 (at byte {})", e.valid_up_to()),
+        )
+    })?;
+    let value: Value =
+        serde_json::from_str(text).map_err(|e| bad(None, format!("invalid JSON: {e}")))?;
+    let Value::Object(mut map) = value else {
+        return Err(bad(None, "request must be a JSON object".into()));
+    };
+    let id = match map.remove("id") {
+        None | Some(Value::Null) => None,
+        Some(v) => Some(
+            v.as_u64()
+                .ok_or_else(|| bad(None, format!("`id` must be an unsigned integer, got {v}")))?,
+        ),
+    };
+    if !map.contains_key("cmd") {
+        return Err(bad(id, "missing field `cmd`".into()));
+    }
+    let req = Request::deserialize(Value::Object(map))
+        .map_err(|e| bad(id, format!("bad request: {e}")))?;
+    Ok((id, req))
+}
+
+/// The `result` of commands that change state: they take effect at the next
+/// tick, so the reply only confirms acceptance.
+pub fn accepted() -> Value {
+    Value::Object(Map::new())
+}
+
+/// Outcome of [`read_line_bounded`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LineRead {
+    /// A complete line is in the buffer (newline stripped).
+    Line,
+    /// The peer closed; any unterminated partial line was discarded.
+    Eof,
+    /// More than `max` bytes before a newline; the rest was not read.
+    TooLong,
+}
+
+/// Reads one `\n`-terminated line into `buf` (cleared first), never holding
+/// more than `max` bytes plus one read chunk.
+pub fn read_line_bounded(
+    r: &mut impl BufRead,
+    buf: &mut Vec<u8>,
+    max: usize,
+) -> io::Result<LineRead> {
+    buf.clear();
+    loop {
+        let chunk = match r.fill_buf() {
+            Ok(c) => c,
+            Err(e) if e.kind() == io::ErrorKind::Interrupted => continue,
+            Err(e) => return Err(e),
+        };
+        if chunk.is_empty() {
+            return Ok(LineRead::Eof);
+        }
+        let (take, done) = match chunk.iter().position(|&b| b == b'\n') {
+            Some(i) => (i, true),
+            None => (chunk.len(), false),
+        };
+        if buf.len() + take > max {
+            return Ok(LineRead::TooLong);
+        }
+        buf.extend_from_slice(&chunk[..take]);
+        r.consume(take + usize::from(done));
+        if done {
+            if buf.last() == Some(&b'\r') {
+                buf.pop();
+            }
+            return Ok(LineRead::Line);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn kind_of(line: &str) -> String {
+        parse_request(line.as_bytes()).unwrap_err().message
+    }
+
+    #[test]
+    fn parses_commands_with_and_without_id() {
+        assert_eq!(
+            parse_request(br#"{"cmd":"ping"}"#).unwrap(),
+            (None, Request::Ping {})
+        );
+        assert_eq!(
+            parse_request(br#"{"id":7,"cmd":"grasp","f_d":2.5}"#).unwrap(),
+            (
+                Some(7),
+                Request::Grasp {
+                    f_d: Some(2.5),
+                    d_pd: None
+                }
+            )
+        );
+        assert_eq!(
+            parse_request(br#"{"cmd":"set_gains","d_pd":900}"#)
+                .unwrap()
+                .1,
+            Request::SetGains {
+                f_d: None,
+                d_pd: Some(900.0)
+            }
+        );
+    }
+
+    #[test]
+    fn names_the_problem() {
+        assert!(kind_of(r#"{"cmd":"fly"}"#).contains("unknown variant `fly`"));
+        assert!(kind_of(r#"{"cmd":"ping","x":1}"#).contains("unknown field `x`"));
+        assert!(kind_of(r#"{"cmd":"grasp","f_d":"a"}"#).contains("invalid type"));
+        assert!(kind_of(r#"{"id":1}"#).contains("missing field `cmd`"));
+        assert!(kind_of(r#"{"id":-1,"cmd":"ping"}"#).contains("`id`"));
+        assert!(kind_of("[1]").contains("object"));
+        assert!(kind_of("{").contains("invalid JSON"));
+        assert!(parse_request(b"{\"cmd\":\"p\xffng\"}")
+            .unwrap_err()
+            .message
+            .contains("UTF-8"));
+        assert_eq!(
+            parse_request(br#"{"id":3,"cmd":"fly"}"#).unwrap_err().id,
+            Some(3)
+        );
+    }
+
+    #[test]
+    fn request_round_trips_through_its_line() {
+        for r in [
+            Request::Ping {},
+            Request::Estop {},
+            Request::Grasp {
+                f_d: Some(1.0),
+                d_pd: None,
+            },
+        ] {
+            assert_eq!(
+                parse_request(r.to_line(Some(9)).as_bytes()).unwrap(),
+                (Some(9), r)
+            );
+        }
+    }
+
+    #[test]
+    fn bounded_reader_splits_limits_and_discards_partial() {
+        let mut r = io::BufReader::with_capacity(4, &b"ab\r\n\nabcdef\nxy"[..]);
+        let mut buf = Vec::new();
+        assert_eq!(
+            read_line_bounded(&mut r, &mut buf, 5).unwrap(),
+            LineRead::Line
+        );
+        assert_eq!(buf, b"ab");
+        assert_eq!(
+            read_line_bounded(&mut r, &mut buf, 5).unwrap(),
+            LineRead::Line
+        );
+        assert!(buf.is_empty());
+        assert_eq!(
+            read_line_bounded(&mut r, &mut buf, 5).unwrap(),
+            LineRead::TooLong
+        );
+        let mut r = io::BufReader::new(&b"xy"[..]);
+        assert_eq!(
+            read_line_bounded(&mut r, &mut buf, 5).unwrap(),
+            LineRead::Eof
+        );
+    }
+}
