@@ -1,1 +1,479 @@
-fn main() {}
+//! `proxgripctl`: command-line client of the proxgripd control API
+//! (`docs/api.md`). Thin: every daemon command is one request on the socket.
+//!
+//! Exit codes: 0 ok; 1 the daemon refused (or a waited-for grasp did not
+//! reach holding); 2 usage or configuration error; 3 cannot talk to the daemon.
+
+use std::io::{self, BufRead, BufReader, IsTerminal, Write};
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::time::{Duration, Instant};
+
+use clap::{Parser, Subcommand};
+use proxgrip::can::CanConfig;
+use proxgrip::config::{ApiConfig, Config};
+use proxgrip::daemon::api::{ApiClient, ClientError, Request};
+use serde_json::Value;
+
+// SHIM (for the lead): `proxgrip::can::candump::decode_log` lives on branch
+// `can` and is not in this tree yet. Once it is merged, delete this module
+// and write `use proxgrip::can::candump;` instead; the call site is unchanged.
+mod candump {
+    use proxgrip::can::CanConfig;
+    use std::io::{self, BufRead, Write};
+
+    /// Stand-in with the signature of `proxgrip::can::candump::decode_log`.
+    pub fn decode_log(_r: impl BufRead, _w: impl Write, _cfg: &CanConfig) -> io::Result<()> {
+        Err(io::Error::new(
+            io::ErrorKind::Unsupported,
+            "candump decoding is not in this build (proxgrip::can::candump is missing)",
+        ))
+    }
+}
+
+/// Control client for proxgripd.
+#[derive(Debug, Parser)]
+#[command(name = "proxgripctl", version)]
+struct Cli {
+    /// Control socket [default: [api].socket of --config, else /run/proxgrip/proxgripd.sock].
+    #[arg(long, global = true, value_name = "PATH")]
+    socket: Option<PathBuf>,
+    /// Daemon configuration: socket path, and CAN IDs for `decode`.
+    #[arg(long, global = true, value_name = "FILE")]
+    config: Option<PathBuf>,
+    /// Reply timeout [s].
+    #[arg(long, global = true, default_value_t = 5.0, value_parser = positive)]
+    timeout: f64,
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Debug, Subcommand)]
+enum Cmd {
+    /// State, fault, finger signals, grasp outcome and counters.
+    Status {
+        /// Print the raw JSON result.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Start a grasp (from idle).
+    Grasp {
+        /// Desired grasp force F_d [N].
+        #[arg(long)]
+        f_d: Option<f64>,
+        /// Deformation suppression gain D_pd [N·s].
+        #[arg(long)]
+        d_pd: Option<f64>,
+        /// Wait until holding or fault and print the outcome.
+        #[arg(long)]
+        wait: bool,
+        /// Give up waiting after this long [s].
+        #[arg(long, default_value_t = 15.0, value_parser = positive)]
+        wait_timeout: f64,
+    },
+    /// Open the fingers, then idle.
+    Release,
+    /// End the grasp and hold the fingers where they are.
+    Stop,
+    /// Emergency stop (zero torque, latched until `clear`).
+    Estop,
+    /// Clear a latched fault.
+    Clear,
+    /// Change the default F_d / D_pd.
+    SetGains {
+        /// F_d [N].
+        #[arg(long)]
+        f_d: Option<f64>,
+        /// D_pd [N·s].
+        #[arg(long)]
+        d_pd: Option<f64>,
+    },
+    /// Loop timing and frame/error counters.
+    Stats {
+        /// Print the raw JSON result.
+        #[arg(long)]
+        json: bool,
+    },
+    /// One live status line at a fixed rate.
+    Watch {
+        /// Rate [Hz].
+        #[arg(long, default_value_t = 10.0, value_parser = positive)]
+        hz: f64,
+        /// Stop after this many lines.
+        #[arg(long)]
+        count: Option<u64>,
+    },
+    /// Validate a configuration file (no daemon needed).
+    CheckConfig {
+        /// TOML file.
+        file: PathBuf,
+    },
+    /// Decode a `candump -l` log (stdin if no FILE).
+    Decode {
+        /// Log file.
+        file: Option<PathBuf>,
+    },
+}
+
+fn positive(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if v.is_finite() && v > 0.0 => Ok(v),
+        _ => Err(format!("`{s}` is not a positive number")),
+    }
+}
+
+/// How a run failed; each maps to an exit code.
+enum Failure {
+    /// 1: the daemon refused, or the grasp did not succeed.
+    Refused(String),
+    /// 2: usage or configuration.
+    Usage(String),
+    /// 3: cannot talk to the daemon.
+    Comm(String),
+}
+
+impl From<ClientError> for Failure {
+    fn from(e: ClientError) -> Self {
+        match &e {
+            ClientError::Refused { kind, message } => {
+                Failure::Refused(format!("refused ({kind}): {message}"))
+            }
+            ClientError::Connect { path, source } => {
+                let hint = match source.kind() {
+                    io::ErrorKind::NotFound => "no socket there: is proxgripd running?",
+                    io::ErrorKind::PermissionDenied => {
+                        "permission denied: is your user in the socket's group? (ls -l the socket)"
+                    }
+                    io::ErrorKind::ConnectionRefused => {
+                        "nobody is listening (stale socket): is proxgripd running?"
+                    }
+                    _ => "is proxgripd running? check the socket path, permissions and group",
+                };
+                Failure::Comm(format!("{e}\nhint: {hint} (socket {})", path.display()))
+            }
+            _ => Failure::Comm(e.to_string()),
+        }
+    }
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match run(&cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(f) => {
+            let (code, msg) = match f {
+                Failure::Refused(m) => (1, m),
+                Failure::Usage(m) => (2, m),
+                Failure::Comm(m) => (3, m),
+            };
+            eprintln!("proxgripctl: {msg}");
+            ExitCode::from(code)
+        }
+    }
+}
+
+fn load_config(path: &Path) -> Result<Config, Failure> {
+    Config::from_file(path).map_err(|e| Failure::Usage(e.to_string()))
+}
+
+fn socket_path(cli: &Cli) -> Result<PathBuf, Failure> {
+    Ok(match (&cli.socket, &cli.config) {
+        (Some(s), _) => s.clone(),
+        (None, Some(c)) => load_config(c)?.api.socket,
+        (None, None) => ApiConfig::default().socket,
+    })
+}
+
+fn connect(cli: &Cli) -> Result<ApiClient, Failure> {
+    let path = socket_path(cli)?;
+    Ok(ApiClient::connect(
+        path,
+        Duration::from_secs_f64(cli.timeout),
+    )?)
+}
+
+fn run(cli: &Cli) -> Result<(), Failure> {
+    let simple = |req: Request| -> Result<(), Failure> {
+        connect(cli)?.request(&req)?;
+        println!("ok: {} accepted", req.name());
+        Ok(())
+    };
+    match &cli.cmd {
+        Cmd::CheckConfig { file } => {
+            load_config(file)?;
+            println!("OK: {}", file.display());
+            Ok(())
+        }
+        Cmd::Decode { file } => decode(cli, file.as_deref()),
+        Cmd::Status { json } => {
+            let v = connect(cli)?.request(&Request::Status {})?;
+            if *json {
+                println!("{v}");
+            } else {
+                print_status(&v);
+            }
+            Ok(())
+        }
+        Cmd::Stats { json } => {
+            let v = connect(cli)?.request(&Request::Stats {})?;
+            if *json {
+                println!("{v}");
+            } else {
+                print_tree(&v, 0);
+            }
+            Ok(())
+        }
+        Cmd::Grasp {
+            f_d,
+            d_pd,
+            wait,
+            wait_timeout,
+        } => {
+            let req = Request::Grasp {
+                f_d: *f_d,
+                d_pd: *d_pd,
+            };
+            if !*wait {
+                return simple(req);
+            }
+            grasp_wait(&mut connect(cli)?, req, *wait_timeout)
+        }
+        Cmd::Release => simple(Request::Release {}),
+        Cmd::Stop => simple(Request::Stop {}),
+        Cmd::Estop => simple(Request::Estop {}),
+        Cmd::Clear => simple(Request::Clear {}),
+        Cmd::SetGains { f_d, d_pd } => simple(Request::SetGains {
+            f_d: *f_d,
+            d_pd: *d_pd,
+        }),
+        Cmd::Watch { hz, count } => watch(&mut connect(cli)?, *hz, *count),
+    }
+}
+
+fn decode(cli: &Cli, file: Option<&Path>) -> Result<(), Failure> {
+    let can = match &cli.config {
+        Some(c) => load_config(c)?.can,
+        None => CanConfig::default(),
+    };
+    let reader: Box<dyn BufRead> = match file {
+        Some(f) => {
+            Box::new(BufReader::new(std::fs::File::open(f).map_err(|e| {
+                Failure::Usage(format!("cannot open {}: {e}", f.display()))
+            })?))
+        }
+        None => Box::new(io::stdin().lock()),
+    };
+    let out = io::stdout().lock();
+    candump::decode_log(reader, out, &can).map_err(|e| Failure::Usage(format!("decode: {e}")))?;
+    Ok(())
+}
+
+fn num(v: &Value, key: &str) -> f64 {
+    v[key].as_f64().unwrap_or(f64::NAN)
+}
+
+fn pair(v: &Value, key: &str, scale: f64, prec: usize) -> String {
+    let a = |i: usize| v[key][i].as_f64().unwrap_or(f64::NAN) * scale;
+    format!("{:+10.prec$} {:+10.prec$}", a(0), a(1))
+}
+
+fn fault_text(f: &Value) -> String {
+    if f.is_null() {
+        return "none".into();
+    }
+    let finger = match f["finger"].as_u64() {
+        Some(j) => format!(", finger {j}"),
+        None => String::new(),
+    };
+    format!(
+        "{} (code {}{finger}, at {:.3} s)",
+        f["code"].as_str().unwrap_or("?"),
+        f["code_number"],
+        num(f, "at_ns") * 1e-9
+    )
+}
+
+fn grasp_text(g: &Value) -> String {
+    let secs = |k: &str| match g[k].as_f64() {
+        Some(t) => format!("{t:.3} s"),
+        None => "-".into(),
+    };
+    format!(
+        "contact {}, holding {}, K_i {:.1} N/m (init {:.1}), force {:.3} N, sinkage {:.3} mm, width {:.2} mm",
+        secs("contact_s"),
+        secs("holding_s"),
+        num(g, "k_i"),
+        num(g, "k_i_init"),
+        num(g, "force"),
+        num(g, "sinkage") * 1e3,
+        num(g, "width") * 1e3,
+    )
+}
+
+fn print_status(v: &Value) {
+    let c = &v["counters"];
+    println!(
+        "state      {} ({}, bus {}, t {:.3} s)",
+        v["state"].as_str().unwrap_or("?"),
+        if v["ready"] == true {
+            "ready"
+        } else {
+            "not ready"
+        },
+        v["bus"].as_str().unwrap_or("?"),
+        num(v, "t_ns") * 1e-9
+    );
+    println!("fault      {}", fault_text(&v["fault"]));
+    println!(
+        "gains      F_d {:.3} N, D_pd {:.1} N·s",
+        num(&v["gains"], "f_d"),
+        num(&v["gains"], "d_pd")
+    );
+    println!("x [mm]     {}", pair(v, "x", 1e3, 3));
+    println!("v [mm/s]   {}", pair(v, "v", 1e3, 3));
+    println!("l [mm]     {}", pair(v, "l", 1e3, 3));
+    println!("xi         {}", pair(v, "xi", 1.0, 6));
+    println!("u [N]      {}", pair(v, "u", 1.0, 3));
+    println!(
+        "control    K_i {:.1} N/m, D_i {:.2} N·s/m, f_pd {:.3} N, gate {}",
+        num(v, "k_i"),
+        num(v, "d_i"),
+        num(v, "f_pd"),
+        if v["gate"] == true { "on" } else { "off" }
+    );
+    match &v["grasp"] {
+        Value::Null => println!("grasp      none"),
+        g => println!("grasp      {}", grasp_text(g)),
+    }
+    let d = &c["decode"];
+    println!(
+        "counters   ticks {}, rx {}, decoded {}, bad {}, lost {}, foreign master {}, clamped {}, resyncs {}",
+        c["ticks"], c["rx_frames"], d["ok"], c["bad_frames"], c["lost_frames"],
+        c["foreign_master"], c["force_clamped"], c["clock_resyncs"]
+    );
+    println!(
+        "commands   ok {}, rejected {}, grasps {}",
+        c["commands_ok"], c["commands_rejected"], c["grasps"]
+    );
+    let faults: Vec<String> = c["faults"]
+        .as_object()
+        .into_iter()
+        .flatten()
+        .filter(|(_, n)| n.as_u64().unwrap_or(0) > 0)
+        .map(|(k, n)| format!("{k} {n}"))
+        .collect();
+    println!(
+        "faults     {}",
+        if faults.is_empty() {
+            "none".into()
+        } else {
+            faults.join(", ")
+        }
+    );
+}
+
+/// Prints any JSON value as an indented `key: value` tree; scalar arrays inline.
+fn print_tree(v: &Value, depth: usize) {
+    let pad = "  ".repeat(depth);
+    match v {
+        Value::Object(m) => {
+            for (k, x) in m {
+                match x {
+                    Value::Object(_) => {
+                        println!("{pad}{k}:");
+                        print_tree(x, depth + 1);
+                    }
+                    Value::Array(a) if a.iter().any(|e| e.is_object() || e.is_array()) => {
+                        println!("{pad}{k}:");
+                        print_tree(x, depth + 1);
+                    }
+                    _ => println!("{pad}{k}: {}", scalar(x)),
+                }
+            }
+        }
+        Value::Array(a) if a.iter().any(|e| e.is_object() || e.is_array()) => {
+            for (i, x) in a.iter().enumerate() {
+                println!("{pad}[{i}]");
+                print_tree(x, depth + 1);
+            }
+        }
+        x => println!("{pad}{}", scalar(x)),
+    }
+}
+
+fn scalar(v: &Value) -> String {
+    match v {
+        Value::String(s) => s.clone(),
+        Value::Array(a) => a.iter().map(scalar).collect::<Vec<_>>().join(" "),
+        x => x.to_string(),
+    }
+}
+
+fn grasp_wait(c: &mut ApiClient, req: Request, timeout_s: f64) -> Result<(), Failure> {
+    let before = c.request(&Request::Status {})?["counters"]["grasps"]
+        .as_u64()
+        .unwrap_or(0);
+    c.request(&req)?;
+    let deadline = Instant::now() + Duration::from_secs_f64(timeout_s);
+    loop {
+        let v = c.request(&Request::Status {})?;
+        let state = v["state"].as_str().unwrap_or("?");
+        // The published snapshot may lag the command: wait until it shows this grasp.
+        let started = v["counters"]["grasps"].as_u64().unwrap_or(0) > before;
+        match state {
+            "holding" if started => {
+                println!("holding: {}", grasp_text(&v["grasp"]));
+                return Ok(());
+            }
+            "fault" => {
+                return Err(Failure::Refused(format!(
+                    "grasp ended in fault: {}",
+                    fault_text(&v["fault"])
+                )))
+            }
+            "idle" | "releasing" if started => {
+                return Err(Failure::Refused(format!("grasp ended in state {state}")))
+            }
+            _ => {}
+        }
+        if Instant::now() >= deadline {
+            return Err(Failure::Refused(format!(
+                "timeout: still {state} after {timeout_s} s"
+            )));
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+fn watch(c: &mut ApiClient, hz: f64, count: Option<u64>) -> Result<(), Failure> {
+    let period = Duration::from_secs_f64(1.0 / hz);
+    let tty = io::stdout().is_terminal();
+    let mut out = io::stdout().lock();
+    let mut next = Instant::now();
+    let mut n = 0;
+    while count.is_none_or(|max| n < max) {
+        let v = c.request(&Request::Status {})?;
+        let line = format!(
+            "t {:10.3} s  {:<11} x [mm] {}  u [N] {}  K_i {:8.1}  fault {}",
+            num(&v, "t_ns") * 1e-9,
+            v["state"].as_str().unwrap_or("?"),
+            pair(&v, "x", 1e3, 3),
+            pair(&v, "u", 1.0, 3),
+            num(&v, "k_i"),
+            v["fault"]["code"].as_str().unwrap_or("none"),
+        );
+        let _ = if tty {
+            write!(out, "\r\x1b[2K{line}")
+        } else {
+            writeln!(out, "{line}")
+        };
+        let _ = out.flush();
+        n += 1;
+        next += period;
+        std::thread::sleep(next.saturating_duration_since(Instant::now()));
+    }
+    if tty {
+        let _ = writeln!(out);
+    }
+    Ok(())
+}
