@@ -320,6 +320,8 @@ pub struct SafetyConfig {
     pub e2e_window_ms: f64,
     /// |ẋ_j| below this counts as at rest [m/s] (contact → holding).
     pub settle_velocity: f64,
+    /// |K̇_i| below this counts as adapted [N/(m·s)] (contact → holding).
+    pub settle_k_i_rate: f64,
     /// Time at rest before the grasp counts as holding [ms].
     pub settle_time_ms: f64,
     /// Largest F_d a client may request [N].
@@ -343,6 +345,7 @@ impl Default for SafetyConfig {
             e2e_error_threshold: 5,
             e2e_window_ms: 100.0,
             settle_velocity: 0.001,
+            settle_k_i_rate: 0.5,
             settle_time_ms: 100.0,
             f_d_max: 20.0,
             d_pd_max: 5000.0,
@@ -644,6 +647,7 @@ impl Config {
         }
         c.num("safety.settle_velocity", f.settle_velocity, Positive);
         c.num("safety.settle_time_ms", f.settle_time_ms, NonNegative);
+        c.num("safety.settle_k_i_rate", f.settle_k_i_rate, Positive);
         c.num("safety.f_d_max", f.f_d_max, Positive);
         c.num("safety.d_pd_max", f.d_pd_max, NonNegative);
         c.num("safety.hold_kp", f.hold_kp, NonNegative);

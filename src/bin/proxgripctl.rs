@@ -4,6 +4,7 @@
 //! Exit codes: 0 ok; 1 the daemon refused (or a waited-for grasp did not
 //! reach holding); 2 usage or configuration error; 3 cannot talk to the daemon.
 
+use proxgrip::can::candump;
 use std::io::{self, BufRead, BufReader, IsTerminal, Write};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -14,22 +15,6 @@ use proxgrip::can::CanConfig;
 use proxgrip::config::{ApiConfig, Config};
 use proxgrip::daemon::api::{ApiClient, ClientError, Request};
 use serde_json::Value;
-
-// SHIM (for the lead): `proxgrip::can::candump::decode_log` lives on branch
-// `can` and is not in this tree yet. Once it is merged, delete this module
-// and write `use proxgrip::can::candump;` instead; the call site is unchanged.
-mod candump {
-    use proxgrip::can::CanConfig;
-    use std::io::{self, BufRead, Write};
-
-    /// Stand-in with the signature of `proxgrip::can::candump::decode_log`.
-    pub fn decode_log(_r: impl BufRead, _w: impl Write, _cfg: &CanConfig) -> io::Result<()> {
-        Err(io::Error::new(
-            io::ErrorKind::Unsupported,
-            "candump decoding is not in this build (proxgrip::can::candump is missing)",
-        ))
-    }
-}
 
 /// Control client for proxgripd.
 #[derive(Debug, Parser)]

@@ -5,6 +5,7 @@ use clap::Parser;
 use proxgrip::can::codec::DaemonState;
 use proxgrip::can::{ringbus, SocketCanTransport};
 use proxgrip::config::Config;
+use proxgrip::daemon::api::{ApiServer, Backend};
 use proxgrip::daemon::runtime::{Daemon, LiveSnapshot, StartOptions, SubmitError};
 use proxgrip::daemon::Command;
 use proxgrip::sim::{output, realtime, run_grasp};
@@ -41,6 +42,9 @@ struct Cli {
     /// Validate a configuration file and exit (0 valid, 2 invalid).
     #[arg(long, value_name = "FILE")]
     check_config: Option<PathBuf>,
+    /// Do not open the control socket.
+    #[arg(long)]
+    no_api: bool,
     /// Log filter (tracing EnvFilter syntax), e.g. `info` or `proxgrip=debug`.
     #[arg(long, default_value = "info")]
     log: String,
@@ -278,10 +282,22 @@ fn serve(cli: &Cli, cfg: &Config) -> Result<(), Box<dyn std::error::Error>> {
         tracing::info!(iface = %cfg.can.interface, base_id = cfg.can.base_id, "CAN open");
         Daemon::start(cfg, t, opts)?
     };
+    let server = if cli.no_api {
+        None
+    } else {
+        let backend: Arc<dyn Backend> = daemon.control();
+        let mut s = ApiServer::bind(&cfg.api, backend)?;
+        s.serve()?;
+        tracing::info!(socket = %s.path().display(), "control API listening");
+        Some(s)
+    };
     while !stop.load(Ordering::Relaxed) && daemon.is_running() {
         std::thread::sleep(Duration::from_millis(50));
     }
     let running = daemon.is_running();
+    if let Some(s) = server {
+        s.shutdown();
+    }
     let down = daemon.shutdown()?;
     if let Some(s) = sim {
         s.handle.request_stop();

@@ -781,7 +781,8 @@ impl Core {
                 self.state = DaemonState::Contact;
             }
             DaemonState::Contact => {
-                let still = s.v.iter().all(|v| v.abs() < self.safety.settle_velocity);
+                let still = s.v.iter().all(|v| v.abs() < self.safety.settle_velocity)
+                    && c.k_i_dot.abs() < self.safety.settle_k_i_rate;
                 match (still, self.settle_since_ns) {
                     (false, _) => self.settle_since_ns = None,
                     (true, None) => self.settle_since_ns = Some(now_ns),

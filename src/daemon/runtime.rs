@@ -244,6 +244,8 @@ impl TestEnds {
 pub struct ControlHandle {
     link: Mutex<(Producer<Request>, Consumer<Reply>, u64)>,
     latest: Mutex<Option<LiveSnapshot>>,
+    initial: Snapshot,
+    applied: rt::RtApplied,
     stats: Arc<StatsCell>,
     telem_dropped: Arc<AtomicU64>,
     stopping: Arc<AtomicBool>,
@@ -297,6 +299,56 @@ impl ControlHandle {
     /// Time since start.
     pub fn uptime(&self) -> Duration {
         self.started.elapsed()
+    }
+
+    /// Loop timing, frame and error counters as JSON (the API's `stats`).
+    pub fn stats_json(&self) -> serde_json::Value {
+        let s = self.loop_stats();
+        let hist = |h: &rt::Histogram| {
+            let m = h.summary();
+            let us = |v: u64| v as f64 / 1e3;
+            serde_json::json!({
+                "count": m.count, "min_us": us(m.min), "mean_us": us(m.mean), "p50_us": us(m.p50),
+                "p99_us": us(m.p99), "p999_us": us(m.p999), "max_us": us(m.max), "overflow": m.overflow,
+            })
+        };
+        let live = self.snapshot();
+        let t = live.map(|l| l.transport).unwrap_or_default();
+        serde_json::json!({
+            "uptime_s": self.uptime().as_secs_f64(),
+            "loop": {
+                "ticks": s.ticks, "overruns": s.overruns, "skipped_periods": s.skipped_periods,
+                "wakeup_latency": hist(&s.latency), "tick_compute": hist(&s.compute),
+                "fifo_priority": self.applied.fifo_priority, "cpu": self.applied.cpu,
+                "memory_locked": self.applied.memory_locked,
+            },
+            "transport": {
+                "tx": t.tx, "rx": t.rx, "tx_dropped_backpressure": t.tx_dropped_backpressure,
+                "tx_dropped_bus_off": t.tx_dropped_bus_off, "error_frames": t.error_frames,
+                "rx_overflow": t.rx_overflow, "rx_errors": live.map_or(0, |l| l.rx_errors),
+            },
+            "telemetry_dropped": self.telemetry_dropped(),
+        })
+    }
+}
+
+impl super::api::Backend for ControlHandle {
+    fn command(&self, cmd: Command) -> Result<(), super::api::BackendError> {
+        use super::api::BackendError;
+        self.submit(cmd, Duration::from_millis(500))
+            .map_err(|e| match e {
+                SubmitError::Rejected(c) => BackendError::Rejected(c),
+                SubmitError::Timeout(_) => BackendError::Timeout,
+                SubmitError::ShuttingDown => BackendError::ShuttingDown,
+            })
+    }
+
+    fn snapshot(&self) -> Snapshot {
+        ControlHandle::snapshot(self).map_or(self.initial, |l| l.core)
+    }
+
+    fn stats(&self) -> serde_json::Value {
+        self.stats_json()
     }
 }
 
@@ -512,6 +564,8 @@ impl Daemon {
         let control = Arc::new(ControlHandle {
             link: Mutex::new((outer.cmd_tx, outer.reply_rx, 0)),
             latest: Mutex::new(None),
+            initial: Core::new(cfg).snapshot(),
+            applied: loop_handle.applied(),
             stats: loop_handle.stats_cell(),
             telem_dropped: dropped,
             stopping: stop.clone(),
