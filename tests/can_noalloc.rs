@@ -3,34 +3,18 @@
 
 use proxgrip::can::codec::{DriveStatus, MotorFeedback};
 use proxgrip::can::{Codec, DecodeStats, E2eMonitor, Finger, Message};
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicUsize, Ordering};
+use proxgrip::rt::alloc_count::{self, CountingAllocator};
 
-struct Counting;
-static ALLOCS: AtomicUsize = AtomicUsize::new(0);
-
-// SAFETY: forwards to the system allocator unchanged; only counts calls.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
-        // SAFETY: same contract as our caller's.
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        // SAFETY: `ptr` came from `System.alloc` above with this layout.
-        unsafe { System.dealloc(ptr, layout) }
-    }
-}
-
+// Per-thread counting: the test harness's own threads cannot disturb it.
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: CountingAllocator = CountingAllocator;
 
 #[test]
 fn encode_decode_do_not_allocate() {
     let codec = Codec::new(0x100, 2);
     let mut e2e = E2eMonitor::new();
     let mut stats = DecodeStats::default();
-    let before = ALLOCS.load(Ordering::Relaxed);
+    alloc_count::start();
     for i in 0..10_000u32 {
         let msg = Message::MotorFeedback(
             Finger::Left,
@@ -49,7 +33,7 @@ fn encode_decode_do_not_allocate() {
         let r = codec.decode_checked(&frame, &mut e2e);
         stats.record(&r);
     }
-    let after = ALLOCS.load(Ordering::Relaxed);
-    assert_eq!(after - before, 0, "hot path allocated");
+    let n = alloc_count::stop();
+    assert_eq!(n.allocs, 0, "hot path allocated {n:?}");
     assert!(stats.ok > 9_000 && stats.checksum > 0 && stats.lost > 0);
 }
