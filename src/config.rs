@@ -388,7 +388,8 @@ impl Default for ApiConfig {
 pub struct TelemetryConfig {
     /// CSV file of every tick's state (none: not recorded).
     pub csv: Option<PathBuf>,
-    /// Records the lock-free ring holds between loop and writer.
+    /// Records the lock-free ring holds between loop and writer (4096 = 4 s
+    /// at 1 kHz; the memory is locked, ~1.3 MB).
     pub ring_capacity: usize,
 }
 
@@ -396,7 +397,7 @@ impl Default for TelemetryConfig {
     fn default() -> Self {
         Self {
             csv: None,
-            ring_capacity: 16384,
+            ring_capacity: 4096,
         }
     }
 }

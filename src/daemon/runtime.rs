@@ -32,6 +32,9 @@ pub const MAX_RX_PER_TICK: usize = 64;
 /// Snapshots are published every this many ticks (100 Hz at 1 kHz).
 pub const SNAPSHOT_EVERY: u64 = 10;
 const COMMAND_RING: usize = 16;
+/// Stack of the non-RT service threads (housekeeping, API). `mlockall`
+/// (MCL_FUTURE) makes every mapped stack resident, so they are kept small.
+pub const SERVICE_STACK: usize = 256 << 10;
 const SNAPSHOT_RING: usize = 64;
 
 /// Why the daemon could not start.
@@ -583,6 +586,7 @@ impl Daemon {
         };
         let housekeeping = std::thread::Builder::new()
             .name("proxgrip-hk".into())
+            .stack_size(SERVICE_STACK)
             .spawn(move || hk.run())
             .map_err(RuntimeError::Spawn)?;
         let applied = loop_handle.applied();

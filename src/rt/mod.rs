@@ -40,6 +40,8 @@ pub use clock::{now_ns, sleep_until_ns, Deadline};
 pub use config::{RtConfig, RtConfigError};
 pub use error::RtError;
 pub use hist::{Histogram, Summary};
-pub use runner::{spawn, Heartbeat, LoopControl, LoopHandle, LoopReport, Stopper, TickInfo};
+pub use runner::{
+    spawn, spawn_named, Heartbeat, LoopControl, LoopHandle, LoopReport, Stopper, TickInfo,
+};
 pub use sched::{apply_current_thread, realtime_permission, RtApplied, RtPermission};
 pub use stats::{LoopStats, StatsCell};

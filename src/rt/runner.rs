@@ -161,6 +161,15 @@ pub fn spawn<F>(cfg: &RtConfig, tick: F) -> Result<LoopHandle, RtError>
 where
     F: FnMut(TickInfo) -> LoopControl + Send + 'static,
 {
+    spawn_named(THREAD_NAME, cfg, tick)
+}
+
+/// [`spawn`] with another thread name (at most 15 bytes show in `/proc`), for
+/// a second loop in the same process such as the simulated gripper.
+pub fn spawn_named<F>(name: &str, cfg: &RtConfig, tick: F) -> Result<LoopHandle, RtError>
+where
+    F: FnMut(TickInfo) -> LoopControl + Send + 'static,
+{
     cfg.validate()?;
     let cfg = *cfg;
     let stop = Stopper(Arc::new(AtomicBool::new(false)));
@@ -170,7 +179,7 @@ where
     let thread = {
         let (stop, heartbeat, stats) = (stop.clone(), heartbeat.clone(), stats.clone());
         std::thread::Builder::new()
-            .name(THREAD_NAME.into())
+            .name(name.into())
             .stack_size(cfg.prefault_stack_bytes + STACK_MARGIN)
             .spawn(move || {
                 let applied = match apply_current_thread(&cfg) {

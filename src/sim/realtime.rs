@@ -36,7 +36,7 @@ where
     };
     let gripper = Arc::new(Mutex::new(SimGripper::new(cfg)));
     let g = gripper.clone();
-    let handle = rt::spawn(&rtc, move |t| {
+    let handle = rt::spawn_named("proxgrip-sim", &rtc, move |t| {
         let mut s = g.lock().unwrap_or_else(|p| p.into_inner());
         for _ in 0..MAX_RX {
             match transport.try_recv() {

@@ -201,6 +201,7 @@ impl ApiServer {
         let shared = Arc::clone(&self.shared);
         let h = std::thread::Builder::new()
             .name("proxgrip-api".into())
+            .stack_size(crate::daemon::runtime::SERVICE_STACK)
             .spawn(move || shared.accept_loop(listener))
             .map_err(ApiError::Spawn)?;
         self.accept = Some(h);
@@ -345,6 +346,7 @@ impl Shared {
         let me = Arc::clone(self);
         let spawned = std::thread::Builder::new()
             .name(format!("proxgrip-api-{id}"))
+            .stack_size(crate::daemon::runtime::SERVICE_STACK)
             .spawn(move || me.client(id, stream));
         match spawned {
             Ok(h) => {
