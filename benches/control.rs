@@ -27,12 +27,19 @@ fn step(c: &mut Criterion) {
         },
     )
     .unwrap();
+    let mut k = 0u64;
     c.bench_function("mvdc_step", |b| {
         b.iter(|| {
-            s.t += 1e-3;
+            // Bounded inputs (a growing ξ would overflow to inf over the
+            // millions of iterations and benchmark the non-finite early exit).
+            k += 1;
+            s.t = k as f64 * 1e-3;
             s.t_xi = [s.t; 2];
-            s.xi[0] *= 1.0001;
-            black_box(ctrl.step(black_box(&s)))
+            s.xi[0] = if k & 1 == 0 { 1.2 } else { 1.21 };
+            s.x[0] = 0.062 - (k & 7) as f64 * 1e-6;
+            let o = ctrl.step(black_box(&s));
+            assert!(o.internals.k_i > 0.0);
+            black_box(o)
         })
     });
 }

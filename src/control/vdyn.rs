@@ -5,6 +5,22 @@
 //! (`K = 0`) the quantity `M·ė + D·e − ∫f dt` is conserved to rounding: the
 //! identity `D_aA·ΔK_i = ∫f_pd dt` of a settled grasp holds in discrete time.
 
+/// Magnitudes below this are set to zero. A settled virtual object decays
+/// exponentially; after minutes of holding its state would reach subnormal
+/// floats, whose arithmetic is ~100× slower — a latency hazard in the loop.
+/// No physical quantity here is anywhere near 1e-150 in SI units.
+pub const TINY: f64 = 1e-150;
+
+/// `v`, or zero where |v| < 1e-150 (see [`TINY`]'s reason). Shared with the plant.
+#[inline]
+pub fn flush(v: f64) -> f64 {
+    if v.abs() < TINY {
+        0.0
+    } else {
+        v
+    }
+}
+
 /// Position and velocity of one virtual object (relative coordinates).
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct VState {
@@ -44,8 +60,8 @@ impl VParams {
         let k4x = v + dt * k3v;
         let k4v = self.accel(x + dt * k3x, v + dt * k3v, f);
         VState {
-            pos: x + dt / 6.0 * (k1x + 2.0 * k2x + 2.0 * k3x + k4x),
-            vel: v + dt / 6.0 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v),
+            pos: flush(x + dt / 6.0 * (k1x + 2.0 * k2x + 2.0 * k3x + k4x)),
+            vel: flush(v + dt / 6.0 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v)),
         }
     }
 }
@@ -69,6 +85,21 @@ mod tests {
         let w: f64 = 6.0;
         let exact = 3.0 / 36.0 * (1.0 - (1.0 + w) * (-w).exp());
         assert!((s.pos - exact).abs() < 1e-10, "{} vs {exact}", s.pos);
+    }
+
+    #[test]
+    fn settled_state_never_goes_subnormal() {
+        let p = VParams {
+            m: 1.0,
+            d: 10.0,
+            k: 25.0,
+        };
+        let mut s = VState { pos: 0.1, vel: 0.0 };
+        for _ in 0..3_000_000 {
+            s = p.step(s, 0.0, 1e-3); // 50 min of holding
+        }
+        assert!(s.pos == 0.0 || s.pos.is_normal());
+        assert!(s.vel == 0.0 || s.vel.is_normal());
     }
 
     #[test]

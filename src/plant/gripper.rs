@@ -5,6 +5,7 @@
 use super::object::Object;
 use super::sensor::{SensorModel, SensorReading};
 use crate::config::Config;
+use crate::control::vdyn::flush;
 use crate::control::Sample;
 use nalgebra::Vector4;
 
@@ -83,7 +84,9 @@ impl Plant {
             let k2 = self.deriv(&(s + k1 * (0.5 * h)), u);
             let k3 = self.deriv(&(s + k2 * (0.5 * h)), u);
             let k4 = self.deriv(&(s + k3 * h), u);
-            self.state = s + (k1 + k2 * 2.0 + k3 * 2.0 + k4) * (h / 6.0);
+            // Flushed: a finger at rest for minutes would otherwise decay into
+            // subnormal floats and slow the simulated gripper's loop 100×.
+            self.state = (s + (k1 + k2 * 2.0 + k3 * 2.0 + k4) * (h / 6.0)).map(flush);
             self.object.update_center([self.state[0], self.state[1]]);
         }
     }
