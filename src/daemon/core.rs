@@ -728,7 +728,6 @@ impl Core {
                 }
             }
         }
-        rec.u = cmd.2;
         rec.state = self.state as u8;
         rec.fault = self.fault.map_or(0, |f| f.code.code());
 
@@ -740,10 +739,12 @@ impl Core {
             let tripped = self.feedback[j].is_some_and(|fb| fb.msg.status.watchdog_tripped);
             let enable = cmd.1 && !(tripped && self.last_enable[j]);
             self.last_enable[j] = enable;
+            let force = if enable { cmd.2[j] } else { 0.0 };
+            rec.u[j] = force;
             let m = Message::MotorCommand(
                 f,
                 MotorCommand {
-                    force: if enable { cmd.2[j] } else { 0.0 },
+                    force,
                     enable,
                     mode: cmd.0,
                 },
