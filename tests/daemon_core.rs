@@ -335,3 +335,36 @@ fn drive_watchdog_zeroes_torque_when_daemon_stops_sending() {
     }
     assert_eq!(l.gripper.applied(), [0.0, 0.0]);
 }
+
+#[test]
+fn drive_watchdog_trip_fault_clears_after_the_daemon_returns() {
+    let (_, _, _, mut l) = grasp_outcome(&Config::default(), 2.0);
+    l.bus.silence(DAEMON_NODE, true);
+    l.run_until(30, |_, _| false); // drives trip (20 ms), daemon sees it
+    l.bus.silence(DAEMON_NODE, false);
+    let n = l.run_until(100, |l, _| l.core.fault().is_some());
+    assert!(n < 100);
+    assert_eq!(l.core.fault().unwrap().code, FaultCode::DriveFault);
+    // The clear restarts the re-enable grace; the Enable 0 → 1 edge resets the drives.
+    assert_latched_then_cleared(&mut l);
+    assert!(!l.gripper.tripped(0) && !l.gripper.tripped(1));
+}
+
+#[test]
+fn restarted_daemon_holds_the_fingers_where_they_are() {
+    let (_, _, _, mut l) = grasp_outcome(&Config::default(), 4.0);
+    let x_before = l.gripper.plant().state().x;
+    l.core = proxgrip::daemon::Core::new(&Config::default()); // a restart mid-grasp
+    l.run_until(500, |_, _| false);
+    assert!(l.core.ready() && l.core.fault().is_none());
+    let x = l.gripper.plant().state().x;
+    for j in 0..2 {
+        assert!(
+            (x[j] - x_before[j]).abs() < 0.005,
+            "finger {j}: {x_before:?} -> {x:?}"
+        );
+    }
+    l.command(Command::Release).unwrap();
+    l.run_until(5000, |l, _| l.core.state() == DaemonState::Idle);
+    assert!((l.gripper.plant().state().x[0] - 0.11).abs() < 0.001);
+}

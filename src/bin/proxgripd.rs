@@ -42,6 +42,9 @@ struct Cli {
     /// Validate a configuration file and exit (0 valid, 2 invalid).
     #[arg(long, value_name = "FILE")]
     check_config: Option<PathBuf>,
+    /// Control socket path (overrides `api.socket`), e.g. from a unit's `%t/proxgrip/%i/`.
+    #[arg(long, value_name = "PATH")]
+    api_socket: Option<PathBuf>,
     /// Do not open the control socket.
     #[arg(long)]
     no_api: bool,
@@ -69,6 +72,9 @@ fn load(cli: &Cli) -> Result<Config, String> {
     };
     if let Some(i) = &cli.iface {
         cfg.can.interface = i.clone();
+    }
+    if let Some(p) = &cli.api_socket {
+        cfg.api.socket = p.clone();
     }
     cfg.validate().map_err(|e| e.to_string())?;
     Ok(cfg)

@@ -417,6 +417,9 @@ impl Core {
                     && self.feedback.iter().all(Option::is_some)
                 {
                     self.ready_since_ns = Some(now_ns);
+                    // Hold where the fingers are: a daemon restarted mid-grasp
+                    // must not open them and drop the object. `release` opens.
+                    self.hold_target = self.positions().unwrap_or(self.x_open);
                 }
             }
             Err(DecodeError::UnknownId { .. }) => {} // another device on a shared bus
@@ -524,15 +527,21 @@ impl Core {
                     return Err(wrong(self.state));
                 };
                 self.e2e_window_errors = 0;
+                // A drive that tripped its watchdog resets only on the Enable
+                // 0 → 1 edge the daemon sends after the clear, so the clear
+                // restarts the re-enable grace; the fault re-latches if the
+                // drive does not come back within it.
+                let saved = self.ready_since_ns;
+                self.ready_since_ns = saved.map(|_| now_ns);
                 if f.code != FaultCode::EStop {
                     if let Some(p) = self.detect(now_ns) {
+                        self.ready_since_ns = saved;
                         return Err(CommandError::FaultPersists(p.code));
                     }
                 }
                 self.fault = None;
                 self.state = DaemonState::Idle;
                 self.hold_target = self.positions().unwrap_or(self.x_open);
-                self.ready_since_ns = self.ready_since_ns.map(|_| now_ns);
                 Ok(())
             }
             Command::SetGains { f_d, d_pd } => {

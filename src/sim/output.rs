@@ -121,9 +121,10 @@ pub fn write_case1(dir: &Path, runs: &[Case1Run], every: usize) -> Result<(), Ou
             })
             .collect()
     };
+    let k = runs.first().map_or(0.0, |r| r.summary.stiffness);
     plot(
         &dir.join("fig4_k_i"),
-        "Fig. 4: K_i vs time (K = 100 N/m)",
+        &format!("Fig. 4: K_i vs time (K = {k} N/m)"),
         ("time [s]", "K_i [N/m]"),
         &series(&|w| w.c.k_i),
     )?;
