@@ -358,11 +358,11 @@ impl Mvdc {
     /// finite with |u_j| ≤ force limit. A non-finite sample or a stopped
     /// controller yields zero force and leaves the state untouched.
     pub fn step(&mut self, s: &Sample) -> Output {
-        let p = self.p;
         if !finite_sample(s) {
             return Output::default();
         }
         let ln_xi = self.ln_xi(&s.xi);
+        let p = &self.p;
         let Some(r) = self.run.as_mut() else {
             return Output::default();
         };

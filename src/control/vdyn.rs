@@ -42,23 +42,22 @@ pub struct VParams {
 }
 
 impl VParams {
-    #[inline]
-    fn accel(&self, pos: f64, vel: f64, f: f64) -> f64 {
-        (f - self.d * vel - self.k * pos) / self.m
-    }
-
     /// Advances `s` by `dt` under constant force `f` (classic RK4).
     #[inline]
     pub fn step(&self, s: VState, f: f64, dt: f64) -> VState {
+        // One division per step instead of one per stage.
+        let (im, d, k) = (1.0 / self.m, self.d, self.k);
+        let accel = |x: f64, v: f64| (f - d * v - k * x) * im;
         let (x, v) = (s.pos, s.vel);
+        let h = 0.5 * dt;
         let k1x = v;
-        let k1v = self.accel(x, v, f);
-        let k2x = v + 0.5 * dt * k1v;
-        let k2v = self.accel(x + 0.5 * dt * k1x, v + 0.5 * dt * k1v, f);
-        let k3x = v + 0.5 * dt * k2v;
-        let k3v = self.accel(x + 0.5 * dt * k2x, v + 0.5 * dt * k2v, f);
+        let k1v = accel(x, v);
+        let k2x = v + h * k1v;
+        let k2v = accel(x + h * k1x, v + h * k1v);
+        let k3x = v + h * k2v;
+        let k3v = accel(x + h * k2x, v + h * k2v);
         let k4x = v + dt * k3v;
-        let k4v = self.accel(x + dt * k3x, v + dt * k3v, f);
+        let k4v = accel(x + dt * k3x, v + dt * k3v);
         VState {
             pos: flush(x + dt / 6.0 * (k1x + 2.0 * k2x + 2.0 * k3x + k4x)),
             vel: flush(v + dt / 6.0 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v)),

@@ -21,7 +21,7 @@ pub struct PlantState {
 /// The simulated gripper holding (or approaching) one object.
 #[derive(Debug, Clone)]
 pub struct Plant {
-    mass: f64,
+    inv_mass: f64,
     substeps: u32,
     state: Vector4<f64>, // x1, x2, v1, v2
     object: Object,
@@ -33,7 +33,7 @@ impl Plant {
     pub fn new(cfg: &Config) -> Self {
         let x = cfg.gripper.x_init;
         Self {
-            mass: cfg.gripper.finger_mass,
+            inv_mass: 1.0 / cfg.gripper.finger_mass,
             substeps: cfg.sim.substeps,
             state: Vector4::new(x[0], x[1], 0.0, 0.0),
             object: Object::new(&cfg.object),
@@ -70,8 +70,8 @@ impl Plant {
         Vector4::new(
             s[2],
             s[3],
-            (u[0] + f[0]) / self.mass, // eq. 1
-            (u[1] + f[1]) / self.mass,
+            (u[0] + f[0]) * self.inv_mass, // eq. 1
+            (u[1] + f[1]) * self.inv_mass,
         )
     }
 
