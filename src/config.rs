@@ -287,6 +287,8 @@ pub struct SimConfig {
     pub duration: f64,
     /// RK4 substeps of the plant per control period.
     pub substeps: u32,
+    /// Faults `proxgrip-sim run` injects from the start (`[sim.faults]`).
+    pub faults: crate::sim::node::SimFaults,
 }
 
 impl Default for SimConfig {
@@ -294,6 +296,7 @@ impl Default for SimConfig {
         Self {
             duration: 10.0,
             substeps: 10,
+            faults: crate::sim::node::SimFaults::default(),
         }
     }
 }

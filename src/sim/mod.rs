@@ -5,10 +5,13 @@
 //! sweeps; [`output`] writes CSV files and plots.
 
 pub mod cases;
+pub mod control;
+pub mod inject;
 pub mod inloop;
 pub mod node;
 pub mod output;
 pub mod realtime;
+pub mod vcan;
 
 use crate::config::Config;
 use crate::control::{GraspGains, Internals, Mvdc, Params, StartError};

@@ -20,8 +20,12 @@ use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64;
 
 /// Faults the simulated gripper can inject, per finger where it applies.
-/// All off by default; rates are probabilities per frame.
-#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+/// All off by default; `*_rate` are probabilities per frame, `*_per_s` are
+/// frame rates. The node applies the frame-content faults; the bus-level ones
+/// (`sensor_delay_ms`, `sensor_jitter_ms`, `garbage_per_s`, `flood_per_s`)
+/// are applied by [`super::inject::BusInjector`] in the real-time runner.
+/// Every value is bounded, see [`SimFaults::validate`].
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SimFaults {
     /// Probability that a sensor frame starts a loss burst.
@@ -42,6 +46,122 @@ pub struct SimFaults {
     pub motor_unresponsive: [bool; 2],
     /// Probability that a sent frame's CRC byte is corrupted.
     pub corrupt_rate: f64,
+    /// Sensor frames are held this long before they go on the bus [ms]
+    /// (fixed-size queue; order per stream is kept).
+    pub sensor_delay_ms: f64,
+    /// Plus a uniform random extra delay of up to this much [ms].
+    pub sensor_jitter_ms: f64,
+    /// Garbage frames with our sensor/feedback IDs (wrong DLC or random
+    /// payload) per second.
+    pub garbage_per_s: f64,
+    /// High-priority flood frames (ID `flood_id`, 8 bytes) per second.
+    pub flood_per_s: f64,
+    /// ID of the flood frames (default 0x001: wins arbitration on a real bus).
+    pub flood_id: u16,
+}
+
+impl Default for SimFaults {
+    fn default() -> Self {
+        Self {
+            sensor_drop_rate: 0.0,
+            sensor_drop_burst: 0,
+            sensor_silent: [false; 2],
+            feedback_silent: [false; 2],
+            sensor_stuck: [false; 2],
+            sensor_fault_flag: [false; 2],
+            drive_fault: [false; 2],
+            motor_unresponsive: [false; 2],
+            corrupt_rate: 0.0,
+            sensor_delay_ms: 0.0,
+            sensor_jitter_ms: 0.0,
+            garbage_per_s: 0.0,
+            flood_per_s: 0.0,
+            flood_id: 0x001,
+        }
+    }
+}
+
+/// Upper bounds of the injectable faults (vcan only: never an unbounded flood).
+pub mod limits {
+    /// Longest sensor loss burst [frames].
+    pub const MAX_DROP_BURST: u32 = 10_000;
+    /// Largest `sensor_delay_ms + sensor_jitter_ms` [ms].
+    pub const MAX_DELAY_MS: f64 = 200.0;
+    /// Largest `garbage_per_s`.
+    pub const MAX_GARBAGE_PER_S: f64 = 1_000.0;
+    /// Largest `flood_per_s`.
+    pub const MAX_FLOOD_PER_S: f64 = 20_000.0;
+}
+
+/// A [`SimFaults`] value outside its bound.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("sim.faults.{key} = {value} is invalid: must be {allowed}")]
+pub struct SimFaultsError {
+    /// Field name.
+    pub key: &'static str,
+    /// Rejected value.
+    pub value: String,
+    /// Allowed range.
+    pub allowed: &'static str,
+}
+
+impl SimFaults {
+    /// Whether any fault is switched on.
+    pub fn any(&self) -> bool {
+        *self != Self::default()
+    }
+
+    /// Checks every bound; the error names the first bad field.
+    pub fn validate(&self) -> Result<(), SimFaultsError> {
+        let fail = |key, value: f64, allowed| {
+            Err(SimFaultsError {
+                key,
+                value: value.to_string(),
+                allowed,
+            })
+        };
+        let prob = |v: f64| v.is_finite() && (0.0..=1.0).contains(&v);
+        if !prob(self.sensor_drop_rate) {
+            return fail("sensor_drop_rate", self.sensor_drop_rate, "in 0..=1");
+        }
+        if !prob(self.corrupt_rate) {
+            return fail("corrupt_rate", self.corrupt_rate, "in 0..=1");
+        }
+        if self.sensor_drop_burst > limits::MAX_DROP_BURST {
+            return fail(
+                "sensor_drop_burst",
+                f64::from(self.sensor_drop_burst),
+                "at most 10000",
+            );
+        }
+        let nonneg = |v: f64, max: f64| v.is_finite() && (0.0..=max).contains(&v);
+        if !nonneg(self.sensor_delay_ms, limits::MAX_DELAY_MS) {
+            return fail("sensor_delay_ms", self.sensor_delay_ms, "in 0..=200");
+        }
+        if !nonneg(self.sensor_jitter_ms, limits::MAX_DELAY_MS)
+            || self.sensor_delay_ms + self.sensor_jitter_ms > limits::MAX_DELAY_MS
+        {
+            return fail(
+                "sensor_jitter_ms",
+                self.sensor_jitter_ms,
+                "in 0..=200 with sensor_delay_ms + sensor_jitter_ms <= 200",
+            );
+        }
+        if !nonneg(self.garbage_per_s, limits::MAX_GARBAGE_PER_S) {
+            return fail("garbage_per_s", self.garbage_per_s, "in 0..=1000");
+        }
+        if !nonneg(self.flood_per_s, limits::MAX_FLOOD_PER_S) {
+            return fail("flood_per_s", self.flood_per_s, "in 0..=20000");
+        }
+        if self.flood_id > 0x7FF {
+            return fail(
+                "flood_id",
+                f64::from(self.flood_id),
+                "a standard ID <= 0x7FF",
+            );
+        }
+        Ok(())
+    }
 }
 
 /// Counters of the simulated nodes.
@@ -76,6 +196,8 @@ pub struct SimGripper {
     faults: SimFaults,
     rng: Pcg64,
     burst_left: u32,
+    ticks: u64,
+    feedback_divider: u32,
 }
 
 impl SimGripper {
@@ -101,7 +223,20 @@ impl SimGripper {
             faults: SimFaults::default(),
             rng: Pcg64::seed_from_u64(cfg.sensor.noise_seed ^ 0x5eed),
             burst_left: 0,
+            ticks: 0,
+            feedback_divider: 1,
         }
+    }
+
+    /// Drive feedback on every `n`-th tick only (1 = every tick, the DBC's
+    /// 1 ms at 1 kHz). Sensor frames stay at every tick. `0` counts as 1.
+    pub fn set_feedback_divider(&mut self, n: u32) {
+        self.feedback_divider = n.max(1);
+    }
+
+    /// Loop time of drive j's last valid command [ns].
+    pub fn last_command_ns(&self, j: usize) -> Option<u64> {
+        self.command[j].map(|(_, at)| at)
     }
 
     /// Replaces the injected faults.
@@ -243,6 +378,8 @@ impl SimGripper {
         }
         self.last_reading = r;
         let st = self.plant.state();
+        let feedback_due = self.ticks.is_multiple_of(u64::from(self.feedback_divider));
+        self.ticks += 1;
         let mut out = [None; 4];
         for f in Finger::ALL {
             let j = f.index();
@@ -264,6 +401,9 @@ impl SimGripper {
             if !self.faults.sensor_silent[j] && !dropped {
                 out[j] = self.corrupt(frame);
             }
+            if !feedback_due {
+                continue;
+            }
             let fb = Message::MotorFeedback(
                 f,
                 MotorFeedback {
@@ -284,5 +424,60 @@ impl SimGripper {
             }
         }
         out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn feedback_divider_keeps_counters_contiguous() {
+        let cfg = Config::default();
+        let mut g = SimGripper::new(&cfg);
+        g.set_feedback_divider(4);
+        let codec = Codec::from_config(&cfg.can);
+        let mut e2e = E2eMonitor::new();
+        let (mut sensors, mut feedback) = (0, 0);
+        for k in 0..40u64 {
+            for f in g.tick(k * 1_000_000).iter().flatten() {
+                let d = codec.decode_checked(f, &mut e2e).expect("valid frame");
+                assert_eq!(d.lost, 0);
+                match d.message {
+                    Message::SensorSample(..) => sensors += 1,
+                    Message::MotorFeedback(..) => feedback += 1,
+                    _ => unreachable!(),
+                }
+            }
+        }
+        assert_eq!((sensors, feedback), (80, 20));
+    }
+
+    #[test]
+    fn faults_parse_from_toml_and_are_bounded() {
+        let f: SimFaults =
+            toml::from_str("sensor_silent = [false, true]\nflood_per_s = 500.0\n").unwrap();
+        assert!(f.sensor_silent[1] && f.flood_per_s == 500.0 && f.flood_id == 0x001);
+        assert!(f.validate().is_ok() && f.any());
+        assert!(!SimFaults::default().any());
+        for bad in [
+            SimFaults {
+                flood_per_s: 1e6,
+                ..SimFaults::default()
+            },
+            SimFaults {
+                sensor_delay_ms: 150.0,
+                sensor_jitter_ms: 60.0,
+                ..SimFaults::default()
+            },
+            SimFaults {
+                corrupt_rate: f64::NAN,
+                ..SimFaults::default()
+            },
+        ] {
+            assert!(bad.validate().is_err(), "{bad:?}");
+        }
+        let cfg = Config::from_toml_str("[sim.faults]\ngarbage_per_s = 10.0\n", "t").unwrap();
+        assert_eq!(cfg.sim.faults.garbage_per_s, 10.0);
     }
 }
