@@ -21,8 +21,8 @@ use crate::can::{Codec, Frame, MessageKind};
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64;
 
-/// Delay queue size [frames] (200 ms of both sensor streams at 1 kHz fit).
-pub const QUEUE: usize = 512;
+/// Delay queue size [frames] (500 ms of both sensor streams at 1 kHz fit).
+pub const QUEUE: usize = 1024;
 /// Garbage frames per tick at most.
 pub const MAX_GARBAGE_PER_TICK: u32 = 4;
 /// Flood frames per tick at most.
@@ -142,17 +142,20 @@ impl BusInjector {
             }
         }
         // Due frames, oldest release first (ties: first queued first).
-        while let Some(i) = self
-            .queue
-            .iter()
-            .enumerate()
-            .filter_map(|(i, e)| {
-                e.filter(|(at, ..)| *at <= now_ns)
-                    .map(|(at, seq, ..)| (at, seq, i))
-            })
-            .min()
-            .map(|(.., i)| i)
-        {
+        while self.queued() > 0 {
+            let Some(i) = self
+                .queue
+                .iter()
+                .enumerate()
+                .filter_map(|(i, e)| {
+                    e.filter(|(at, ..)| *at <= now_ns)
+                        .map(|(at, seq, ..)| (at, seq, i))
+                })
+                .min()
+                .map(|(.., i)| i)
+            else {
+                break;
+            };
             if let Some((_, _, stream, f)) = self.queue[i].take() {
                 self.queued[stream] -= 1;
                 send(&f);
@@ -290,12 +293,12 @@ mod tests {
             ..SimFaults::default()
         };
         let mut i = inj();
-        let _ = run(&mut i, &faults, 400);
+        let _ = run(&mut i, &faults, 1000);
         assert_eq!(i.stats().queue_overflow, 0);
         // Beyond the validated bound the queue overflows instead of growing.
-        faults.sensor_delay_ms = 1000.0;
+        faults.sensor_delay_ms = 2000.0;
         let mut i = inj();
-        let _ = run(&mut i, &faults, 400);
+        let _ = run(&mut i, &faults, 1000);
         assert_eq!(i.queued(), QUEUE);
         assert!(i.stats().queue_overflow > 0);
     }

@@ -86,7 +86,7 @@ pub mod limits {
     /// Longest sensor loss burst [frames].
     pub const MAX_DROP_BURST: u32 = 10_000;
     /// Largest `sensor_delay_ms + sensor_jitter_ms` [ms].
-    pub const MAX_DELAY_MS: f64 = 200.0;
+    pub const MAX_DELAY_MS: f64 = 500.0;
     /// Largest `garbage_per_s`.
     pub const MAX_GARBAGE_PER_S: f64 = 1_000.0;
     /// Largest `flood_per_s`.
@@ -136,7 +136,7 @@ impl SimFaults {
         }
         let nonneg = |v: f64, max: f64| v.is_finite() && (0.0..=max).contains(&v);
         if !nonneg(self.sensor_delay_ms, limits::MAX_DELAY_MS) {
-            return fail("sensor_delay_ms", self.sensor_delay_ms, "in 0..=200");
+            return fail("sensor_delay_ms", self.sensor_delay_ms, "in 0..=500");
         }
         if !nonneg(self.sensor_jitter_ms, limits::MAX_DELAY_MS)
             || self.sensor_delay_ms + self.sensor_jitter_ms > limits::MAX_DELAY_MS
@@ -144,7 +144,7 @@ impl SimFaults {
             return fail(
                 "sensor_jitter_ms",
                 self.sensor_jitter_ms,
-                "in 0..=200 with sensor_delay_ms + sensor_jitter_ms <= 200",
+                "in 0..=500 with sensor_delay_ms + sensor_jitter_ms <= 500",
             );
         }
         if !nonneg(self.garbage_per_s, limits::MAX_GARBAGE_PER_S) {
@@ -466,7 +466,7 @@ mod tests {
                 ..SimFaults::default()
             },
             SimFaults {
-                sensor_delay_ms: 150.0,
+                sensor_delay_ms: 450.0,
                 sensor_jitter_ms: 60.0,
                 ..SimFaults::default()
             },

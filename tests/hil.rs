@@ -1,0 +1,399 @@
+//! Hardware-in-the-loop on vcan0: `proxgrip-sim run` (the gripper: two
+//! drives, two sensor boards) and `proxgripd` as separate processes on the
+//! bus, driven only through the bus, the simulator's control socket and the
+//! `proxgripctl` CLI. The real-process, real-bus counterparts of
+//! `tests/daemon_core.rs`.
+//!
+//! Run: `tests/hil/run-suite` (docs/hil.md). Without vcan0 every test prints
+//! `SKIPPED (no vcan0): …`; with `PROXGRIP_REQUIRE_VCAN=1` it fails.
+//!
+//! The control API: while `proxgripctl` is the stub of this branch (prints
+//! nothing for `--version`), the steps that need it print
+//! `PENDING (no control API)` and only the bus-level checks run; set
+//! `PROXGRIP_HIL_REQUIRE_API=1` to make that a failure. Once the real CLI is
+//! merged the steps always run. `tests/hil_inproc.rs` runs the API-driven
+//! scenarios today with the daemon runtime in the test process.
+
+#[path = "hil/support.rs"]
+mod support;
+
+#[path = "hil/scenarios.rs"]
+mod scenarios;
+
+use proxgrip::can::candump::decode_log;
+use proxgrip::can::socket::monotonic_now_ns;
+use proxgrip::config::Config;
+use proxgrip::sim::run_grasp;
+use scenarios::*;
+use std::path::Path;
+use std::process::Command;
+use std::time::{Duration, Instant};
+use support::*;
+
+/// The API client, or `None` after a loud PENDING line.
+fn api_or_pending(env: &Env, cfg: &Config, step: &str) -> Option<CtlCli> {
+    let ctl = CtlCli::new(&cfg.api.socket);
+    if ctl.available() {
+        return Some(ctl);
+    }
+    if std::env::var("PROXGRIP_HIL_REQUIRE_API").as_deref() == Ok("1") {
+        panic!(
+            "{}: PROXGRIP_HIL_REQUIRE_API=1 but proxgripctl is a stub",
+            env.test
+        );
+    }
+    note(
+        env.test,
+        &format!("PENDING (no control API: proxgripctl is a stub in this build): {step}"),
+    );
+    None
+}
+
+/// proxgripd first (no socket backlog at its first tick), then the simulator.
+fn pair(env: &Env, cfg_path: &Path, cfg: &Config, extra_ids: &[u16]) -> (Proc, Sim, Bus) {
+    let bus = Bus::start(env, cfg, extra_ids);
+    let t0 = monotonic_now_ns();
+    let mut d = start_daemon(env, cfg_path, "proxgripd");
+    // Its heartbeat shows the loop runs (not ready yet: no gripper).
+    bus.wait_status(t0, env.patient(Duration::from_secs(5)), |_, _| true)
+        .unwrap_or_else(|| panic!("no heartbeat from proxgripd\n{}", d.tail()));
+    let sim = Sim::start(env, cfg_path, &[]);
+    wait_idle(env, &bus, t0, "startup");
+    // The API socket appears with the API server.
+    if CtlCli::new(&cfg.api.socket).available() {
+        wait_for(env.patient(Duration::from_secs(5)), || {
+            cfg.api.socket.exists().then_some(())
+        })
+        .unwrap_or_else(|| panic!("no API socket {}\n{}", cfg.api.socket.display(), d.tail()));
+    }
+    assert!(d.alive(), "proxgripd exited\n{}", d.tail());
+    (d, sim, bus)
+}
+
+#[test]
+fn hil_grasp_matches_offline() {
+    let Some(env) = env("hil_grasp_matches_offline") else {
+        return;
+    };
+    let (cfg_path, cfg) = env.config("");
+    let (mut d, mut sim, bus) = pair(&env, &cfg_path, &cfg, &[]);
+    let Some(mut api) = api_or_pending(&env, &cfg, "grasp vs offline") else {
+        // Bus-level part: an idle daemon on a live gripper, no fault, and the
+        // drives hold the fingers open.
+        std::thread::sleep(env.patient(Duration::from_millis(500)));
+        let r = sim.report();
+        assert!(
+            (r.x[0] - 0.11).abs() < 1e-3 && (r.x[1] + 0.11).abs() < 1e-3,
+            "{r:?}"
+        );
+        assert_eq!(
+            r.tripped,
+            [false, false],
+            "drives not enabled by the idle daemon"
+        );
+        assert!(d.alive());
+        return;
+    };
+    let hold = 5.0;
+    let t0 = Instant::now();
+    grasp_to_holding(&env, &bus, &mut api, "grasp");
+    std::thread::sleep(Duration::from_secs_f64(hold).saturating_sub(t0.elapsed()));
+    let st = api.status().expect("status");
+    let truth = sim.report();
+    let (_, _, _, ki_bus) = bus.status().unwrap();
+    let mut off_cfg = cfg.clone();
+    off_cfg.sim.duration = hold;
+    let off = run_grasp(&off_cfg, None).unwrap();
+    note(
+        env.test,
+        &format!(
+            "K_i {:.3} (bus {ki_bus:.2}, offline {:.3}); force {:.4} N (offline {:.4}); sinkage {:.3} mm (offline {:.3})",
+            st.k_i, off.k_i_final, truth.contact_force, off.force_n, truth.sinkage * 1e3, off.sinkage_m * 1e3
+        ),
+    );
+    assert_eq!(st.state, "holding");
+    assert!(
+        rel(st.k_i, off.k_i_final) < 0.05,
+        "K_i {} vs {}",
+        st.k_i,
+        off.k_i_final
+    );
+    assert!(rel(ki_bus, off.k_i_final) < 0.05, "bus K_i");
+    assert!(rel(truth.contact_force, off.force_n) < 0.05, "force");
+    assert!(rel(truth.sinkage, off.sinkage_m) < 0.05, "sinkage");
+    assert!(d.alive());
+}
+
+#[test]
+fn hil_faults_react_and_recover() {
+    let Some(env) = env("hil_faults_react_and_recover") else {
+        return;
+    };
+    let (cfg_path, cfg) = env.config("");
+    let t0 = Instant::now();
+    match api_or_pending(&env, &cfg, "faults during a grasp, clear, grasp again") {
+        Some(mut api) => {
+            let (mut d, mut sim, bus) = pair(&env, &cfg_path, &cfg, &[0x001]);
+            for case in cases(&env, &cfg) {
+                let mut alive = || d.alive();
+                run_case(&env, &cfg, &mut sim, &bus, &mut api, &mut alive, &case);
+                bus.clear();
+            }
+            grasp_to_holding(&env, &bus, &mut api, "final grasp");
+            assert!(d.alive());
+        }
+        None => {
+            // Without `clear`, every case gets a fresh pair.
+            let mut none = NoApi;
+            for case in cases(&env, &cfg) {
+                let (mut d, mut sim, bus) = pair(&env, &cfg_path, &cfg, &[0x001]);
+                let mut alive = || d.alive();
+                run_case(&env, &cfg, &mut sim, &bus, &mut none, &mut alive, &case);
+                drop(bus);
+                let _ = sim.stop();
+                let st = d.signal_and_wait(libc::SIGTERM, Duration::from_secs(10));
+                assert!(
+                    st.is_some_and(|s| s.success()),
+                    "proxgripd exit {st:?}\n{}",
+                    d.tail()
+                );
+            }
+        }
+    }
+    note(
+        env.test,
+        &format!("all cases in {:.1} s", t0.elapsed().as_secs_f64()),
+    );
+}
+
+/// The API is not there: only the bus-level checks run.
+struct NoApi;
+
+impl Api for NoApi {
+    fn available(&self) -> bool {
+        false
+    }
+    fn status(&mut self) -> Result<Status, String> {
+        Err("no API".into())
+    }
+    fn command(&mut self, _: Cmd) -> Result<(), String> {
+        Err("no API".into())
+    }
+}
+
+#[test]
+fn hil_kill9_daemon_drives_zero_torque_then_restart() {
+    let Some(env) = env("hil_kill9_daemon_drives_zero_torque_then_restart") else {
+        return;
+    };
+    let (cfg_path, cfg) = env.config("");
+    let (mut d, mut sim, bus) = pair(&env, &cfg_path, &cfg, &[]);
+    let mut api = api_or_pending(&env, &cfg, "kill -9 during a grasp; grasp after restart");
+    if let Some(api) = api.as_mut() {
+        grasp_to_holding(&env, &bus, api, "grasp before kill");
+        assert!(sim.report().applied.iter().any(|u| u.abs() > 0.1));
+    } else {
+        std::thread::sleep(env.patient(Duration::from_millis(200)));
+        assert_eq!(
+            sim.report().tripped,
+            [false, false],
+            "drives enabled while idle"
+        );
+    }
+    let t_kill = monotonic_now_ns();
+    let st = d.signal_and_wait(libc::SIGKILL, Duration::from_secs(5));
+    assert!(st.is_some(), "proxgripd did not die");
+    check_watchdog(&env, &mut sim, &bus, t_kill);
+    // A restarted proxgripd on the live bus comes up cleanly.
+    let t1 = monotonic_now_ns();
+    let mut d2 = start_daemon(&env, &cfg_path, "proxgripd-restarted");
+    let t_idle = bus
+        .wait_status(t1, env.patient(Duration::from_secs(5)), |s, f| {
+            s == proxgrip::can::codec::DaemonState::Idle || f != 0
+        })
+        .unwrap_or_else(|| panic!("restarted proxgripd silent\n{}", d2.tail()));
+    assert_eq!(
+        t_idle.2,
+        0,
+        "restarted proxgripd latched fault code {} at startup (socket backlog? see docs/hil.md)\n{}",
+        t_idle.2,
+        d2.tail()
+    );
+    note(
+        env.test,
+        &format!(
+            "restarted proxgripd idle after {:.0} ms",
+            (t_idle.0 - t1) as f64 * 1e-6
+        ),
+    );
+    // The drives re-enable (Enable 0 → 1 handshake).
+    wait_for(env.patient(Duration::from_secs(2)), || {
+        (sim.report().tripped == [false, false]).then_some(())
+    })
+    .expect("drives did not re-enable after the restart");
+    if let Some(api) = api.as_mut() {
+        wait_for(env.patient(Duration::from_secs(5)), || {
+            cfg.api.socket.exists().then_some(())
+        });
+        grasp_to_holding(&env, &bus, api, "grasp after restart");
+    }
+    assert!(d2.alive());
+}
+
+#[test]
+fn hil_candump_log_decodes_to_reported_signals() {
+    let Some(env) = env("hil_candump_log_decodes_to_reported_signals") else {
+        return;
+    };
+    let (cfg_path, cfg) = env.config("");
+    let (mut d, mut sim, bus) = pair(&env, &cfg_path, &cfg, &[]);
+    let mut candump = Proc::spawn(
+        "candump",
+        env.dir.path(),
+        // -r: a large receive buffer, so candump (normal priority next to
+        // two SCHED_FIFO loops) does not overflow.
+        Command::new("candump")
+            .args(["-L", "-r", "8388608"])
+            .arg(&env.iface),
+    );
+    let log = candump.stdout.clone();
+    wait_for(env.patient(Duration::from_secs(3)), || {
+        (std::fs::metadata(&log).map_or(0, |m| m.len()) > 0).then_some(())
+    })
+    .unwrap_or_else(|| panic!("candump wrote nothing\n{}", candump.tail()));
+    let mut api = api_or_pending(&env, &cfg, "candump during a grasp vs status");
+    if let Some(api) = api.as_mut() {
+        grasp_to_holding(&env, &bus, api, "grasp");
+        std::thread::sleep(Duration::from_millis(500));
+    } else {
+        std::thread::sleep(env.patient(Duration::from_secs(1)));
+    }
+    let status = api.as_mut().map(|a| a.status().expect("status"));
+    let truth = sim.report();
+    let ki_bus = bus.status().unwrap().3;
+    assert!(candump
+        .signal_and_wait(libc::SIGINT, Duration::from_secs(10))
+        .is_some());
+    let text = std::fs::read_to_string(&log).unwrap();
+    let mut out = Vec::new();
+    let sum = decode_log(text.as_bytes(), &mut out, &cfg.can).unwrap();
+    let out = String::from_utf8(out).unwrap();
+    let dd = sum.decode;
+    note(env.test, &format!("{} lines: {dd:?}", sum.lines));
+    assert!(sum.lines > 100 && sum.parse_errors == 0);
+    assert_eq!(
+        (
+            dd.wrong_dlc,
+            dd.checksum,
+            dd.out_of_range,
+            dd.repeated,
+            dd.counter_jump,
+            dd.lost
+        ),
+        (0, 0, 0, 0, 0, 0)
+    );
+    let field = |l: &str, k: &str| {
+        l.split_whitespace()
+            .find_map(|w| w.strip_prefix(k))
+            .map(str::to_owned)
+    };
+    let last = |name: &str| {
+        out.lines()
+            .rev()
+            .find(|l| l.contains(&format!(" {name} ")))
+            .unwrap_or_else(|| panic!("no {name} in the decoded log"))
+            .to_owned()
+    };
+    let ds = last("DaemonStatus");
+    let ki_log: f64 = field(&ds, "Ki=").unwrap().parse().unwrap();
+    assert!(
+        (ki_log - ki_bus).abs() <= 0.011,
+        "Ki {ki_log} vs bus {ki_bus}"
+    );
+    for (j, name) in ["MotorFeedback0", "MotorFeedback1"].iter().enumerate() {
+        let x: f64 = field(&last(name), "Position=").unwrap().parse().unwrap();
+        assert!(
+            (x - truth.x[j]).abs() < 2e-5,
+            "{name} position {x} vs sim {}",
+            truth.x[j]
+        );
+    }
+    if let Some(st) = status {
+        let want = match st.state.as_str() {
+            "holding" => "Holding",
+            "idle" => "Idle",
+            s => s,
+        };
+        assert_eq!(field(&ds, "State=").as_deref(), Some(want), "{ds}");
+        assert!(
+            (ki_log - st.k_i).abs() <= 0.02 + 1e-3 * st.k_i,
+            "Ki {ki_log} vs status {}",
+            st.k_i
+        );
+        // And the CLI's decoder says the same.
+        let o = Command::new(env!("CARGO_BIN_EXE_proxgripctl"))
+            .arg("decode")
+            .arg(&log)
+            .output()
+            .expect("proxgripctl decode");
+        assert!(o.status.success(), "proxgripctl decode exit {:?}", o.status);
+        let cli = String::from_utf8_lossy(&o.stdout);
+        let summary = |t: &str| {
+            t.lines()
+                .rev()
+                .find(|l| l.starts_with("# summary"))
+                .map(str::to_owned)
+        };
+        assert_eq!(summary(&cli), summary(&out));
+    } else {
+        assert_eq!(field(&ds, "State=").as_deref(), Some("Idle"), "{ds}");
+    }
+    assert!(d.alive());
+}
+
+#[test]
+fn hil_sim_exit_codes() {
+    let Some(env) = env("hil_sim_exit_codes") else {
+        return;
+    };
+    let sim = env!("CARGO_BIN_EXE_proxgrip-sim");
+    let code = |args: &[&str]| {
+        Command::new(sim)
+            .args(args)
+            .output()
+            .expect("proxgrip-sim")
+            .status
+            .code()
+    };
+    assert_eq!(code(&["run", "--iface", "nosuchcan0"]), Some(3));
+    assert_eq!(
+        code(&["run", "--iface", &env.iface, "--flood-per-s", "1e9"]),
+        Some(2)
+    );
+    assert_eq!(
+        code(&["run", "--iface", &env.iface, "--stuck", "2"]),
+        Some(2)
+    );
+    // --exit-after stops by itself with the report on stdout.
+    let o = Command::new(sim)
+        .args([
+            "run",
+            "--iface",
+            &env.iface,
+            "--exit-after",
+            "0.5",
+            "--feedback-divider",
+            "2",
+        ])
+        .output()
+        .expect("proxgrip-sim");
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let v: serde_json::Value =
+        serde_json::from_str(String::from_utf8_lossy(&o.stdout).trim()).expect("report JSON");
+    assert!(v["report"]["bus"]["tx_ok"].as_u64().unwrap() > 100, "{v}");
+}

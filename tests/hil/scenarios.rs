@@ -1,0 +1,500 @@
+//! HIL scenarios shared by `tests/hil.rs` (proxgripd as a process, driven by
+//! `proxgripctl`) and `tests/hil_inproc.rs` (the daemon runtime in the test
+//! process over the same SocketCAN transport): the real-bus counterparts of
+//! `tests/daemon_core.rs`. The simulated gripper is always the separate
+//! `proxgrip-sim run` process.
+
+#![allow(dead_code)]
+
+use super::support::*;
+use proxgrip::can::codec::DaemonState;
+use proxgrip::can::socket::monotonic_now_ns;
+use proxgrip::config::Config;
+use proxgrip::daemon::FaultCode;
+use proxgrip::sim::node::SimFaults;
+use std::time::Duration;
+
+/// What a fault injection must cause.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Expect {
+    /// This fault code (and finger, if given), not before `min_ms` and at
+    /// most `max_ms` after the injection.
+    Fault {
+        /// Code.
+        code: FaultCode,
+        /// Finger.
+        finger: Option<u8>,
+        /// Earliest detection [ms].
+        min_ms: f64,
+        /// Latest detection [ms].
+        max_ms: f64,
+    },
+    /// No fault during the observation window: the daemon does not (or
+    /// cannot) detect it, see docs/hil.md.
+    NoFault,
+}
+
+/// One injected fault.
+#[derive(Debug, Clone, Copy)]
+pub struct Case {
+    /// Name.
+    pub name: &'static str,
+    /// What the simulator injects.
+    pub faults: SimFaults,
+    /// The documented reaction (idle daemon).
+    pub expect: Expect,
+    /// The documented reaction during a holding grasp, where it differs.
+    pub expect_grasp: Option<Expect>,
+    /// How long to watch [ms].
+    pub observe_ms: f64,
+}
+
+/// The fault table (docs/hil.md, "Fault injection").
+pub fn cases(env: &Env, cfg: &Config) -> Vec<Case> {
+    let b = env.bounds;
+    let t = b.stream_timeout_ms;
+    let status = cfg.can.status_period_ms;
+    let period = cfg.control.period * 1e3;
+    // A stream timeout: detected T after the last frame, reported with the
+    // next heartbeat.
+    let timeout = |code, finger| Expect::Fault {
+        code,
+        finger,
+        min_ms: t - 2.0 * period,
+        max_ms: t + status + 2.0 * period + b.slack_ms,
+    };
+    let flag = |code, finger| Expect::Fault {
+        code,
+        finger,
+        min_ms: 0.0,
+        max_ms: status + 2.0 * period + b.slack_ms,
+    };
+    let d = SimFaults::default;
+    let observe = (3.0 * t).max(300.0);
+    vec![
+        Case {
+            name: "sensor 1 silent",
+            faults: SimFaults {
+                sensor_silent: [false, true],
+                ..d()
+            },
+            expect: timeout(FaultCode::SensorTimeout, Some(1)),
+            observe_ms: observe,
+            expect_grasp: None,
+        },
+        Case {
+            name: "drive 0 silent",
+            faults: SimFaults {
+                feedback_silent: [true, false],
+                ..d()
+            },
+            expect: timeout(FaultCode::FeedbackTimeout, Some(0)),
+            observe_ms: observe,
+            expect_grasp: None,
+        },
+        Case {
+            name: "sensor 0 fault flag",
+            faults: SimFaults {
+                sensor_fault_flag: [true, false],
+                ..d()
+            },
+            expect: flag(FaultCode::SensorFault, Some(0)),
+            observe_ms: observe,
+            expect_grasp: None,
+        },
+        Case {
+            name: "drive 1 fault flag",
+            faults: SimFaults {
+                drive_fault: [false, true],
+                ..d()
+            },
+            expect: flag(FaultCode::DriveFault, Some(1)),
+            observe_ms: observe,
+            expect_grasp: None,
+        },
+        Case {
+            name: "every frame's CRC corrupted",
+            faults: SimFaults {
+                corrupt_rate: 1.0,
+                ..d()
+            },
+            expect: flag(FaultCode::E2eErrors, None),
+            observe_ms: observe,
+            expect_grasp: None,
+        },
+        Case {
+            name: "garbage frames 200/s",
+            faults: SimFaults {
+                garbage_per_s: 200.0,
+                ..d()
+            },
+            // 5 bad frames within the 100 ms window: ~25 ms at 200/s.
+            expect: Expect::Fault {
+                code: FaultCode::E2eErrors,
+                finger: None,
+                min_ms: 0.0,
+                max_ms: cfg.safety.e2e_window_ms + status + b.slack_ms,
+            },
+            observe_ms: observe,
+            expect_grasp: None,
+        },
+        Case {
+            name: "sensor loss bursts longer than the timeout",
+            faults: SimFaults {
+                sensor_drop_rate: 0.05,
+                // The burst counts frames of both sensors: 2 per period.
+                sensor_drop_burst: (3.0 * t / period) as u32,
+                ..d()
+            },
+            // P(no burst within 200 frames) = 0.95^200 < 1e-4.
+            expect: Expect::Fault {
+                code: FaultCode::SensorTimeout,
+                finger: None,
+                min_ms: t - 2.0 * period,
+                max_ms: 100.0 + t + status + b.slack_ms,
+            },
+            observe_ms: observe,
+            expect_grasp: None,
+        },
+        Case {
+            name: "sensor delay step above the timeout",
+            faults: SimFaults {
+                sensor_delay_ms: 1.5 * t,
+                ..d()
+            },
+            expect: timeout(FaultCode::SensorTimeout, None),
+            observe_ms: observe,
+            expect_grasp: None,
+        },
+        Case {
+            name: "random sensor loss 1 %",
+            faults: SimFaults {
+                sensor_drop_rate: 0.01,
+                ..d()
+            },
+            expect: Expect::NoFault,
+            observe_ms: observe.max(1000.0),
+            expect_grasp: None,
+        },
+        Case {
+            name: "sensor delay and jitter below the timeout",
+            faults: SimFaults {
+                sensor_delay_ms: 0.25 * t,
+                sensor_jitter_ms: 0.1 * t,
+                ..d()
+            },
+            expect: Expect::NoFault,
+            observe_ms: observe.max(1000.0),
+            expect_grasp: None,
+        },
+        Case {
+            name: "sensor 0 stuck",
+            faults: SimFaults {
+                sensor_stuck: [true, false],
+                ..d()
+            },
+            expect: Expect::NoFault,
+            observe_ms: observe.max(1000.0),
+            expect_grasp: None,
+        },
+        Case {
+            name: "motor 1 not responding",
+            faults: SimFaults {
+                motor_unresponsive: [false, true],
+                ..d()
+            },
+            expect: Expect::NoFault,
+            observe_ms: observe.max(1000.0),
+            // Not detected as such: the working finger pushes the object and
+            // the limp one until the limp finger leaves its travel range.
+            expect_grasp: Some(Expect::Fault {
+                code: FaultCode::TravelLimit,
+                finger: Some(1),
+                min_ms: 0.0,
+                max_ms: 3000.0 * env.bounds.patience,
+            }),
+        },
+        Case {
+            name: "bus flood ID 0x001",
+            faults: SimFaults {
+                flood_per_s: match env.at {
+                    Where::Native => 10_000.0,
+                    Where::Guest => 2_000.0,
+                },
+                ..d()
+            },
+            expect: Expect::NoFault,
+            observe_ms: observe.max(1000.0),
+            expect_grasp: None,
+        },
+    ]
+}
+
+/// Waits for a heartbeat after `after_ns` saying idle without fault.
+pub fn wait_idle(env: &Env, bus: &Bus, after_ns: u64, what: &str) -> u64 {
+    let (t, ..) = bus
+        .wait_status(after_ns, env.patient(Duration::from_secs(5)), |s, f| {
+            s == DaemonState::Idle && f == 0
+        })
+        .unwrap_or_else(|| {
+            panic!(
+                "{what}: no idle heartbeat without fault; last: {:?}",
+                bus.status()
+            )
+        });
+    t
+}
+
+/// Starts a grasp and waits until the heartbeat says holding.
+pub fn grasp_to_holding(env: &Env, bus: &Bus, api: &mut dyn Api, what: &str) -> u64 {
+    let t0 = monotonic_now_ns();
+    api.command(Cmd::Grasp)
+        .unwrap_or_else(|e| panic!("{what}: grasp refused: {e}"));
+    let (t, ..) = bus
+        .wait_status(t0, env.patient(Duration::from_secs(8)), |s, f| {
+            (s == DaemonState::Holding && f == 0) || s == DaemonState::Fault
+        })
+        .unwrap_or_else(|| panic!("{what}: never holding; last: {:?}", bus.status()));
+    let (_, s, f, _) = bus.status().unwrap();
+    assert_eq!(
+        (s, f),
+        (DaemonState::Holding, 0),
+        "{what}: grasp faulted (code {f})"
+    );
+    t
+}
+
+/// Releases and waits for idle.
+pub fn release_to_idle(env: &Env, bus: &Bus, api: &mut dyn Api, what: &str) {
+    let t0 = monotonic_now_ns();
+    api.command(Cmd::Release)
+        .unwrap_or_else(|e| panic!("{what}: release refused: {e}"));
+    wait_idle(env, bus, t0, what);
+}
+
+/// Injects one case into a running pair and checks the reaction on the
+/// bus, at the drives (the simulator's ground truth) and, if the API is
+/// there, in the daemon's status. With the API the case runs during a
+/// holding grasp and ends with `clear` (retried until the cause is gone)
+/// and idle again; without it the pair is left as it is (the caller
+/// restarts it).
+pub fn run_case(
+    env: &Env,
+    cfg: &Config,
+    sim: &mut Sim,
+    bus: &Bus,
+    api: &mut dyn Api,
+    daemon_alive: &mut dyn FnMut() -> bool,
+    case: &Case,
+) {
+    let name = case.name;
+    let with_api = api.available();
+    if with_api {
+        grasp_to_holding(env, bus, api, name);
+    }
+    let before = sim.report();
+    let t_inj = sim.inject(&case.faults, None);
+    let expect = match (with_api, case.expect_grasp) {
+        (true, Some(e)) => e,
+        _ => case.expect,
+    };
+    match expect {
+        Expect::Fault {
+            code,
+            finger,
+            min_ms,
+            max_ms,
+        } => {
+            let got = bus.wait_status(
+                t_inj,
+                Duration::from_secs_f64((max_ms + 2000.0) * 1e-3),
+                |s, _| s == DaemonState::Fault,
+            );
+            let (t_f, _, fc, _) = got
+                .unwrap_or_else(|| panic!("{name}: no fault heartbeat; last {:?}", bus.status()));
+            let after_ms = (t_f.saturating_sub(t_inj)) as f64 * 1e-6;
+            note(
+                env.test,
+                &format!(
+                    "{name}: fault code {fc} on the bus {after_ms:.1} ms after injection (bound {min_ms:.1}..{max_ms:.1} ms)"
+                ),
+            );
+            assert_eq!(fc, code.code(), "{name}: fault code");
+            assert!(
+                after_ms >= min_ms && after_ms <= max_ms,
+                "{name}: detected after {after_ms:.1} ms, bound {min_ms:.1}..{max_ms:.1} ms"
+            );
+            // Safe state: every command after the fault heartbeat is zero force.
+            std::thread::sleep(
+                Duration::from_millis(50).max(env.patient(Duration::from_millis(50))),
+            );
+            let cmds = bus.commands(t_f + 1);
+            assert!(!cmds.is_empty(), "{name}: daemon stopped commanding");
+            let unsafe_cmds: Vec<_> = cmds.iter().filter(|(_, _, c)| !is_safe(c)).collect();
+            assert!(
+                unsafe_cmds.is_empty(),
+                "{name}: non-safe commands after the fault: {:?}",
+                &unsafe_cmds[..unsafe_cmds.len().min(3)]
+            );
+            let r = sim.report();
+            assert_eq!(r.applied, [0.0, 0.0], "{name}: drives still apply force");
+            if with_api {
+                let st = api.status().expect("status");
+                assert_eq!(st.state, "fault", "{name}: status {st:?}");
+                assert_eq!(
+                    st.fault.as_deref(),
+                    Some(code.name()),
+                    "{name}: status {st:?}"
+                );
+            }
+            let _ = finger; // the bus carries no finger; the API status has it (docs/hil.md)
+        }
+        Expect::NoFault => {
+            std::thread::sleep(Duration::from_secs_f64(case.observe_ms * 1e-3));
+            let (t, s, fc, _) = bus.status().expect("heartbeat");
+            assert!(t > t_inj, "{name}: no heartbeat since injection");
+            assert_eq!(fc, 0, "{name}: unexpected fault code {fc} (state {s:?})");
+            let r = sim.report();
+            note(
+                env.test,
+                &format!(
+                    "{name}: no fault in {:.0} ms (documented: not detected / tolerated); state {s:?}, \
+                     sim applied {:?} N, flood {} garbage {} delayed {}",
+                    case.observe_ms, r.applied, r.bus.flood, r.bus.garbage, r.bus.delayed
+                ),
+            );
+            if case.faults.motor_unresponsive[1] {
+                assert_eq!(
+                    r.applied[1], 0.0,
+                    "{name}: unresponsive drive applied force"
+                );
+            }
+            if case.faults.flood_per_s > 0.0 {
+                assert!(r.bus.flood > before.bus.flood, "{name}: no flood sent");
+                let n = bus
+                    .since(t_inj)
+                    .iter()
+                    .filter(|s| s.frame.raw_id() == u32::from(case.faults.flood_id))
+                    .count();
+                assert!(n > 0, "{name}: flood frames not seen on the bus");
+                // The daemon kept its 1 kHz command stream through the flood.
+                let cmds = bus.commands(t_inj).len() as f64;
+                let expect = 2.0 * case.observe_ms / (cfg.control.period * 1e3);
+                assert!(
+                    cmds > 0.5 * expect / env.bounds.patience,
+                    "{name}: {cmds} commands"
+                );
+            }
+            if with_api {
+                let st = api.status().expect("status");
+                assert!(st.fault.is_none(), "{name}: status {st:?}");
+            }
+        }
+    }
+    assert!(daemon_alive(), "{name}: proxgripd died");
+    sim.clear();
+    if !with_api {
+        return;
+    }
+    if matches!(expect, Expect::Fault { .. }) {
+        // The cause is gone once fresh frames flow again (≥ one window).
+        let t0 = monotonic_now_ns();
+        let cleared = wait_for(env.patient(Duration::from_secs(3)), || {
+            std::thread::sleep(Duration::from_millis(20));
+            api.command(Cmd::Clear).ok()
+        });
+        assert!(
+            cleared.is_some(),
+            "{name}: clear refused for 3 s: {:?}",
+            api.command(Cmd::Clear)
+        );
+        wait_idle(env, bus, t0, name);
+    } else {
+        release_to_idle(env, bus, api, name);
+    }
+}
+
+/// The drive watchdog after the daemon vanished at `t_kill_ns`: both drives
+/// trip between `watchdog` and `watchdog + slack` after their last command,
+/// on the bus (first `WatchdogTripped` feedback) and in the drives' own
+/// record; torque is zero.
+pub fn check_watchdog(env: &Env, sim: &mut Sim, bus: &Bus, t_kill_ns: u64) {
+    let w = env.bounds.watchdog_ms;
+    let max = w + env.bounds.slack_ms;
+    let r = wait_for(env.patient(Duration::from_secs(3)), || {
+        let r = sim.report();
+        r.last_trip
+            .iter()
+            .all(|t| t.is_some_and(|t| t.at_ns > t_kill_ns.saturating_sub(1_000_000_000)))
+            .then_some(r)
+    })
+    .unwrap_or_else(|| panic!("drives never tripped: {:?}", sim.report()));
+    assert_eq!(r.applied, [0.0, 0.0], "torque not zero after the trip");
+    assert_eq!(r.tripped, [true, true]);
+    let cmds = bus.commands(t_kill_ns.saturating_sub(500_000_000));
+    let fb = bus.feedback(t_kill_ns.saturating_sub(500_000_000));
+    for j in 0..2 {
+        let trip = r.last_trip[j].unwrap();
+        let sim_ms = (trip.at_ns - trip.last_command_ns.unwrap()) as f64 * 1e-6;
+        let last_cmd = cmds
+            .iter()
+            .filter(|(_, f, _)| f.index() == j)
+            .map(|(t, ..)| *t)
+            .max()
+            .expect("commands before the kill");
+        let first_trip = fb
+            .iter()
+            .filter(|(t, f, m)| f.index() == j && *t > last_cmd && m.status.watchdog_tripped)
+            .map(|(t, ..)| *t)
+            .min()
+            .expect("WatchdogTripped feedback on the bus");
+        let bus_ms = (first_trip - last_cmd) as f64 * 1e-6;
+        note(
+            env.test,
+            &format!(
+                "drive {j}: tripped {sim_ms:.1} ms after its last command (drive clock), \
+                 first WatchdogTripped feedback {bus_ms:.1} ms after the last command on the bus \
+                 (bound {w:.0}..{max:.0} ms)"
+            ),
+        );
+        assert!(
+            sim_ms >= w && sim_ms <= max,
+            "drive {j}: trip after {sim_ms} ms"
+        );
+        assert!(
+            bus_ms >= w - 1.0 && bus_ms <= max + 2.0,
+            "drive {j}: bus trip after {bus_ms} ms"
+        );
+    }
+}
+
+/// End-to-end latencies [ms] from a `SensorSampleN` frame to the next
+/// `MotorCommandN` frame of the same finger (each command paired with the
+/// latest preceding sample), from bus timestamps.
+pub fn latencies(frames: &[Seen], cfg: &Config) -> Vec<f64> {
+    use proxgrip::can::{Codec, Finger, MessageKind};
+    let codec = Codec::from_config(&cfg.can);
+    let id = |k| u32::from(codec.id(k));
+    let sensor = [
+        id(MessageKind::SensorSample(Finger::Right)),
+        id(MessageKind::SensorSample(Finger::Left)),
+    ];
+    let cmd = [
+        id(MessageKind::MotorCommand(Finger::Right)),
+        id(MessageKind::MotorCommand(Finger::Left)),
+    ];
+    let mut last = [None; 2];
+    let mut out = Vec::new();
+    for s in frames {
+        for j in 0..2 {
+            if s.frame.raw_id() == sensor[j] {
+                last[j] = Some(s.t_ns);
+            } else if s.frame.raw_id() == cmd[j] {
+                if let Some(t) = last[j] {
+                    out.push((s.t_ns - t) as f64 * 1e-6);
+                }
+            }
+        }
+    }
+    out
+}
