@@ -13,6 +13,7 @@
 //! 0 → 1 edge. Drives power up tripped.
 
 use crate::can::codec::{DriveMode, DriveStatus, MotorCommand, MotorFeedback, SensorSample};
+use crate::can::spec::{FB_POSITION, FB_VELOCITY, SENSOR_RLI_LN};
 use crate::can::{Codec, E2eMonitor, Finger, Frame, Message};
 use crate::config::Config;
 use crate::plant::{Plant, SensorReading};
@@ -377,7 +378,21 @@ impl SimGripper {
             }
         }
         self.last_reading = r;
-        let st = self.plant.state();
+        // Like the real sensor boards and drives, clamp into what the DBC can
+        // carry (RliSaturated marks the top): a finger that slides far away
+        // at zero torque must not make a node fall silent.
+        let (lo, hi) = (SENSOR_RLI_LN.min().exp(), SENSOR_RLI_LN.max().exp());
+        for j in 0..2 {
+            if r.xi[j] >= hi {
+                r.rli_saturated[j] = true;
+            }
+            r.xi[j] = r.xi[j].clamp(lo, hi);
+        }
+        let mut st = self.plant.state();
+        for j in 0..2 {
+            st.x[j] = st.x[j].clamp(FB_POSITION.min(), FB_POSITION.max());
+            st.v[j] = st.v[j].clamp(FB_VELOCITY.min(), FB_VELOCITY.max());
+        }
         let feedback_due = self.ticks.is_multiple_of(u64::from(self.feedback_divider));
         self.ticks += 1;
         let mut out = [None; 4];
@@ -451,6 +466,22 @@ mod tests {
             }
         }
         assert_eq!((sensors, feedback), (80, 20));
+    }
+
+    #[test]
+    fn nodes_keep_sending_when_values_leave_the_dbc_range() {
+        let mut cfg = Config::default();
+        // A finger parked far outside every range: ξ ≈ 0, x beyond ±0.52 m.
+        cfg.gripper.x_init = [0.9, -0.9];
+        cfg.gripper.travel_min = [-1.0, -1.0];
+        cfg.gripper.travel_max = [1.0, 1.0];
+        let mut g = SimGripper::new(&cfg);
+        let codec = Codec::from_config(&cfg.can);
+        let frames = g.tick(1_000_000);
+        assert!(frames.iter().all(Option::is_some), "{frames:?}");
+        for f in frames.iter().flatten() {
+            codec.decode(f).expect("in range");
+        }
     }
 
     #[test]

@@ -483,9 +483,13 @@ pub fn latencies(frames: &[Seen], cfg: &Config) -> Vec<f64> {
         id(MessageKind::MotorCommand(Finger::Right)),
         id(MessageKind::MotorCommand(Finger::Left)),
     ];
+    // Order by timestamp: a reader may see frames sent on two CPUs slightly
+    // out of timestamp order.
+    let mut frames = frames.to_vec();
+    frames.sort_by_key(|s| s.t_ns);
     let mut last = [None; 2];
     let mut out = Vec::new();
-    for s in frames {
+    for s in &frames {
         for j in 0..2 {
             if s.frame.raw_id() == sensor[j] {
                 last[j] = Some(s.t_ns);
