@@ -10,6 +10,7 @@
 //! | `{"faults":{…}}` | replace the faults (missing fields = off), from the next tick |
 //! | `{"faults":{…},"for_ms":N}` | same, back to none N ms later |
 //! | `{"cmd":"clear"}` | all faults off |
+//! | `{"cmd":"reset_plant"}` | fingers and object back to the start, at rest (an operator repositioning the gripper) |
 //!
 //! Reply: `{"ok":true,"result":<SimReport>}` (the report after the change)
 //! or `{"ok":false,"error":"…"}`. Requests are bounded ([`MAX_REQUEST`]
@@ -190,6 +191,13 @@ pub fn handle_line(g: &GripperThread, line: &str) -> String {
                 g.set_faults(SimFaults::default(), None);
                 tracing::info!("faults cleared");
             }
+            (Some("reset_plant"), None) => {
+                g.gripper
+                    .lock()
+                    .unwrap_or_else(|p| p.into_inner())
+                    .reset_plant();
+                tracing::info!("plant reset: fingers back at the start");
+            }
             (None, Some(f)) => {
                 f.validate().map_err(|e| e.to_string())?;
                 let for_ns = match req.for_ms {
@@ -204,7 +212,7 @@ pub fn handle_line(g: &GripperThread, line: &str) -> String {
             }
             _ => {
                 return Err(
-                    "expected {\"cmd\":\"report\"}, {\"cmd\":\"clear\"} or {\"faults\":{...}}"
+                    "expected {\"cmd\":\"report\"|\"clear\"|\"reset_plant\"} or {\"faults\":{...}}"
                         .into(),
                 )
             }
@@ -366,6 +374,12 @@ impl ControlClient {
             req["for_ms"] = ms.into();
         }
         self.request(&req)?.map_err(io::Error::other)
+    }
+
+    /// Fingers back to the start (see `reset_plant`).
+    pub fn reset_plant(&mut self) -> io::Result<SimReport> {
+        self.request(&serde_json::json!({"cmd": "reset_plant"}))?
+            .map_err(io::Error::other)
     }
 
     /// All faults off.

@@ -180,6 +180,7 @@ pub struct NodeCounters {
 #[derive(Debug, Clone)]
 pub struct SimGripper {
     plant: Plant,
+    plant_init: Plant,
     codec: Codec,
     e2e: E2eMonitor,
     command: [Option<(MotorCommand, u64)>; 2],
@@ -208,6 +209,7 @@ impl SimGripper {
         let s = &cfg.safety;
         Self {
             plant: Plant::new(cfg),
+            plant_init: Plant::new(cfg),
             codec: Codec::from_config(&cfg.can),
             e2e: E2eMonitor::new(),
             command: [None; 2],
@@ -233,6 +235,12 @@ impl SimGripper {
     /// 1 ms at 1 kHz). Sensor frames stay at every tick. `0` counts as 1.
     pub fn set_feedback_divider(&mut self, n: u32) {
         self.feedback_divider = n.max(1);
+    }
+
+    /// Puts the fingers (and the object) back where they started, at rest —
+    /// an operator repositioning a gripper that left its travel range.
+    pub fn reset_plant(&mut self) {
+        self.plant = self.plant_init.clone();
     }
 
     /// Loop time of drive j's last valid command [ns].

@@ -396,7 +396,12 @@ pub fn run_case(
     if !with_api {
         return;
     }
-    if matches!(expect, Expect::Fault { .. }) {
+    if let Expect::Fault { code, .. } = expect {
+        if code == FaultCode::TravelLimit {
+            // The limp finger drifts on at zero torque and the fault rightly
+            // persists: an operator puts the fingers back first.
+            sim.reset_plant();
+        }
         // The cause is gone once fresh frames flow again (≥ one window).
         let t0 = monotonic_now_ns();
         let cleared = wait_for(env.patient(Duration::from_secs(3)), || {

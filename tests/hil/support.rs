@@ -59,7 +59,12 @@ pub struct Env {
     pub bounds: Bounds,
     /// Per-test directory on a tmpfs (sockets, configs, logs).
     pub dir: tempfile::TempDir,
+    /// One HIL test at a time per binary (one bus, one set of IDs), even
+    /// under a plain parallel `cargo test` on a host with vcan0.
+    _serial: std::sync::MutexGuard<'static, ()>,
 }
+
+static SERIAL: Mutex<()> = Mutex::new(());
 
 fn say(line: &str) {
     // Straight to fd 2 in one write: libtest captures print!/eprint!, not this.
@@ -84,6 +89,7 @@ pub fn env(test: &'static str) -> Option<Env> {
         say(&format!("SKIPPED (no {iface}): {test}: {e}"));
         return None;
     }
+    let serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
     let at = match std::env::var("PROXGRIP_HIL_WHERE").as_deref() {
         Ok("guest") => Where::Guest,
         _ => Where::Native,
@@ -135,6 +141,7 @@ pub fn env(test: &'static str) -> Option<Env> {
         at,
         bounds,
         dir,
+        _serial: serial,
     })
 }
 
@@ -314,6 +321,11 @@ impl Sim {
         let t = monotonic_now_ns();
         self.ctl.set_faults(f, for_ms).expect("sim set_faults");
         t
+    }
+
+    /// Fingers back to the start, at rest (operator intervention).
+    pub fn reset_plant(&mut self) {
+        self.ctl.reset_plant().expect("sim reset_plant");
     }
 
     /// All faults off.
