@@ -29,6 +29,10 @@ use std::time::{Duration, Instant};
 
 /// Frames read per tick at most, so a flooded bus cannot starve the loop.
 pub const MAX_RX_PER_TICK: usize = 64;
+/// Frames read per tick until the core is ready: the backlog queued between
+/// opening the socket and the first tick is drained at once, so the streams'
+/// newest frames (not stale ones) decide readiness and timeouts.
+pub const MAX_RX_STARTUP: usize = 4096;
 /// Snapshots are published every this many ticks (100 Hz at 1 kHz).
 pub const SNAPSHOT_EVERY: u64 = 10;
 const COMMAND_RING: usize = 16;
@@ -110,7 +114,12 @@ pub struct RtTask<T: CanTransport> {
 impl<T: CanTransport> RtTask<T> {
     /// One period at loop time `now_ns`.
     pub fn tick(&mut self, tick: u64, now_ns: u64) -> LoopControl {
-        for _ in 0..MAX_RX_PER_TICK {
+        let budget = if self.core.ready() {
+            MAX_RX_PER_TICK
+        } else {
+            MAX_RX_STARTUP
+        };
+        for _ in 0..budget {
             match self.transport.try_recv() {
                 Ok(Some(f)) => self.core.handle_frame(now_ns, &f),
                 Ok(None) => break,
