@@ -21,10 +21,8 @@ fn startup_backlog_is_drained_before_timeouts_apply() {
             g.try_send(&f.with_timestamp(now)).unwrap();
         }
     }
-    assert!(
-        1000 > 4 * MAX_RX_PER_TICK,
-        "the backlog exceeds one tick's budget"
-    );
+    // The backlog (1004 frames) exceeds one steady-state tick's budget.
+    const _: () = assert!(1004 > MAX_RX_PER_TICK);
     let now = t0 + 250_500_000;
     task.tick(0, now);
     ends.drain();
