@@ -368,3 +368,32 @@ fn restarted_daemon_holds_the_fingers_where_they_are() {
     l.run_until(5000, |l, _| l.core.state() == DaemonState::Idle);
     assert!((l.gripper.plant().state().x[0] - 0.11).abs() < 0.001);
 }
+
+#[test]
+fn frozen_sensor_while_the_finger_moves_is_a_sensor_fault() {
+    let (_, _, _, mut l) = grasp_outcome(&Config::default(), 0.5); // approaching
+    assert_eq!(l.core.state(), DaemonState::Approaching);
+    l.gripper.set_faults(SimFaults {
+        sensor_stuck: [false, true],
+        ..SimFaults::default()
+    });
+    // 50 frozen samples while finger 2 moves (> 2 mm/s).
+    expect_fault(&mut l, FaultCode::SensorFault, 60);
+    assert_eq!(l.core.fault().unwrap().finger, Some(1));
+}
+
+#[test]
+fn no_false_frozen_sensor_faults_in_clean_grasps() {
+    for (k, d_pd) in [(50.0, 0.0), (100.0, 900.0), (1000.0, 300.0)] {
+        let mut cfg = Config::default();
+        cfg.object.stiffness = k;
+        cfg.control.deformation.d_pd = d_pd;
+        let (_, _, _, l) = grasp_outcome(&cfg, 6.0);
+        assert!(
+            l.core.fault().is_none(),
+            "K={k} D_pd={d_pd}: {:?}",
+            l.core.fault()
+        );
+        assert_eq!(l.core.state(), DaemonState::Holding);
+    }
+}

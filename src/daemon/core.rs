@@ -289,6 +289,7 @@ pub struct Core {
     e2e_window_errors: u32,
     tx_counter: [u8; 3],
     last_enable: [bool; 2],
+    frozen: [u32; 2],
     next_status_ns: u64,
     counters: Counters,
     last: Record,
@@ -329,6 +330,7 @@ impl Core {
             e2e_window_errors: 0,
             tx_counter: [0; 3],
             last_enable: [false; 2],
+            frozen: [0; 2],
             next_status_ns: 0,
             counters: Counters::default(),
             last: Record::default(),
@@ -395,6 +397,16 @@ impl Core {
                 match d.message {
                     Message::SensorSample(f, s) => {
                         let j = f.index();
+                        // Plausibility: ξ must change while the finger moves
+                        // (unless saturated); a frozen value is a stuck sensor.
+                        let moving = self.feedback[j]
+                            .is_some_and(|fb| fb.msg.velocity.abs() > self.safety.stuck_velocity);
+                        let same = self.sensors[j].is_some_and(|o| o.msg.rli == s.rli);
+                        self.frozen[j] = if same && moving && !s.rli_saturated {
+                            self.frozen[j].saturating_add(1)
+                        } else {
+                            0
+                        };
                         let (t_ns, resync) = self.clocks[j].map(s.sample_time_us, rx_ns);
                         self.counters.clock_resyncs += u64::from(resync);
                         self.sensors[j] = Some(SensorIn {
@@ -628,7 +640,9 @@ impl Core {
             if now_ns.saturating_sub(s.rx_ns) > self.sensor_timeout_ns {
                 return fault(FaultCode::SensorTimeout, Some(j));
             }
-            if s.msg.sensor_fault {
+            let stuck =
+                self.safety.stuck_samples > 0 && self.frozen[j] >= self.safety.stuck_samples;
+            if s.msg.sensor_fault || stuck {
                 return fault(FaultCode::SensorFault, Some(j));
             }
             let f = self.feedback[j]?;
