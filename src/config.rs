@@ -289,6 +289,9 @@ pub struct SimConfig {
     pub substeps: u32,
     /// Faults `proxgrip-sim run` injects from the start (`[sim.faults]`).
     pub faults: crate::sim::node::SimFaults,
+    /// Dynamic braking of a disabled or tripped simulated drive [N·s/m]:
+    /// the passive viscous force of shorted motor windings (0 = free fingers).
+    pub brake_damping: f64,
 }
 
 impl Default for SimConfig {
@@ -297,6 +300,7 @@ impl Default for SimConfig {
             duration: 10.0,
             substeps: 4,
             faults: crate::sim::node::SimFaults::default(),
+            brake_damping: 20.0,
         }
     }
 }
@@ -648,6 +652,7 @@ impl Config {
         c.num("object.center", o.center, Finite);
         let m = &self.sim;
         c.num("sim.duration", m.duration, Positive);
+        c.num("sim.brake_damping", m.brake_damping, NonNegative);
         if !(1..=1000).contains(&m.substeps) {
             c.fail("sim.substeps", m.substeps, "an integer from 1 to 1000");
         }

@@ -397,3 +397,22 @@ fn no_false_frozen_sensor_faults_in_clean_grasps() {
         assert_eq!(l.core.state(), DaemonState::Holding);
     }
 }
+
+#[test]
+fn fault_while_holding_releases_the_object_and_clears() {
+    // Zero force while holding: the squeezed object pushes the fingers apart;
+    // the disabled drives' dynamic braking stops them well inside the travel
+    // limits, so the fault clears and a new grasp starts.
+    let (_, _, _, mut l) = grasp_outcome(&Config::default(), 4.0);
+    l.gripper.set_faults(SimFaults {
+        sensor_silent: [true, false],
+        ..SimFaults::default()
+    });
+    expect_fault(&mut l, FaultCode::SensorTimeout, 7);
+    l.run_until(2000, |_, _| false);
+    let st = l.gripper.plant().state();
+    assert!(st.v.iter().all(|v| v.abs() < 1e-3), "{st:?}");
+    assert!(l.gripper.plant().sinkage() < 1e-6, "object released");
+    l.gripper.set_faults(SimFaults::default());
+    assert_latched_then_cleared(&mut l);
+}

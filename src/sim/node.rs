@@ -189,6 +189,8 @@ pub struct SimGripper {
     watchdog_ns: u64,
     hold_open: [f64; 2],
     hold_gains: (f64, f64, f64),
+    brake_damping: f64,
+    braking: [bool; 2],
     last_ns: Option<u64>,
     tx_counter: [u8; 4],
     /// Last applied motor forces [N].
@@ -218,6 +220,8 @@ impl SimGripper {
             watchdog_ns: (cfg.can.command_watchdog_ms * 1e6) as u64,
             hold_open: cfg.gripper.x_init,
             hold_gains: (s.hold_kp, s.hold_kd, s.hold_force_limit),
+            brake_damping: cfg.sim.brake_damping,
+            braking: [true; 2],
             last_ns: None,
             tx_counter: [0; 4],
             applied: [0.0; 2],
@@ -338,6 +342,7 @@ impl SimGripper {
             Some((c, at)) if now_ns.saturating_sub(at) <= self.watchdog_ns => Some(c),
             _ => None,
         };
+        self.braking[j] = true;
         let Some(c) = fresh.filter(|_| !self.tripped[j]) else {
             if !self.tripped[j] {
                 self.tripped[j] = true;
@@ -346,8 +351,10 @@ impl SimGripper {
             return 0.0;
         };
         if self.faults.motor_unresponsive[j] {
+            self.braking[j] = false; // a broken drive: the finger is limp
             return 0.0;
         }
+        self.braking[j] = !(c.enable && matches!(c.mode, DriveMode::Force | DriveMode::HoldOpen));
         match (c.enable, c.mode) {
             (true, DriveMode::Force) => c.force,
             (true, DriveMode::HoldOpen) => {
@@ -374,7 +381,16 @@ impl SimGripper {
         if let Some(last) = self.last_ns {
             let dt = now_ns.saturating_sub(last) as f64 * 1e-9;
             if dt > 0.0 {
-                self.plant.step(self.applied, dt.min(0.1));
+                // A disabled or tripped drive shorts its windings (dynamic
+                // braking): no active torque, a passive viscous brake.
+                let v = self.plant.state().v;
+                let mut u = self.applied;
+                for j in 0..2 {
+                    if self.braking[j] {
+                        u[j] -= self.brake_damping * v[j];
+                    }
+                }
+                self.plant.step(u, dt.min(0.1));
             }
         }
         self.last_ns = Some(now_ns);
