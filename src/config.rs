@@ -331,8 +331,9 @@ pub struct SafetyConfig {
     pub settle_k_i_rate: f64,
     /// Time at rest before the grasp counts as holding [ms].
     pub settle_time_ms: f64,
-    /// A sensor whose ξ stays bit-identical for this many samples while its
-    /// finger moves faster than `stuck_velocity` is faulted as frozen (0 = off).
+    /// A sensor whose ξ and l both stay bit-identical for this many samples
+    /// while its finger moves faster than `stuck_velocity` (and neither is
+    /// saturated or out of range) is faulted as frozen (0 = off).
     pub stuck_samples: u32,
     /// Finger speed above which ξ must change [m/s].
     pub stuck_velocity: f64,
@@ -359,8 +360,8 @@ impl Default for SafetyConfig {
             settle_velocity: 0.001,
             settle_k_i_rate: 0.5,
             settle_time_ms: 100.0,
-            stuck_samples: 50,
-            stuck_velocity: 0.002,
+            stuck_samples: 100,
+            stuck_velocity: 0.005,
             f_d_max: 20.0,
             d_pd_max: 5000.0,
             hold_kp: 200.0,

@@ -377,8 +377,8 @@ fn frozen_sensor_while_the_finger_moves_is_a_sensor_fault() {
         sensor_stuck: [false, true],
         ..SimFaults::default()
     });
-    // 50 frozen samples while finger 2 moves (> 2 mm/s).
-    expect_fault(&mut l, FaultCode::SensorFault, 60);
+    // 100 frozen samples (ξ and l) while finger 2 moves (> 5 mm/s).
+    expect_fault(&mut l, FaultCode::SensorFault, 110);
     assert_eq!(l.core.fault().unwrap().finger, Some(1));
 }
 

@@ -397,12 +397,15 @@ impl Core {
                 match d.message {
                     Message::SensorSample(f, s) => {
                         let j = f.index();
-                        // Plausibility: ξ must change while the finger moves
-                        // (unless saturated); a frozen value is a stuck sensor.
+                        // Plausibility: a real sensor's ξ and l both change
+                        // while its finger moves (unless saturated or out of
+                        // the O-ToF range); both frozen is a stuck sensor.
                         let moving = self.feedback[j]
                             .is_some_and(|fb| fb.msg.velocity.abs() > self.safety.stuck_velocity);
-                        let same = self.sensors[j].is_some_and(|o| o.msg.rli == s.rli);
-                        self.frozen[j] = if same && moving && !s.rli_saturated {
+                        let flagged = s.rli_saturated || s.tof_below_min || s.tof_out_of_range;
+                        let same = self.sensors[j]
+                            .is_some_and(|o| o.msg.rli == s.rli && o.msg.tof == s.tof);
+                        self.frozen[j] = if same && moving && !flagged {
                             self.frozen[j].saturating_add(1)
                         } else {
                             0

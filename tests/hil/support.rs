@@ -393,13 +393,19 @@ impl Bus {
         let stop = Arc::new(AtomicBool::new(false));
         let (f, s) = (frames.clone(), stop.clone());
         let thread = std::thread::spawn(move || {
+            let mut last = 0u64;
             while !s.load(Ordering::Relaxed) {
                 let mut got = false;
                 while let Ok(Some(fr)) = t.try_recv() {
                     got = true;
                     let msg = codec.decode(&fr).ok().map(|d| d.message);
+                    // Receive order is bus order; the REALTIME→MONOTONIC
+                    // conversion of kernel stamps can jitter backwards (a
+                    // preemption between two clock reads), and `since` binary
+                    // searches, so keep the times non-decreasing.
+                    last = last.max(fr.timestamp_ns());
                     let seen = Seen {
-                        t_ns: fr.timestamp_ns(),
+                        t_ns: last,
                         frame: fr,
                         msg,
                     };
