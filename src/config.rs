@@ -331,12 +331,6 @@ pub struct SafetyConfig {
     pub settle_k_i_rate: f64,
     /// Time at rest before the grasp counts as holding [ms].
     pub settle_time_ms: f64,
-    /// A sensor whose ξ and l both stay bit-identical for this many samples
-    /// while its finger moves faster than `stuck_velocity` (and neither is
-    /// saturated or out of range) is faulted as frozen (0 = off).
-    pub stuck_samples: u32,
-    /// Finger speed above which ξ must change [m/s].
-    pub stuck_velocity: f64,
     /// Largest F_d a client may request [N].
     pub f_d_max: f64,
     /// Largest D_pd a client may request [N·s].
@@ -360,8 +354,6 @@ impl Default for SafetyConfig {
             settle_velocity: 0.001,
             settle_k_i_rate: 0.5,
             settle_time_ms: 100.0,
-            stuck_samples: 100,
-            stuck_velocity: 0.005,
             f_d_max: 20.0,
             d_pd_max: 5000.0,
             hold_kp: 200.0,
@@ -665,7 +657,6 @@ impl Config {
         c.num("safety.settle_velocity", f.settle_velocity, Positive);
         c.num("safety.settle_time_ms", f.settle_time_ms, NonNegative);
         c.num("safety.settle_k_i_rate", f.settle_k_i_rate, Positive);
-        c.num("safety.stuck_velocity", f.stuck_velocity, Positive);
         c.num("safety.f_d_max", f.f_d_max, Positive);
         c.num("safety.d_pd_max", f.d_pd_max, NonNegative);
         c.num("safety.hold_kp", f.hold_kp, NonNegative);

@@ -370,20 +370,7 @@ fn restarted_daemon_holds_the_fingers_where_they_are() {
 }
 
 #[test]
-fn frozen_sensor_while_the_finger_moves_is_a_sensor_fault() {
-    let (_, _, _, mut l) = grasp_outcome(&Config::default(), 0.5); // approaching
-    assert_eq!(l.core.state(), DaemonState::Approaching);
-    l.gripper.set_faults(SimFaults {
-        sensor_stuck: [false, true],
-        ..SimFaults::default()
-    });
-    // 100 frozen samples (ξ and l) while finger 2 moves (> 5 mm/s).
-    expect_fault(&mut l, FaultCode::SensorFault, 110);
-    assert_eq!(l.core.fault().unwrap().finger, Some(1));
-}
-
-#[test]
-fn no_false_frozen_sensor_faults_in_clean_grasps() {
+fn clean_grasps_over_stiffness_and_gains_end_holding_without_fault() {
     for (k, d_pd) in [(50.0, 0.0), (100.0, 900.0), (1000.0, 300.0)] {
         let mut cfg = Config::default();
         cfg.object.stiffness = k;

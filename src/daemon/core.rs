@@ -289,7 +289,6 @@ pub struct Core {
     e2e_window_errors: u32,
     tx_counter: [u8; 3],
     last_enable: [bool; 2],
-    frozen: [u32; 2],
     next_status_ns: u64,
     counters: Counters,
     last: Record,
@@ -330,7 +329,6 @@ impl Core {
             e2e_window_errors: 0,
             tx_counter: [0; 3],
             last_enable: [false; 2],
-            frozen: [0; 2],
             next_status_ns: 0,
             counters: Counters::default(),
             last: Record::default(),
@@ -397,19 +395,6 @@ impl Core {
                 match d.message {
                     Message::SensorSample(f, s) => {
                         let j = f.index();
-                        // Plausibility: a real sensor's ξ and l both change
-                        // while its finger moves (unless saturated or out of
-                        // the O-ToF range); both frozen is a stuck sensor.
-                        let moving = self.feedback[j]
-                            .is_some_and(|fb| fb.msg.velocity.abs() > self.safety.stuck_velocity);
-                        let flagged = s.rli_saturated || s.tof_below_min || s.tof_out_of_range;
-                        let same = self.sensors[j]
-                            .is_some_and(|o| o.msg.rli == s.rli && o.msg.tof == s.tof);
-                        self.frozen[j] = if same && moving && !flagged {
-                            self.frozen[j].saturating_add(1)
-                        } else {
-                            0
-                        };
                         let (t_ns, resync) = self.clocks[j].map(s.sample_time_us, rx_ns);
                         self.counters.clock_resyncs += u64::from(resync);
                         self.sensors[j] = Some(SensorIn {
@@ -643,9 +628,7 @@ impl Core {
             if now_ns.saturating_sub(s.rx_ns) > self.sensor_timeout_ns {
                 return fault(FaultCode::SensorTimeout, Some(j));
             }
-            let stuck =
-                self.safety.stuck_samples > 0 && self.frozen[j] >= self.safety.stuck_samples;
-            if s.msg.sensor_fault || stuck {
+            if s.msg.sensor_fault {
                 return fault(FaultCode::SensorFault, Some(j));
             }
             let f = self.feedback[j]?;

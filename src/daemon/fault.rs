@@ -22,7 +22,7 @@ pub enum FaultCode {
     NonFinite = 6,
     /// A drive reported a fault, overcurrent or its command watchdog.
     DriveFault = 7,
-    /// A sensor reported an internal fault, or its ξ froze while the finger moved.
+    /// A sensor reported an internal fault.
     SensorFault = 8,
     /// Emergency stop requested by a client.
     EStop = 9,
