@@ -581,6 +581,13 @@ impl Config {
             c.fail("control.period", k.period, "between 1e-5 and 0.1 s");
         }
         c.num("control.force_limit", k.force_limit, Positive);
+        if k.force_limit.is_finite() && k.force_limit > crate::can::spec::CMD_FORCE.max() {
+            c.fail(
+                "control.force_limit",
+                k.force_limit,
+                "at most 65.534 N (the range of MotorCommand.ForceSetpoint)",
+            );
+        }
         c.num("control.xi_floor", k.xi_floor, Positive);
         c.num(
             "control.epsilon_tolerance",
@@ -606,6 +613,13 @@ impl Config {
         c.num("control.impact_reduction.d_a1", i.d_a1, NonNegative);
         c.num("control.impact_reduction.k_a1", i.k_a1, NonNegative);
         c.pair("control.impact_reduction.d_p", i.d_p, Finite);
+        if i.d_p[0] < 0.0 || i.d_p[1] > 0.0 {
+            c.fail(
+                "control.impact_reduction.d_p",
+                format!("{:?}", i.d_p),
+                "[D_p1 >= 0, D_p2 <= 0] (each brakes its own finger's approach)",
+            );
+        }
         let d = &k.deformation;
         c.num("control.deformation.m_aa", d.m_aa, Positive);
         c.num("control.deformation.d_aa", d.d_aa, Positive);
@@ -822,6 +836,18 @@ mod tests {
         assert_eq!(
             msg,
             "bad.toml:2:8: `control.deformation.zeta` = 0 is invalid: must be a finite number > 0"
+        );
+    }
+
+    #[test]
+    fn limits_the_bus_cannot_carry_and_wrong_signs_are_rejected() {
+        let e = Config::from_toml_str("[control]\nforce_limit = 100.0\n", "t").unwrap_err();
+        assert!(e.to_string().contains("control.force_limit"), "{e}");
+        let e = Config::from_toml_str("[control.impact_reduction]\nd_p = [0.3, 0.3]\n", "t")
+            .unwrap_err();
+        assert!(
+            e.to_string().contains("control.impact_reduction.d_p"),
+            "{e}"
         );
     }
 

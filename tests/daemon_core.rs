@@ -403,3 +403,52 @@ fn fault_while_holding_releases_the_object_and_clears() {
     l.gripper.set_faults(SimFaults::default());
     assert_latched_then_cleared(&mut l);
 }
+
+#[test]
+fn clear_is_refused_while_any_cause_persists_even_after_an_estop() {
+    let mut l = ready(&Config::default());
+    l.command(Command::EStop).unwrap();
+    l.bus.inject_error(DAEMON_NODE, ErrorFrame::bus_off());
+    l.step();
+    assert!(matches!(
+        l.command(Command::ClearFault),
+        Err(CommandError::FaultPersists(FaultCode::BusOff))
+    ));
+    assert_eq!(l.core.state(), DaemonState::Fault);
+    l.bus.inject_error(DAEMON_NODE, ErrorFrame::restarted());
+    l.run_until(5, |_, _| false);
+    l.command(Command::ClearFault).unwrap();
+}
+
+#[test]
+fn e2e_fault_cannot_be_cleared_while_corruption_continues() {
+    let mut l = ready(&Config::default());
+    l.gripper.set_faults(SimFaults {
+        corrupt_rate: 1.0,
+        ..SimFaults::default()
+    });
+    expect_fault(&mut l, FaultCode::E2eErrors, 3);
+    l.run_until(300, |_, _| false);
+    assert!(matches!(
+        l.command(Command::ClearFault),
+        Err(CommandError::FaultPersists(FaultCode::E2eErrors))
+    ));
+}
+
+#[test]
+fn hold_open_safe_state_does_not_rearm_a_tripped_drive_before_clear() {
+    let mut cfg = Config::default();
+    cfg.safety.safe_state = SafeState::HoldOpen;
+    let (_, _, _, mut l) = grasp_outcome(&cfg, 2.0);
+    l.bus.silence(DAEMON_NODE, true);
+    l.run_until(30, |_, _| false);
+    l.bus.silence(DAEMON_NODE, false);
+    expect_fault(&mut l, FaultCode::DriveFault, 100);
+    l.run_until(200, |_, _| false);
+    assert!(
+        l.gripper.tripped(0) && l.gripper.tripped(1),
+        "re-armed while faulted"
+    );
+    assert_eq!(l.gripper.applied(), [0.0, 0.0]);
+    assert_latched_then_cleared(&mut l);
+}

@@ -50,7 +50,13 @@ pub struct SocketCanTransport {
     sock: CanSocket,
     state: BusState,
     stats: TransportStats,
+    /// The last send failed with ENETDOWN (interface down or bus-off).
+    down: bool,
 }
+
+/// Error frames consumed per `try_recv` call at most, so an error storm
+/// cannot keep one call (and the RT tick) busy.
+const MAX_ERROR_FRAMES_PER_CALL: usize = 16;
 
 impl SocketCanTransport {
     /// Open `iface` receiving only standard data frames with an ID in `rx_ids`
@@ -87,6 +93,7 @@ impl SocketCanTransport {
             sock,
             state: BusState::ErrorActive,
             stats: TransportStats::default(),
+            down: false,
         })
     }
 }
@@ -97,7 +104,7 @@ fn errno(e: &io::Error) -> i32 {
 
 impl CanTransport for SocketCanTransport {
     fn try_recv(&mut self) -> Result<Option<Frame>, TransportError> {
-        loop {
+        for _ in 0..MAX_ERROR_FRAMES_PER_CALL {
             let (frame, ts) = match self.sock.read_frame_with_timestamps() {
                 Ok(r) => r,
                 Err(e) if e.should_retry() => return Ok(None),
@@ -131,6 +138,7 @@ impl CanTransport for SocketCanTransport {
                 CanFrame::Remote(_) => {}
             }
         }
+        Ok(None) // only error frames so far: the rest waits for the next call
     }
 
     fn try_send(&mut self, frame: &Frame) -> Result<(), TransportError> {
@@ -148,6 +156,7 @@ impl CanTransport for SocketCanTransport {
         match self.sock.write_frame(&out) {
             Ok(()) => {
                 self.stats.tx += 1;
+                self.down = false;
                 Ok(())
             }
             Err(e) if e.should_retry() || e.raw_os_error() == Some(libc::ENOBUFS) => {
@@ -155,8 +164,11 @@ impl CanTransport for SocketCanTransport {
                 Err(TransportError::Backpressure)
             }
             Err(e) if e.raw_os_error() == Some(libc::ENETDOWN) => {
-                // The kernel refuses frames while the controller is bus-off / down.
+                // The kernel refuses frames while the controller is bus-off or
+                // the interface is down: report it as bus-off, so the daemon
+                // faults at once; the next accepted frame ends it.
                 self.stats.tx_dropped_bus_off += 1;
+                self.down = true;
                 Err(TransportError::BusOff)
             }
             Err(e) => Err(TransportError::Io { errno: errno(&e) }),
@@ -164,7 +176,11 @@ impl CanTransport for SocketCanTransport {
     }
 
     fn bus_state(&self) -> BusState {
-        self.state
+        if self.down {
+            BusState::BusOff
+        } else {
+            self.state
+        }
     }
 
     fn stats(&self) -> TransportStats {

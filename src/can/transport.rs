@@ -153,12 +153,9 @@ impl ErrorFrame {
         if self.is_overflow() {
             stats.rx_overflow += 1;
         }
-        let next = self.next_state(*state);
-        if next != *state {
-            // Rare (state changes only), so logging here is no hot-path cost.
-            tracing::warn!(from = ?*state, to = ?next, class = self.class, "CAN bus state changed");
-            *state = next;
-        }
+        // No logging here: this runs inside `try_recv` on the RT thread. The
+        // daemon logs bus state changes from its housekeeping thread.
+        *state = self.next_state(*state);
     }
 }
 

@@ -523,22 +523,22 @@ impl Core {
                 Ok(())
             }
             Command::ClearFault => {
-                let Some(f) = self.fault else {
+                if self.fault.is_none() {
                     return Err(wrong(self.state));
-                };
-                self.e2e_window_errors = 0;
+                }
                 // A drive that tripped its watchdog resets only on the Enable
                 // 0 → 1 edge the daemon sends after the clear, so the clear
                 // restarts the re-enable grace; the fault re-latches if the
                 // drive does not come back within it.
                 let saved = self.ready_since_ns;
                 self.ready_since_ns = saved.map(|_| now_ns);
-                if f.code != FaultCode::EStop {
-                    if let Some(p) = self.detect(now_ns) {
-                        self.ready_since_ns = saved;
-                        return Err(CommandError::FaultPersists(p.code));
-                    }
+                // Refused while any cause is present, also after an e-stop.
+                // E2E errors count until their window expires.
+                if let Some(p) = self.detect(now_ns) {
+                    self.ready_since_ns = saved;
+                    return Err(CommandError::FaultPersists(p.code));
                 }
+                self.e2e_window_errors = 0;
                 self.fault = None;
                 self.state = DaemonState::Idle;
                 self.hold_target = self.positions().unwrap_or(self.x_open);
@@ -678,10 +678,29 @@ impl Core {
         c
     }
 
-    fn encode(&mut self, stream: usize, msg: &Message, out: &mut TxFrames) {
+    fn encode(&mut self, now_ns: u64, stream: usize, msg: &Message, out: &mut TxFrames) {
         let counter = self.next_counter(stream);
-        if let Ok(f) = self.codec.encode(msg, counter) {
-            out.push(f);
+        match self.codec.encode(msg, counter) {
+            Ok(f) => out.push(f),
+            Err(_) => {
+                // A value the bus cannot carry (config validation keeps the
+                // force limit inside the DBC range, so this is a bug): never
+                // drop a command silently; send zero torque and latch.
+                if let Message::MotorCommand(f, _) = msg {
+                    let safe = Message::MotorCommand(
+                        *f,
+                        MotorCommand {
+                            force: 0.0,
+                            enable: false,
+                            mode: DriveMode::Disabled,
+                        },
+                    );
+                    if let Ok(frame) = self.codec.encode(&safe, counter) {
+                        out.push(frame);
+                    }
+                }
+                self.latch(now_ns, FaultCode::NonFinite, None);
+            }
         }
     }
 
@@ -745,7 +764,10 @@ impl Core {
             let j = f.index();
             // Re-enable handshake: a tripped drive resumes on an Enable 0 → 1
             // edge only, so alternate while it reports the trip.
-            let tripped = self.feedback[j].is_some_and(|fb| fb.msg.status.watchdog_tripped);
+            // Never while a fault is latched (a hold-open safe state must not
+            // re-arm a tripped drive before `clear`).
+            let tripped = self.feedback[j].is_some_and(|fb| fb.msg.status.watchdog_tripped)
+                && self.state != DaemonState::Fault;
             let enable = cmd.1 && !(tripped && self.last_enable[j]);
             self.last_enable[j] = enable;
             let force = if enable { cmd.2[j] } else { 0.0 };
@@ -758,7 +780,7 @@ impl Core {
                     mode: cmd.0,
                 },
             );
-            self.encode(TX_CMD[f.index()], &m, &mut out);
+            self.encode(now_ns, TX_CMD[f.index()], &m, &mut out);
         }
         if now_ns >= self.next_status_ns {
             self.next_status_ns = now_ns + self.status_period_ns;
@@ -773,7 +795,7 @@ impl Core {
                 fault_code: rec.fault,
                 k_i: rec.c.k_i.clamp(0.0, 2000.0),
             });
-            self.encode(TX_STATUS, &m, &mut out);
+            self.encode(now_ns, TX_STATUS, &m, &mut out);
         }
         self.last = rec;
         (out, rec)

@@ -18,7 +18,7 @@ pub enum FaultCode {
     E2eErrors = 4,
     /// A finger left its travel limits.
     TravelLimit = 5,
-    /// A non-finite value appeared in the control path.
+    /// A non-finite value appeared in the control path, or a command the bus cannot carry.
     NonFinite = 6,
     /// A drive reported a fault, overcurrent or its command watchdog.
     DriveFault = 7,

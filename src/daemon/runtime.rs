@@ -414,6 +414,7 @@ impl Housekeeping {
         let mut rep = HousekeepingReport::default();
         let mut last = (u8::MAX, u8::MAX);
         let mut ready_sent = false;
+        let mut last_bus = None;
         let mut beat = (self.heartbeat.ticks(), Instant::now());
         let watchdog = if self.notify {
             let mut usec = 0;
@@ -447,6 +448,12 @@ impl Housekeeping {
                 newest = Some(s);
             }
             if let Some(s) = newest {
+                if last_bus != Some(s.core.bus) {
+                    if last_bus.is_some() || s.core.bus != crate::can::BusState::ErrorActive {
+                        tracing::warn!(bus = ?s.core.bus, error_frames = s.transport.error_frames, "CAN bus state");
+                    }
+                    last_bus = Some(s.core.bus);
+                }
                 if s.core.ready && !ready_sent {
                     ready_sent = true;
                     tracing::info!("bus up and first valid frames received: ready");

@@ -154,9 +154,11 @@ mod tests {
     fn readers_never_see_torn_snapshots() {
         let cell = Arc::new(StatsCell::new());
         let done = Arc::new(AtomicBool::new(false));
+        let started = Arc::new(std::sync::Barrier::new(2));
         let reader = {
-            let (cell, done) = (cell.clone(), done.clone());
+            let (cell, done, started) = (cell.clone(), done.clone(), started.clone());
             std::thread::spawn(move || {
+                started.wait();
                 let mut reads = 0u64;
                 while !done.load(Ordering::Relaxed) && reads < 200_000 {
                     let s = cell.read();
@@ -166,6 +168,9 @@ mod tests {
                 reads
             })
         };
+        // Both threads run before publishing starts, so reads overlap writes
+        // (on 2 CPUs the reader could otherwise start after the last publish).
+        started.wait();
         for k in 1..=2_000 {
             cell.publish(&uniform(k));
         }
