@@ -254,7 +254,7 @@ pub enum EncodeError {
 }
 
 /// Per-error-kind counts of rejected frames, plus frames lost per counter.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
 pub struct DecodeStats {
     /// Frames decoded successfully.
     pub ok: u64,

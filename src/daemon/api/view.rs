@@ -110,7 +110,7 @@ pub struct CountersView {
     /// Frames received.
     pub rx_frames: u64,
     /// Decode outcomes.
-    pub decode: DecodeView,
+    pub decode: DecodeStats,
     /// Bad frames on our IDs.
     pub bad_frames: u64,
     /// Frames with our master IDs sent by another node.
@@ -129,29 +129,6 @@ pub struct CountersView {
     pub clock_resyncs: u64,
     /// Grasps started.
     pub grasps: u64,
-}
-
-/// Decode outcomes ([`DecodeStats`]).
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
-pub struct DecodeView {
-    /// Decoded.
-    pub ok: u64,
-    /// Remote or extended frames.
-    pub foreign: u64,
-    /// Unknown IDs.
-    pub unknown_id: u64,
-    /// Wrong DLC.
-    pub wrong_dlc: u64,
-    /// CRC mismatch.
-    pub checksum: u64,
-    /// Reserved bits or values out of range.
-    pub out_of_range: u64,
-    /// Repeated counters.
-    pub repeated: u64,
-    /// Counter jumps.
-    pub counter_jump: u64,
-    /// Frames inferred lost.
-    pub lost: u64,
 }
 
 /// Per-code fault counts; serialized as `{name: count}` in [`FaultCode::ALL`] order.
@@ -197,28 +174,12 @@ impl From<&GraspReport> for GraspView {
     }
 }
 
-impl From<&DecodeStats> for DecodeView {
-    fn from(d: &DecodeStats) -> Self {
-        Self {
-            ok: d.ok,
-            foreign: d.foreign,
-            unknown_id: d.unknown_id,
-            wrong_dlc: d.wrong_dlc,
-            checksum: d.checksum,
-            out_of_range: d.out_of_range,
-            repeated: d.repeated,
-            counter_jump: d.counter_jump,
-            lost: d.lost,
-        }
-    }
-}
-
 impl From<&Counters> for CountersView {
     fn from(c: &Counters) -> Self {
         Self {
             ticks: c.ticks,
             rx_frames: c.rx_frames,
-            decode: (&c.decode).into(),
+            decode: c.decode,
             bad_frames: c.bad_frames,
             foreign_master: c.foreign_master,
             lost_frames: c.lost_frames,
