@@ -105,8 +105,11 @@ pub fn env(test: &'static str) -> Option<Env> {
         // to stall for ~150 ms, so the guest bounds are wide; they are still
         // asserted.
         Where::Guest => Bounds {
-            stream_timeout_ms: 200.0,
-            watchdog_ms: 300.0,
+            // TCG stalls the guest: the simulator by up to ~145 ms alone, more
+            // when the host is busy; 300 ms keeps 1.5 T within the 500 ms
+            // delay queue of the fault injector.
+            stream_timeout_ms: 300.0,
+            watchdog_ms: 450.0,
             slack_ms: 250.0,
             patience: 4.0,
         },
