@@ -236,6 +236,14 @@ fn finite_sample(s: &Sample) -> bool {
         && s.l.iter().all(|v| v.is_finite())
 }
 
+/// tanh with one `exp`: tanh x = sign(x)·(1 − e^{−2|x|})/(1 + e^{−2|x|}).
+/// Exact to a few ulp; f_s only needs it on [−1, 1].
+#[inline]
+fn tanh(x: f64) -> f64 {
+    let e = (-2.0 * x.abs()).exp();
+    ((1.0 - e) / (1.0 + e)).copysign(x)
+}
+
 impl Mvdc {
     /// A stopped controller.
     pub fn new(p: Params) -> Self {
@@ -394,7 +402,7 @@ impl Mvdc {
 
         // 2. Virtual forces.
         let xi = [s.xi[0].max(p.xi_floor), s.xi[1].max(p.xi_floor)];
-        let f_s = p.k_s * ((xi[0] - xi[1]) / (xi[0] + xi[1])).tanh(); // eq. 2 (f_s)
+        let f_s = p.k_s * tanh((xi[0] - xi[1]) / (xi[0] + xi[1])); // eq. 2 (f_s)
         let f_p = [p.d_p[0] * rate[0], p.d_p[1] * rate[1]]; // eq. 4 (f_pj)
         let l_sum = if s.l_valid[0] && s.l_valid[1] {
             s.l[0] + s.l[1]
@@ -482,5 +490,18 @@ impl Mvdc {
                 clamped,
             },
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn one_exp_tanh_matches_std() {
+        for i in -2000..=2000 {
+            let x = f64::from(i) * 1e-3;
+            let (a, b) = (super::tanh(x), x.tanh());
+            assert!((a - b).abs() <= 4.0 * f64::EPSILON, "{x}: {a} vs {b}");
+        }
+        assert_eq!(super::tanh(0.0), 0.0);
     }
 }
