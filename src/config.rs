@@ -298,7 +298,7 @@ impl Default for SimConfig {
     fn default() -> Self {
         Self {
             duration: 10.0,
-            substeps: 4,
+            substeps: 2,
             faults: crate::sim::node::SimFaults::default(),
             brake_damping: 20.0,
         }

@@ -22,7 +22,8 @@ pub struct PlantState {
 #[derive(Debug, Clone)]
 pub struct Plant {
     inv_mass: f64,
-    substeps: u32,
+    /// Longest RK4 substep [s]: control period / `sim.substeps`.
+    h_max: f64,
     state: Vector4<f64>, // x1, x2, v1, v2
     object: Object,
     sensors: SensorModel,
@@ -34,7 +35,7 @@ impl Plant {
         let x = cfg.gripper.x_init;
         Self {
             inv_mass: 1.0 / cfg.gripper.finger_mass,
-            substeps: cfg.sim.substeps,
+            h_max: cfg.control.period / f64::from(cfg.sim.substeps),
             state: Vector4::new(x[0], x[1], 0.0, 0.0),
             object: Object::new(&cfg.object),
             sensors: SensorModel::new(&cfg.sensor),
@@ -75,10 +76,13 @@ impl Plant {
         )
     }
 
-    /// Advances by `dt` with motor forces `u` held constant.
+    /// Advances by `dt` with motor forces `u` held constant, in RK4 substeps
+    /// of at most control period / `sim.substeps` (a late real-time tick
+    /// takes more substeps, never longer ones).
     pub fn step(&mut self, u: [f64; 2], dt: f64) {
-        let h = dt / f64::from(self.substeps);
-        for _ in 0..self.substeps {
+        let n = ((dt / self.h_max) * (1.0 - 1e-9)).ceil().max(1.0) as u32;
+        let h = dt / f64::from(n);
+        for _ in 0..n {
             let s = self.state;
             let k1 = self.deriv(&s, u);
             let k2 = self.deriv(&(s + k1 * (0.5 * h)), u);
