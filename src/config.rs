@@ -331,6 +331,9 @@ pub struct SafetyConfig {
     pub settle_k_i_rate: f64,
     /// Time at rest before the grasp counts as holding [ms].
     pub settle_time_ms: f64,
+    /// A grasp still approaching (no l₁ + l₂ ≤ ε) after this long is given up
+    /// and the fingers open [ms] (0 = never).
+    pub approach_timeout_ms: f64,
     /// Largest F_d a client may request [N].
     pub f_d_max: f64,
     /// Largest D_pd a client may request [N·s].
@@ -354,6 +357,7 @@ impl Default for SafetyConfig {
             settle_velocity: 0.001,
             settle_k_i_rate: 0.5,
             settle_time_ms: 100.0,
+            approach_timeout_ms: 10_000.0,
             f_d_max: 20.0,
             d_pd_max: 5000.0,
             hold_kp: 200.0,
@@ -672,6 +676,11 @@ impl Config {
         c.num("safety.settle_time_ms", f.settle_time_ms, NonNegative);
         c.num("safety.settle_k_i_rate", f.settle_k_i_rate, Positive);
         c.num("safety.f_d_max", f.f_d_max, Positive);
+        c.num(
+            "safety.approach_timeout_ms",
+            f.approach_timeout_ms,
+            NonNegative,
+        );
         c.num("safety.d_pd_max", f.d_pd_max, NonNegative);
         c.num("safety.hold_kp", f.hold_kp, NonNegative);
         c.num("safety.hold_kd", f.hold_kd, NonNegative);

@@ -452,3 +452,19 @@ fn hold_open_safe_state_does_not_rearm_a_tripped_drive_before_clear() {
     assert_eq!(l.gripper.applied(), [0.0, 0.0]);
     assert_latched_then_cleared(&mut l);
 }
+
+#[test]
+fn a_grasp_without_contact_in_time_is_given_up_and_opens() {
+    let mut cfg = Config::default();
+    cfg.safety.approach_timeout_ms = 500.0; // the paper's approach takes 1.4 s
+    let mut l = ready(&cfg);
+    l.command(grasp()).unwrap();
+    let n = l.run_until(700, |l, _| l.core.state() != DaemonState::Approaching);
+    assert!((500..=502).contains(&n), "gave up after {n} ticks");
+    assert_eq!(l.core.state(), DaemonState::Releasing);
+    assert_eq!(l.core.counters().approach_timeouts, 1);
+    assert!(l.core.fault().is_none());
+    let n = l.run_until(5000, |l, _| l.core.state() == DaemonState::Idle);
+    assert!(n < 5000);
+    assert!((l.gripper.plant().state().x[0] - 0.11).abs() < 0.001);
+}

@@ -118,6 +118,8 @@ pub struct Counters {
     pub clock_resyncs: u64,
     /// Grasps started.
     pub grasps: u64,
+    /// Grasps given up because no contact came within `safety.approach_timeout_ms`.
+    pub approach_timeouts: u64,
 }
 
 /// One tick's state, for telemetry. `Copy`, fixed size.
@@ -811,6 +813,18 @@ impl Core {
             DaemonState::Approaching if c.gate => {
                 g.contact_ns = Some(now_ns);
                 self.state = DaemonState::Contact;
+            }
+            DaemonState::Approaching
+                if self.safety.approach_timeout_ms > 0.0
+                    && now_ns.saturating_sub(g.start_ns) as f64
+                        > self.safety.approach_timeout_ms * 1e6 =>
+            {
+                // No contact: nothing (or nothing the O-ToF sees) between the
+                // fingers. Give the grasp up and open, rather than squeeze on.
+                self.counters.approach_timeouts += 1;
+                self.ctrl.stop();
+                self.hold_target = self.x_open;
+                self.state = DaemonState::Releasing;
             }
             DaemonState::Contact => {
                 let still = s.v.iter().all(|v| v.abs() < self.safety.settle_velocity)

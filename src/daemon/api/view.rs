@@ -129,6 +129,8 @@ pub struct CountersView {
     pub clock_resyncs: u64,
     /// Grasps started.
     pub grasps: u64,
+    /// Grasps given up without contact.
+    pub approach_timeouts: u64,
 }
 
 /// Per-code fault counts; serialized as `{name: count}` in [`FaultCode::ALL`] order.
@@ -189,6 +191,7 @@ impl From<&Counters> for CountersView {
             commands_rejected: c.commands_rejected,
             clock_resyncs: c.clock_resyncs,
             grasps: c.grasps,
+            approach_timeouts: c.approach_timeouts,
         }
     }
 }
