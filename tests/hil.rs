@@ -242,15 +242,7 @@ fn hil_candump_log_decodes_to_reported_signals() {
     };
     let (cfg_path, cfg) = env.config("");
     let (mut d, mut sim, bus) = pair(&env, &cfg_path, &cfg, &[]);
-    let mut candump = Proc::spawn(
-        "candump",
-        env.dir.path(),
-        // -r: a large receive buffer, so candump (normal priority next to
-        // two SCHED_FIFO loops) does not overflow.
-        Command::new("candump")
-            .args(["-L", "-r", "8388608"])
-            .arg(&env.iface),
-    );
+    let mut candump = spawn_candump(&env);
     let log = candump.stdout.clone();
     wait_for(env.patient(Duration::from_secs(3)), || {
         (std::fs::metadata(&log).map_or(0, |m| m.len()) > 0).then_some(())

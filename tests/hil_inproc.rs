@@ -24,7 +24,6 @@ use proxgrip::daemon::runtime::{Daemon, StartOptions, SubmitError};
 use proxgrip::daemon::Command as DCommand;
 use proxgrip::sim::run_grasp;
 use scenarios::*;
-use std::process::Command;
 use std::time::{Duration, Instant};
 use support::*;
 
@@ -115,15 +114,7 @@ fn hil_inproc_grasp_candump_latency_clean_run() {
     };
     let (cfg_path, cfg) = env.config("");
     let (mut api, mut sim, bus) = pair(&env, &cfg_path, &cfg);
-    let mut candump = Proc::spawn(
-        "candump",
-        env.dir.path(),
-        // -r: a large receive buffer, so candump (normal priority next to
-        // two SCHED_FIFO loops) does not overflow.
-        Command::new("candump")
-            .args(["-L", "-r", "8388608"])
-            .arg(&env.iface),
-    );
+    let mut candump = spawn_candump(&env);
     let log = candump.stdout.clone();
     assert!(
         wait_for(env.patient(Duration::from_secs(3)), || {

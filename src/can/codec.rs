@@ -41,6 +41,16 @@ pub enum DaemonState {
     Fault = 5,
 }
 
+impl DaemonState {
+    /// The state with wire value `raw` (`DaemonStatus.State`), if any.
+    pub fn from_raw(raw: u8) -> Option<Self> {
+        use DaemonState::*;
+        [Idle, Approaching, Contact, Holding, Releasing, Fault]
+            .into_iter()
+            .find(|s| *s as u8 == raw)
+    }
+}
+
 /// MVDC phase (`DaemonStatus.GraspPhase`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum GraspPhase {
@@ -466,14 +476,9 @@ impl Codec {
                 },
             ),
             MessageKind::Status => Message::Status(DaemonStatus {
-                state: match ST_STATE.extract(w) {
-                    0 => DaemonState::Idle,
-                    1 => DaemonState::Approaching,
-                    2 => DaemonState::Contact,
-                    3 => DaemonState::Holding,
-                    4 => DaemonState::Releasing,
-                    _ => DaemonState::Fault,
-                },
+                // Range-checked above (0..=5), so the fallback is never taken.
+                state: DaemonState::from_raw(ST_STATE.extract(w) as u8)
+                    .unwrap_or(DaemonState::Fault),
                 phase: match ST_PHASE.extract(w) {
                     0 => GraspPhase::Inactive,
                     1 => GraspPhase::PreContact,

@@ -47,6 +47,11 @@ impl FaultCode {
         self as u8
     }
 
+    /// The fault with bus code `code`, if any (0 is "no fault").
+    pub fn from_code(code: u8) -> Option<Self> {
+        Self::ALL.into_iter().find(|c| c.code() == code)
+    }
+
     /// Index into per-code counters.
     pub fn index(self) -> usize {
         self as usize - 1

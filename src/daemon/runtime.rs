@@ -494,25 +494,11 @@ fn status_text(r: &Record) -> String {
 }
 
 fn fault_name(code: u8) -> &'static str {
-    super::fault::FaultCode::ALL
-        .iter()
-        .find(|c| c.code() == code)
-        .map_or("unknown", |c| c.name())
+    super::fault::FaultCode::from_code(code).map_or("unknown", |c| c.name())
 }
 
 fn state_name_u8(s: u8) -> &'static str {
-    use crate::can::codec::DaemonState as S;
-    let st = [
-        S::Idle,
-        S::Approaching,
-        S::Contact,
-        S::Holding,
-        S::Releasing,
-        S::Fault,
-    ]
-    .into_iter()
-    .find(|x| *x as u8 == s);
-    st.map_or("unknown", state_name)
+    crate::can::codec::DaemonState::from_raw(s).map_or("unknown", state_name)
 }
 
 fn log_change(prev: (u8, u8), r: &Record) {

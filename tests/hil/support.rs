@@ -669,3 +669,16 @@ pub fn quantile(v: &mut [f64], p: f64) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));
     v[((v.len() - 1) as f64 * p).round() as usize]
 }
+
+/// `candump -L` of the test's interface, logging to the child's stdout file.
+/// `-r`: a large receive buffer, so candump (normal priority next to two
+/// SCHED_FIFO loops) does not overflow.
+pub fn spawn_candump(env: &Env) -> Proc {
+    Proc::spawn(
+        "candump",
+        env.dir.path(),
+        Command::new("candump")
+            .args(["-L", "-r", "8388608"])
+            .arg(&env.iface),
+    )
+}
