@@ -31,6 +31,13 @@ use crate::daemon::{Command, CommandError, Snapshot};
 pub trait Backend: Send + Sync + 'static {
     /// Hands one command to the loop and waits for the core's verdict.
     fn command(&self, cmd: Command) -> Result<(), BackendError>;
+    /// Emergency stop on a path nothing can block: no queue, no lock shared
+    /// with other clients. Returns once the request is posted; the loop
+    /// acts on it at the top of its next tick. The default goes through
+    /// [`Backend::command`] (for backends without such a path, e.g. tests).
+    fn estop(&self) -> Result<(), BackendError> {
+        self.command(Command::EStop)
+    }
     /// The latest snapshot the loop published.
     fn snapshot(&self) -> Snapshot;
     /// Runtime statistics (loop timing, frame and error counters) as JSON.
@@ -46,6 +53,9 @@ pub enum BackendError {
     /// The control loop did not answer in time.
     #[error("the control loop did not answer in time")]
     Timeout,
+    /// The request's deadline passed before the loop took it; it was not executed.
+    #[error("the request expired before the control loop took it; not executed")]
+    Expired,
     /// The daemon is shutting down.
     #[error("the daemon is shutting down")]
     ShuttingDown,

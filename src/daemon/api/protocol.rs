@@ -98,6 +98,8 @@ pub enum ErrorKind {
     FaultPersists,
     /// The control loop did not answer in time.
     Timeout,
+    /// The request's deadline passed before the loop took it: not executed.
+    Expired,
     /// The daemon is shutting down.
     ShuttingDown,
     /// A kind this client does not know (a newer daemon).
@@ -118,6 +120,7 @@ impl ErrorKind {
             ErrorKind::StartFailed => "start_failed",
             ErrorKind::FaultPersists => "fault_persists",
             ErrorKind::Timeout => "timeout",
+            ErrorKind::Expired => "expired",
             ErrorKind::ShuttingDown => "shutting_down",
             ErrorKind::Unknown => "unknown",
         }
@@ -147,6 +150,7 @@ impl From<&BackendError> for ErrorKind {
         match e {
             BackendError::Rejected(c) => c.into(),
             BackendError::Timeout => ErrorKind::Timeout,
+            BackendError::Expired => ErrorKind::Expired,
             BackendError::ShuttingDown => ErrorKind::ShuttingDown,
         }
     }
