@@ -315,6 +315,18 @@ pub enum SafeState {
     HoldOpen,
 }
 
+/// What the daemon commands once the bus is up, before any client command.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StartPolicy {
+    /// Hold the fingers where they are (a daemon restarted mid-grasp keeps
+    /// the object); `release` opens them.
+    Hold,
+    /// Drives disabled, zero torque, until the first `grasp`, `release` or
+    /// `stop` (the fingers are free: a held object may fall).
+    Disabled,
+}
+
 /// Safety supervisor and grasp state machine settings.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -346,6 +358,17 @@ pub struct SafetyConfig {
     pub hold_force_limit: f64,
     /// Releasing ends when both fingers are within this of the open position [m].
     pub open_tolerance: f64,
+    /// What the drives do from start-up until the first client command.
+    pub start_policy: StartPolicy,
+    /// Where a latched e-stop is persisted, so a restarted daemon starts
+    /// latched until `clear` (none: beside the API socket, `estop.latch`).
+    pub latch_file: Option<PathBuf>,
+    /// A drive commanded enabled that does not report `Enabled` for this long
+    /// is a drive fault [ms] (covers the re-enable handshake).
+    pub drive_enable_timeout_ms: f64,
+    /// Narrowest object width W (eq. 12) a grasp may start on [m]: K_i,init =
+    /// 2·F_d/W, so a tiny or misread W would command a slam to the force limit.
+    pub min_object_width: f64,
 }
 
 impl Default for SafetyConfig {
@@ -364,6 +387,26 @@ impl Default for SafetyConfig {
             hold_kd: 20.0,
             hold_force_limit: 10.0,
             open_tolerance: 0.001,
+            start_policy: StartPolicy::Hold,
+            latch_file: None,
+            drive_enable_timeout_ms: 50.0,
+            min_object_width: 0.005,
+        }
+    }
+}
+
+impl Config {
+    /// Where a latched e-stop is persisted: `safety.latch_file`, or
+    /// `estop.latch` beside the API socket.
+    pub fn latch_path(&self) -> PathBuf {
+        match &self.safety.latch_file {
+            Some(p) => p.clone(),
+            None => self
+                .api
+                .socket
+                .parent()
+                .unwrap_or(Path::new("."))
+                .join("estop.latch"),
         }
     }
 }
@@ -696,6 +739,35 @@ impl Config {
         if d.f_d.is_finite() && f.f_d_max.is_finite() && d.f_d > f.f_d_max {
             c.fail("control.deformation.f_d", d.f_d, "at most safety.f_d_max");
         }
+        if f.f_d_max.is_finite() && k.force_limit.is_finite() && f.f_d_max > k.force_limit {
+            c.fail(
+                "safety.f_d_max",
+                f.f_d_max,
+                "at most control.force_limit (a grasp force the drives may not give)",
+            );
+        }
+        c.num(
+            "safety.drive_enable_timeout_ms",
+            f.drive_enable_timeout_ms,
+            Positive,
+        );
+        c.num("safety.min_object_width", f.min_object_width, Positive);
+        let cw = self.can.command_watchdog_ms;
+        for (key, v) in [
+            ("can.sensor_timeout_ms", self.can.sensor_timeout_ms),
+            ("can.feedback_timeout_ms", self.can.feedback_timeout_ms),
+        ] {
+            if v.is_finite() && cw.is_finite() && v >= cw {
+                c.fail(
+                    key,
+                    v,
+                    "below can.command_watchdog_ms (the daemon must see a lost stream before the drives' watchdog acts)",
+                );
+            }
+        }
+        if matches!(&f.latch_file, Some(p) if p.as_os_str().is_empty()) {
+            c.fail("safety.latch_file", "\"\"", "a file path");
+        }
         let a = &self.api;
         if a.socket.as_os_str().is_empty() {
             c.fail("api.socket", "\"\"", "a socket path");
@@ -857,6 +929,59 @@ mod tests {
         assert!(
             e.to_string().contains("control.impact_reduction.d_p"),
             "{e}"
+        );
+    }
+
+    /// Failed before the cross-checks: each of these configs was accepted.
+    #[test]
+    fn safety_cross_checks_name_the_key_and_its_position() {
+        let cases = [
+            (
+                "[control]\nforce_limit = 12.0\n[safety]\nf_d_max = 15.0\n",
+                "safety.f_d_max",
+                4,
+            ),
+            (
+                "[can]\nsensor_timeout_ms = 25.0\ncommand_watchdog_ms = 20.0\n",
+                "can.sensor_timeout_ms",
+                2,
+            ),
+            (
+                "[can]\nfeedback_timeout_ms = 20.0\ncommand_watchdog_ms = 20.0\n",
+                "can.feedback_timeout_ms",
+                2,
+            ),
+            (
+                "[safety]\nmin_object_width = 0.0\n",
+                "safety.min_object_width",
+                2,
+            ),
+            (
+                "[safety]\ndrive_enable_timeout_ms = -1.0\n",
+                "safety.drive_enable_timeout_ms",
+                2,
+            ),
+        ];
+        for (text, key, line) in cases {
+            match Config::from_toml_str(text, "f.toml") {
+                Err(ConfigError::Invalid {
+                    key: k, line: l, ..
+                }) => {
+                    assert_eq!((k.as_str(), l), (key, line), "{text}")
+                }
+                other => panic!("{text}: expected {key} rejected, got {other:?}"),
+            }
+        }
+        let c = Config::from_toml_str(
+            "[safety]\nstart_policy = \"disabled\"\nlatch_file = \"/var/lib/proxgrip/estop\"\n",
+            "t",
+        )
+        .unwrap();
+        assert_eq!(c.safety.start_policy, StartPolicy::Disabled);
+        assert_eq!(c.latch_path(), PathBuf::from("/var/lib/proxgrip/estop"));
+        assert_eq!(
+            Config::default().latch_path(),
+            PathBuf::from("/run/proxgrip/estop.latch")
         );
     }
 

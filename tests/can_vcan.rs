@@ -140,3 +140,52 @@ fn vcan_non_blocking_and_backpressure() {
     let s = tx.stats();
     assert_eq!(s.tx + s.tx_dropped_backpressure, 20_000);
 }
+
+fn step_realtime_clock(by_s: i64) -> bool {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: valid, writable timespec; then the same clock is set (root only).
+    unsafe {
+        libc::clock_gettime(libc::CLOCK_REALTIME, &mut ts);
+        ts.tv_sec += by_s as libc::time_t;
+        libc::clock_settime(libc::CLOCK_REALTIME, &ts) == 0
+    }
+}
+
+/// Failed while receive stamps came from the kernel's CLOCK_REALTIME socket
+/// stamps: a wall-clock step between arrival and read made the frame look an
+/// hour old (a false sensor timeout). Steps the guest's wall clock, so it
+/// runs only in the throw-away HIL guest.
+#[test]
+fn vcan_wall_clock_step_does_not_move_rx_stamps() {
+    if std::env::var("PROXGRIP_HIL_WHERE").as_deref() != Ok("guest") {
+        let line = "SKIPPED: vcan_wall_clock_step: steps CLOCK_REALTIME, so it runs only in the HIL guest (PROXGRIP_HIL_WHERE=guest)\n";
+        let _ = std::io::stderr().lock().write_all(line.as_bytes());
+        return;
+    }
+    let codec = Codec::new(0x220, 2);
+    let ids = [codec.id(MessageKind::SensorSample(Finger::Right))];
+    let Some([mut daemon, mut sensor_node]) = open("vcan_wall_clock_step", [&ids, &[]]) else {
+        return;
+    };
+    let before = monotonic_now_ns();
+    sensor_node
+        .try_send(&codec.encode(&sensor(), 1).unwrap())
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(5)); // the frame waits in the socket
+    assert!(
+        step_realtime_clock(3600),
+        "clock_settime (needs root in the guest)"
+    );
+    let got = recv(&mut daemon);
+    assert!(step_realtime_clock(-3600), "clock_settime back");
+    let got = got.expect("frame on vcan");
+    let after = monotonic_now_ns();
+    assert!(
+        got.timestamp_ns() >= before && got.timestamp_ns() <= after,
+        "rx stamp {} not within [{before}, {after}] after a wall-clock step",
+        got.timestamp_ns()
+    );
+}

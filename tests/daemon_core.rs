@@ -156,6 +156,11 @@ fn assert_latched_then_cleared(l: &mut InLoop) {
     assert_eq!(l.core.state(), DaemonState::Idle);
     l.run_until(50, |_, _| false);
     assert!(l.core.fault().is_none());
+    // Open first: a grasp cannot start with the fingertips on the object
+    // (O-ToF below its minimum range: W cannot be measured).
+    l.command(Command::Release).unwrap();
+    let n = l.run_until(5000, |l, _| l.core.state() == DaemonState::Idle);
+    assert!(n < 5000, "never reopened after clear");
     l.command(grasp()).unwrap();
     l.run_until(500, |_, _| false);
     assert!(l.core.fault().is_none());
@@ -467,4 +472,205 @@ fn a_grasp_without_contact_in_time_is_given_up_and_opens() {
     let n = l.run_until(5000, |l, _| l.core.state() == DaemonState::Idle);
     assert!(n < 5000);
     assert!((l.gripper.plant().state().x[0] - 0.11).abs() < 0.001);
+}
+
+/// A bus monitor: decodes the motor commands the daemon sent since the last call.
+struct Monitor {
+    ep: proxgrip::can::MemEndpoint,
+    codec: proxgrip::can::Codec,
+}
+
+impl Monitor {
+    fn new(l: &InLoop, cfg: &Config) -> Self {
+        Self {
+            ep: l.bus.endpoint("monitor"),
+            codec: proxgrip::can::Codec::from_config(&cfg.can),
+        }
+    }
+
+    /// (finger, command) of every MotorCommand frame waiting.
+    fn commands(&mut self) -> Vec<(usize, proxgrip::can::codec::MotorCommand)> {
+        use proxgrip::can::{CanTransport, Message};
+        let mut v = Vec::new();
+        while let Ok(Some(f)) = self.ep.try_recv() {
+            if let Ok(Message::MotorCommand(finger, c)) = self.codec.decode(&f).map(|d| d.message) {
+                v.push((finger.index(), c));
+            }
+        }
+        v
+    }
+}
+
+fn is_zero_torque(c: &proxgrip::can::codec::MotorCommand) -> bool {
+    use proxgrip::can::codec::DriveMode;
+    !c.enable && c.force == 0.0 && c.mode == DriveMode::Disabled
+}
+
+/// Failed before the fault set: with `hold_open`, an e-stop while another
+/// fault was latched answered ok but kept the drives in HoldOpen and did not
+/// count `faults.estop`.
+#[test]
+fn estop_wins_over_a_latched_fault_with_hold_open() {
+    let mut cfg = Config::default();
+    cfg.safety.safe_state = SafeState::HoldOpen;
+    let (_, _, _, mut l) = grasp_outcome(&cfg, 2.0);
+    let mut mon = Monitor::new(&l, &cfg);
+    l.gripper.set_faults(SimFaults {
+        sensor_silent: [true, false],
+        ..SimFaults::default()
+    });
+    expect_fault(&mut l, FaultCode::SensorTimeout, 7);
+    mon.commands();
+    l.run_until(5, |_, _| false);
+    assert!(
+        mon.commands()
+            .iter()
+            .all(|(_, c)| c.enable && c.mode == proxgrip::can::codec::DriveMode::HoldOpen),
+        "hold-open safe state before the e-stop"
+    );
+    l.command(Command::EStop).unwrap();
+    let r = l.step();
+    let cmds = mon.commands();
+    assert_eq!(cmds.len(), 2, "one command per drive in the e-stop tick");
+    assert!(cmds.iter().all(|(_, c)| is_zero_torque(c)), "{cmds:?}");
+    assert_eq!(
+        r.fault,
+        FaultCode::EStop.code(),
+        "the bus reports the e-stop"
+    );
+    assert_eq!(l.core.counters().faults[FaultCode::EStop.index()], 1);
+    let causes: Vec<_> = l.core.causes().iter().collect();
+    assert_eq!(causes, [FaultCode::SensorTimeout, FaultCode::EStop]);
+    // The first fault and its time stay in the report.
+    assert_eq!(l.core.fault().unwrap().code, FaultCode::SensorTimeout);
+    l.run_until(20, |_, _| false);
+    assert!(mon.commands().iter().all(|(_, c)| is_zero_torque(c)));
+
+    // Clear while the sensor is still silent: refused, the e-stop stays, zero torque on.
+    assert_eq!(
+        l.command(Command::ClearFault),
+        Err(CommandError::FaultPersists(FaultCode::SensorTimeout))
+    );
+    assert!(l.core.causes().contains(FaultCode::EStop));
+    l.run_until(10, |_, _| false);
+    assert!(mon.commands().iter().all(|(_, c)| is_zero_torque(c)));
+    // Cause gone: the clear ends both.
+    l.gripper.set_faults(SimFaults::default());
+    l.run_until(5, |_, _| false);
+    l.command(Command::ClearFault).unwrap();
+    assert!(l.core.causes().is_empty() && l.core.fault().is_none());
+    assert_eq!(l.core.state(), DaemonState::Idle);
+}
+
+#[test]
+fn every_cause_is_kept_and_clear_drops_only_those_gone() {
+    let (_, _, _, mut l) = grasp_outcome(&Config::default(), 1.0);
+    l.gripper.set_faults(SimFaults {
+        sensor_silent: [false, true],
+        drive_fault: [true, false],
+        ..SimFaults::default()
+    });
+    l.run_until(10, |_, _| false);
+    let c = l.core.causes();
+    assert!(c.contains(FaultCode::SensorTimeout) && c.contains(FaultCode::DriveFault));
+    // The drive recovers, the sensor does not: clear refused, drive_fault leaves the set.
+    l.gripper.set_faults(SimFaults {
+        sensor_silent: [false, true],
+        ..SimFaults::default()
+    });
+    l.run_until(3, |_, _| false);
+    assert_eq!(
+        l.command(Command::ClearFault),
+        Err(CommandError::FaultPersists(FaultCode::SensorTimeout))
+    );
+    let c: Vec<_> = l.core.causes().iter().collect();
+    assert_eq!(c, [FaultCode::SensorTimeout]);
+    assert_eq!(l.core.counters().faults[FaultCode::DriveFault.index()], 1);
+}
+
+#[test]
+fn restart_after_estop_starts_latched_at_zero_torque() {
+    let cfg = Config::default();
+    let (_, _, _, mut l) = grasp_outcome(&cfg, 2.0);
+    let mut mon = Monitor::new(&l, &cfg);
+    // What the runtime does when it finds the persisted latch at start.
+    l.core = proxgrip::daemon::Core::new(&cfg);
+    l.core.restore_estop(l.now_ns());
+    l.run_until(200, |_, _| false);
+    assert!(l.core.ready());
+    assert_eq!(l.core.state(), DaemonState::Fault);
+    assert!(l.core.causes().contains(FaultCode::EStop));
+    let cmds = mon.commands();
+    assert!(!cmds.is_empty() && cmds.iter().all(|(_, c)| is_zero_torque(c)));
+    assert!(matches!(
+        l.command(grasp()),
+        Err(CommandError::WrongState { .. })
+    ));
+    l.command(Command::ClearFault).unwrap();
+    l.run_until(5, |_, _| false);
+    assert!(mon.commands().iter().any(|(_, c)| c.enable));
+}
+
+#[test]
+fn start_policy_disabled_keeps_zero_torque_until_a_command() {
+    use proxgrip::config::StartPolicy;
+    let mut cfg = Config::default();
+    cfg.safety.start_policy = StartPolicy::Disabled;
+    let mut l = InLoop::new(&cfg);
+    let mut mon = Monitor::new(&l, &cfg);
+    l.run_until(300, |_, _| false);
+    assert!(l.core.ready(), "not ready");
+    assert_eq!(l.core.fault(), None);
+    let cmds = mon.commands();
+    assert!(cmds.len() > 100 && cmds.iter().all(|(_, c)| is_zero_torque(c)));
+    l.command(Command::Stop).unwrap(); // "hold where you are"
+    l.run_until(5, |_, _| false);
+    let cmds = mon.commands();
+    assert!(cmds.iter().all(|(_, c)| c.enable), "{cmds:?}");
+
+    // The default policy holds from the first ready tick.
+    let cfg = Config::default();
+    assert_eq!(cfg.safety.start_policy, StartPolicy::Hold);
+    let mut l = InLoop::new(&cfg);
+    let mut mon = Monitor::new(&l, &cfg);
+    l.run_until(300, |_, _| false);
+    let cmds = mon.commands();
+    assert!(cmds.iter().rev().take(10).all(|(_, c)| c.enable));
+}
+
+#[test]
+fn drive_that_never_reports_enabled_is_a_drive_fault() {
+    let cfg = Config::default();
+    let mut l = ready(&cfg);
+    l.gripper.set_faults(SimFaults {
+        drive_no_enable: [false, true],
+        ..SimFaults::default()
+    });
+    // safety.drive_enable_timeout_ms = 50: detected after 50 ms, not before.
+    let n = l.run_until(200, |l, _| l.core.fault().is_some());
+    assert!((50..=55).contains(&n), "after {n} ticks");
+    let f = l.core.fault().unwrap();
+    assert_eq!((f.code, f.finger), (FaultCode::DriveFault, Some(1)));
+    l.gripper.set_faults(SimFaults::default());
+    l.run_until(5, |_, _| false);
+    l.command(Command::ClearFault).unwrap();
+    l.run_until(200, |_, _| false);
+    assert!(
+        l.core.fault().is_none(),
+        "a drive that enables again clears"
+    );
+}
+
+#[test]
+fn a_tiny_measured_width_cannot_start_a_grasp() {
+    let mut cfg = Config::default();
+    cfg.object.width = 0.004;
+    cfg.safety.min_object_width = 0.005;
+    let mut l = ready(&cfg);
+    let e = l.command(grasp()).unwrap_err();
+    assert!(matches!(e, CommandError::NarrowObject { .. }), "{e}");
+    assert_eq!(l.core.state(), DaemonState::Idle);
+    cfg.safety.min_object_width = 0.003;
+    let mut l = ready(&cfg);
+    l.command(grasp()).unwrap();
 }

@@ -30,3 +30,185 @@ fn startup_backlog_is_drained_before_timeouts_apply() {
     assert!(task.core().fault().is_none(), "{:?}", task.core().fault());
     assert_eq!(task.core().counters().rx_frames, 1004);
 }
+
+use proxgrip::can::codec::{DriveMode, MotorCommand};
+use proxgrip::can::{Codec, ErrorFrame, MemBus, MemEndpoint, Message};
+use proxgrip::daemon::runtime::{RtTask, TestEnds, SAFE_STOP_TICKS};
+use proxgrip::daemon::{Command, FaultCode};
+use proxgrip::rt::LoopControl;
+
+/// The loop body on an in-memory bus with the simulated gripper, in virtual
+/// time, plus a monitor endpoint that sees what the daemon sends.
+struct Rig {
+    bus: MemBus,
+    task: RtTask<MemEndpoint>,
+    ends: TestEnds,
+    sim: SimGripper,
+    sim_ep: MemEndpoint,
+    mon: MemEndpoint,
+    codec: Codec,
+    now: u64,
+    k: u64,
+}
+
+impl Rig {
+    fn new(cfg: &Config) -> Self {
+        let bus = MemBus::new();
+        let (task, ends) = test_task(cfg, bus.endpoint("daemon"));
+        Self {
+            sim_ep: bus.endpoint("gripper"),
+            mon: bus.endpoint("monitor"),
+            bus,
+            task,
+            ends,
+            sim: SimGripper::new(cfg),
+            codec: Codec::from_config(&cfg.can),
+            now: 1_000_000_000,
+            k: 0,
+        }
+    }
+
+    fn step(&mut self) -> LoopControl {
+        self.now += 1_000_000;
+        self.k += 1;
+        self.bus.set_now(self.now);
+        while let Ok(Some(f)) = self.sim_ep.try_recv() {
+            self.sim.handle_frame(self.now, &f);
+        }
+        for f in self.sim.tick(self.now).iter().flatten() {
+            let _ = self.sim_ep.try_send(f);
+        }
+        self.bus.set_now(self.now + 500_000);
+        let c = self.task.tick(self.k, self.now + 500_000);
+        self.ends.drain_telemetry();
+        c
+    }
+
+    fn run(&mut self, n: usize) {
+        for _ in 0..n {
+            self.step();
+        }
+    }
+
+    /// Motor commands the daemon sent since the last call.
+    fn commands(&mut self) -> Vec<MotorCommand> {
+        let mut v = Vec::new();
+        while let Ok(Some(f)) = self.mon.try_recv() {
+            if let Ok(Message::MotorCommand(_, c)) = self.codec.decode(&f).map(|d| d.message) {
+                v.push(c);
+            }
+        }
+        v
+    }
+}
+
+fn zero_torque(c: &MotorCommand) -> bool {
+    !c.enable && c.force == 0.0 && c.mode == DriveMode::Disabled
+}
+
+/// Failed before request deadlines: a request the API had given up on (its
+/// client was told "timeout") was still executed when the loop got to it.
+#[test]
+fn an_expired_request_is_refused_and_counted() {
+    let cfg = Config::default();
+    let mut r = Rig::new(&cfg);
+    r.run(100);
+    assert!(r.task.core().ready());
+    let grasp = Command::Grasp {
+        f_d: None,
+        d_pd: None,
+    };
+    r.ends.command_until(grasp, r.now); // already past at the next tick
+    r.step();
+    assert_eq!(r.ends.replies(), [Err(None)], "reported as expired");
+    let c = r.task.core().counters();
+    assert_eq!((c.commands_expired, c.grasps), (1, 0));
+    assert_eq!(
+        r.task.core().state(),
+        proxgrip::can::codec::DaemonState::Idle
+    );
+    r.ends.command_until(grasp, r.now + 10_000_000);
+    r.step();
+    assert_eq!(r.ends.replies(), [Ok(())]);
+    assert_eq!(r.task.core().counters().grasps, 1);
+}
+
+/// Failed before the safe stop: on an orderly stop the loop ended at once and
+/// the drives kept the last force until their watchdog tripped.
+#[test]
+fn an_orderly_stop_sends_zero_torque_for_three_periods() {
+    let cfg = Config::default();
+    let mut r = Rig::new(&cfg);
+    r.run(100);
+    r.ends.command(Command::Grasp {
+        f_d: None,
+        d_pd: None,
+    });
+    r.run(1500);
+    assert!(r.commands().iter().any(|c| c.enable && c.force.abs() > 0.1));
+    r.ends.request_stop();
+    let mut ticks = 0;
+    while r.step() == LoopControl::Continue {
+        ticks += 1;
+        assert!(ticks < 10, "the loop never ended");
+    }
+    assert_eq!(ticks + 1, SAFE_STOP_TICKS as usize);
+    let cmds = r.commands();
+    assert_eq!(cmds.len(), 2 * SAFE_STOP_TICKS as usize, "{cmds:?}");
+    assert!(cmds.iter().all(zero_torque), "{cmds:?}");
+}
+
+/// Failed before every read counted against the budget: after 16 error
+/// frames `try_recv` reported "nothing waiting" and the tick stopped reading,
+/// so data frames behind an error burst waited (and timed out).
+#[test]
+fn data_frames_behind_an_error_storm_are_read_in_the_same_tick() {
+    let cfg = Config::default();
+    let mut r = Rig::new(&cfg);
+    r.run(100);
+    let before = r.task.core().counters().rx_frames;
+    // The gripper's 4 frames of the next tick land behind 40 error frames.
+    let now = r.now + 1_000_000;
+    r.bus.set_now(now);
+    for _ in 0..40 {
+        r.bus.inject_error("daemon", ErrorFrame::error_passive());
+    }
+    r.step();
+    let c = r.task.core().counters();
+    assert_eq!(c.rx_frames - before, 4, "data read through the error burst");
+    assert!(r.task.transport_mut().stats().error_frames >= 40);
+    // An endless storm costs one budget per tick, never more.
+    for _ in 0..(3 * MAX_RX_PER_TICK) {
+        r.bus.inject_error("daemon", ErrorFrame::error_passive());
+    }
+    r.step();
+    assert_eq!(
+        r.task.transport_mut().stats().error_frames,
+        40 + MAX_RX_PER_TICK as u64
+    );
+}
+
+#[test]
+fn the_estop_line_is_taken_at_the_top_of_the_next_tick() {
+    let cfg = Config::default();
+    let mut r = Rig::new(&cfg);
+    r.run(100);
+    r.commands();
+    let line = r.task.estop_line();
+    let seq = line.post();
+    assert!(!line.taken(seq));
+    r.step();
+    assert!(line.taken(seq));
+    assert!(r.task.core().causes().contains(FaultCode::EStop));
+    let cmds = r.commands();
+    assert_eq!(cmds.len(), 2);
+    assert!(cmds.iter().all(zero_torque));
+    // The signal flag (SIGUSR1) takes the same path.
+    r.ends.command(Command::ClearFault);
+    r.run(2);
+    assert!(r.task.core().causes().is_empty());
+    line.signal_flag()
+        .store(true, std::sync::atomic::Ordering::Release);
+    r.step();
+    assert!(r.task.core().causes().contains(FaultCode::EStop));
+}

@@ -159,3 +159,28 @@ fn panicking_tick_is_reported() {
     .unwrap();
     assert_eq!(handle.join().unwrap_err(), RtError::Panicked);
 }
+
+/// Failed before the loop thread blocked them: a SIGTERM/SIGUSR1 could be
+/// delivered to (and its handler run on) the RT thread.
+#[test]
+fn termination_and_trigger_signals_are_blocked_on_the_loop_thread() {
+    use proxgrip::rt::sched::{signal_blocked_on_current_thread, BLOCKED_SIGNALS};
+    let seen = Arc::new(AtomicU64::new(0));
+    let s = seen.clone();
+    let handle = rt::spawn(&test_cfg(1_000_000), move |_| {
+        let all = BLOCKED_SIGNALS
+            .iter()
+            .all(|&sig| signal_blocked_on_current_thread(sig));
+        s.store(if all { 1 } else { 2 }, Ordering::Relaxed);
+        LoopControl::Stop
+    })
+    .unwrap();
+    handle.join().unwrap();
+    assert_eq!(
+        seen.load(Ordering::Relaxed),
+        1,
+        "signals not blocked on the loop thread"
+    );
+    // Not on the caller: the service threads still take them.
+    assert!(!signal_blocked_on_current_thread(libc::SIGTERM));
+}

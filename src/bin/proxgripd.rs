@@ -110,6 +110,7 @@ fn sim_grasp(cli: &Cli, cfg: &Config) -> Result<bool, Box<dyn std::error::Error>
         telemetry_csv: Some(cli.out.join("telemetry.csv")),
         capture: true,
         notify: false,
+        latch_file: None,
     };
     let daemon = Daemon::start(cfg, daemon_end, opts)?;
     if !daemon.wait_ready(Duration::from_secs(2)) {
@@ -271,6 +272,13 @@ fn serve(cli: &Cli, cfg: &Config) -> Result<(), Box<dyn std::error::Error>> {
         telemetry_csv: cli.telemetry.clone(),
         capture: false,
         notify: true,
+        // Beside the API socket (its directory exists once the server binds)
+        // unless configured; without the API only where configured.
+        latch_file: if cli.no_api {
+            cfg.safety.latch_file.clone()
+        } else {
+            Some(cfg.latch_path())
+        },
     };
     let mut sim = None;
     let daemon = if cli.sim {
@@ -288,6 +296,12 @@ fn serve(cli: &Cli, cfg: &Config) -> Result<(), Box<dyn std::error::Error>> {
         tracing::info!(iface = %cfg.can.interface, base_id = cfg.can.base_id, "CAN open");
         Daemon::start(cfg, t, opts)?
     };
+    // SIGUSR1 is a local e-stop trigger (`systemctl kill -s USR1 proxgripd@can0`):
+    // the handler only sets the flag the loop reads at the top of each tick.
+    signal_hook::flag::register(
+        signal_hook::consts::SIGUSR1,
+        daemon.control().estop_line().signal_flag(),
+    )?;
     let server = if cli.no_api {
         None
     } else {

@@ -11,7 +11,7 @@
 //! SocketCAN transport is used.
 
 use super::frame::Frame;
-use super::transport::{BusState, CanTransport, ErrorFrame, TransportError, TransportStats};
+use super::transport::{BusState, CanTransport, ErrorFrame, Rx, TransportError, TransportStats};
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64;
 use std::cmp::Reverse;
@@ -284,23 +284,26 @@ impl MemEndpoint {
 }
 
 impl CanTransport for MemEndpoint {
-    fn try_recv(&mut self) -> Result<Option<Frame>, TransportError> {
+    fn recv(&mut self) -> Result<Rx, TransportError> {
         let mut g = self.bus.lock();
         let now = g.now_ns;
         let node = &mut g.nodes[self.idx];
-        while node.queue.peek().is_some_and(|p| p.0.at <= now) {
-            let Some(Reverse(p)) = node.queue.pop() else {
-                break;
-            };
-            match p.item {
-                Item::Data(f) => {
-                    node.stats.rx += 1;
-                    return Ok(Some(f.with_timestamp(p.at)));
-                }
-                Item::Error(e) => e.apply(&mut node.state, &mut node.stats),
+        if node.queue.peek().is_none_or(|p| p.0.at > now) {
+            return Ok(Rx::Empty);
+        }
+        let Some(Reverse(p)) = node.queue.pop() else {
+            return Ok(Rx::Empty);
+        };
+        match p.item {
+            Item::Data(f) => {
+                node.stats.rx += 1;
+                Ok(Rx::Data(f.with_timestamp(p.at)))
+            }
+            Item::Error(e) => {
+                e.apply(&mut node.state, &mut node.stats);
+                Ok(Rx::Error)
             }
         }
-        Ok(None)
     }
 
     fn try_send(&mut self, frame: &Frame) -> Result<(), TransportError> {

@@ -30,4 +30,7 @@ pub use frame::Frame;
 pub use membus::{FaultConfig, MemBus, MemEndpoint};
 pub use socket::SocketCanTransport;
 pub use spec::{Finger, MessageKind};
-pub use transport::{BusState, CanTransport, ErrorFrame, TransportError, TransportStats};
+pub use transport::{
+    BusState, CanTransport, ErrorFrame, Rx, TransportError, TransportStats,
+    MAX_ERROR_FRAMES_PER_CALL,
+};

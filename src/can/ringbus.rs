@@ -8,7 +8,7 @@
 //! stamped with CLOCK_MONOTONIC when sent, like a kernel receive timestamp.
 
 use super::frame::Frame;
-use super::transport::{BusState, CanTransport, TransportError, TransportStats};
+use super::transport::{BusState, CanTransport, Rx, TransportError, TransportStats};
 use crate::rt::clock::now_ns;
 use rtrb::{Consumer, Producer, RingBuffer};
 
@@ -43,13 +43,13 @@ impl RingEndpoint {
 }
 
 impl CanTransport for RingEndpoint {
-    fn try_recv(&mut self) -> Result<Option<Frame>, TransportError> {
+    fn recv(&mut self) -> Result<Rx, TransportError> {
         match self.rx.pop() {
             Ok(f) => {
                 self.stats.rx += 1;
-                Ok(Some(f))
+                Ok(Rx::Data(f))
             }
-            Err(_) => Ok(None),
+            Err(_) => Ok(Rx::Empty),
         }
     }
 

@@ -6,17 +6,19 @@
 //! frame is counted and dropped. `socketcan`'s blocking `transmit` retries in
 //! a loop, so it is never used here. Nothing allocates after [`open`](SocketCanTransport::open).
 //!
-//! Receive timestamps: the kernel stamps frames (`SO_TIMESTAMPNS`) on
-//! `CLOCK_REALTIME`; each is converted to `CLOCK_MONOTONIC` by subtracting its
-//! age from a monotonic reading taken right after the read, so a wall-clock
-//! step only matters if it lands in that microsecond window.
+//! Receive timestamps are `CLOCK_MONOTONIC`, read right after each `recvmsg`.
+//! The kernel's own socket stamps (`SO_TIMESTAMPNS`) are on `CLOCK_REALTIME`,
+//! which NTP or an operator can step: converting them made frames look hours
+//! old (false sensor timeouts) or newer than they were after a step, so they
+//! are not used. The price is that a stamp is the read time, at most one
+//! period plus the wake-up latency after the arrival; every timeout and the
+//! sensor clocks' drift bound are several periods wide.
 
 use super::frame::Frame;
-use super::transport::{BusState, CanTransport, ErrorFrame, TransportError, TransportStats};
+use super::transport::{BusState, CanTransport, ErrorFrame, Rx, TransportError, TransportStats};
 use embedded_can::Frame as _;
 use socketcan::{CanFilter, CanFrame, CanSocket, ShouldRetry, Socket, SocketOptions};
 use std::io;
-use std::time::SystemTime;
 
 /// Why a SocketCAN interface could not be set up.
 #[derive(Debug, thiserror::Error)]
@@ -41,7 +43,7 @@ pub enum OpenError {
     },
 }
 
-/// Now on `CLOCK_MONOTONIC` [ns] (the loop's clock; kernel receive stamps are moved onto it).
+/// Now on `CLOCK_MONOTONIC` [ns] (the loop's clock, and the receive stamps').
 pub use crate::rt::clock::now_ns as monotonic_now_ns;
 
 /// A raw CAN socket bound to one interface; implements [`CanTransport`].
@@ -53,10 +55,6 @@ pub struct SocketCanTransport {
     /// The last send failed with ENETDOWN (interface down or bus-off).
     down: bool,
 }
-
-/// Error frames consumed per `try_recv` call at most, so an error storm
-/// cannot keep one call (and the RT tick) busy.
-const MAX_ERROR_FRAMES_PER_CALL: usize = 16;
 
 impl SocketCanTransport {
     /// Open `iface` receiving only standard data frames with an ID in `rx_ids`
@@ -87,7 +85,6 @@ impl SocketCanTransport {
             cfg("CAN_RAW_FILTER", sock.set_filters(&filters))?;
         }
         cfg("CAN_RAW_ERR_FILTER", sock.set_error_filter_accept_all())?;
-        cfg("SO_TIMESTAMPNS", sock.set_recv_timestamp(true))?;
         tracing::info!(iface, ids = ?rx_ids, "SocketCAN transport open");
         Ok(Self {
             sock,
@@ -103,42 +100,39 @@ fn errno(e: &io::Error) -> i32 {
 }
 
 impl CanTransport for SocketCanTransport {
-    fn try_recv(&mut self) -> Result<Option<Frame>, TransportError> {
-        for _ in 0..MAX_ERROR_FRAMES_PER_CALL {
-            let (frame, ts) = match self.sock.read_frame_with_timestamps() {
-                Ok(r) => r,
-                Err(e) if e.should_retry() => return Ok(None),
+    fn recv(&mut self) -> Result<Rx, TransportError> {
+        let frame = loop {
+            match self.sock.read_frame() {
+                Ok(f) => break f,
                 Err(e) if e.kind() == io::ErrorKind::Interrupted => continue,
+                Err(e) if e.should_retry() => return Ok(Rx::Empty),
                 Err(e) => return Err(TransportError::Io { errno: errno(&e) }),
-            };
-            match frame {
-                CanFrame::Data(d) => {
-                    let now = monotonic_now_ns();
-                    let age = ts
-                        .socket
-                        .and_then(|t| SystemTime::now().duration_since(t).ok())
-                        .map_or(0, |a| a.as_nanos() as u64);
-                    // Kernel filters admit classic data frames only, so this always succeeds.
-                    let Some(f) = Frame::new_data(d.id(), d.data()) else {
-                        continue;
-                    };
-                    self.stats.rx += 1;
-                    return Ok(Some(f.with_timestamp(now.saturating_sub(age))));
-                }
-                CanFrame::Error(e) => {
-                    let mut data = [0u8; 8];
-                    let n = e.data().len().min(8);
-                    data[..n].copy_from_slice(&e.data()[..n]);
-                    ErrorFrame {
-                        class: e.error_bits(),
-                        data,
-                    }
-                    .apply(&mut self.state, &mut self.stats);
-                }
-                CanFrame::Remote(_) => {}
             }
+        };
+        match frame {
+            CanFrame::Data(d) => {
+                let now = monotonic_now_ns();
+                // Kernel filters admit classic data frames only, so this always succeeds.
+                let Some(f) = Frame::new_data(d.id(), d.data()) else {
+                    return Ok(Rx::Error);
+                };
+                self.stats.rx += 1;
+                Ok(Rx::Data(f.with_timestamp(now)))
+            }
+            CanFrame::Error(e) => {
+                let mut data = [0u8; 8];
+                let n = e.data().len().min(8);
+                data[..n].copy_from_slice(&e.data()[..n]);
+                ErrorFrame {
+                    class: e.error_bits(),
+                    data,
+                }
+                .apply(&mut self.state, &mut self.stats);
+                Ok(Rx::Error)
+            }
+            // Filtered out by the kernel; consumed like an error frame if one slips through.
+            CanFrame::Remote(_) => Ok(Rx::Error),
         }
-        Ok(None) // only error frames so far: the rest waits for the next call
     }
 
     fn try_send(&mut self, frame: &Frame) -> Result<(), TransportError> {

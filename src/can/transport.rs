@@ -55,12 +55,45 @@ pub struct TransportStats {
     pub rx_overflow: u64,
 }
 
+/// What one receive call found: exactly one read from the endpoint.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Rx {
+    /// A data frame, stamped on `CLOCK_MONOTONIC` (or the bus's virtual clock).
+    Data(Frame),
+    /// An error frame was consumed: [`CanTransport::bus_state`] and the
+    /// counters are updated; more frames may be waiting behind it.
+    Error,
+    /// Nothing is waiting.
+    Empty,
+}
+
+/// Reads per [`CanTransport::try_recv`] call at most that may be error
+/// frames, so an error storm cannot keep one call busy.
+pub const MAX_ERROR_FRAMES_PER_CALL: usize = 16;
+
 /// A non-blocking CAN endpoint.
 pub trait CanTransport {
+    /// One read, never blocking: a data frame, a consumed error frame, or
+    /// nothing. The RT loop counts every call against its per-tick budget,
+    /// so an error storm costs bounded time and data frames behind it are
+    /// still read in the same tick.
+    fn recv(&mut self) -> Result<Rx, TransportError>;
+
     /// The next received data frame, if one is waiting; never blocks. Error
-    /// frames are consumed here: they update [`CanTransport::bus_state`] and
-    /// the counters but are not returned.
-    fn try_recv(&mut self) -> Result<Option<Frame>, TransportError>;
+    /// frames are consumed here (at most [`MAX_ERROR_FRAMES_PER_CALL`] per
+    /// call): they update [`CanTransport::bus_state`] and the counters but are
+    /// not returned. `Ok(None)` may therefore mean "only error frames so far".
+    /// For simulators and tests; the RT loop uses [`CanTransport::recv`].
+    fn try_recv(&mut self) -> Result<Option<Frame>, TransportError> {
+        for _ in 0..MAX_ERROR_FRAMES_PER_CALL {
+            match self.recv()? {
+                Rx::Data(f) => return Ok(Some(f)),
+                Rx::Error => {}
+                Rx::Empty => return Ok(None),
+            }
+        }
+        Ok(None)
+    }
 
     /// Queue one frame for sending; never blocks or retries.
     fn try_send(&mut self, frame: &Frame) -> Result<(), TransportError>;

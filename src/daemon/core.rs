@@ -12,12 +12,12 @@
 //!
 //! No clock, socket, lock or allocation inside: `now_ns` is passed in.
 
-use super::fault::{Fault, FaultCode};
+use super::fault::{Fault, FaultCode, FaultSet};
 use crate::can::codec::{
     DaemonState, DaemonStatus, DriveMode, GraspPhase, MotorCommand, MotorFeedback, SensorSample,
 };
 use crate::can::{BusState, Codec, DecodeError, DecodeStats, E2eMonitor, Finger, Frame, Message};
-use crate::config::{Config, SafeState, SafetyConfig};
+use crate::config::{Config, SafeState, SafetyConfig, StartPolicy};
 use crate::control::{GraspGains, Internals, Mvdc, Params, Sample, StartError};
 
 /// A client command.
@@ -77,6 +77,23 @@ pub enum CommandError {
     /// The fault's cause is still present.
     #[error("fault {0:?} persists")]
     FaultPersists(FaultCode),
+    /// The measured object width is below `safety.min_object_width`.
+    #[error("cannot start grasp: measured object width W = {width} m is below safety.min_object_width = {min} m")]
+    NarrowObject {
+        /// W = (x₁ − x₂) − (l₁ + l₂) [m].
+        width: f64,
+        /// The configured minimum [m].
+        min: f64,
+    },
+    /// A sensor reading cannot measure W now (ξ saturated, or the O-ToF
+    /// below its minimum range: the object is already at the fingertip).
+    #[error("cannot start grasp: finger {finger} {what}")]
+    CannotMeasure {
+        /// Finger number, 1 or 2.
+        finger: u8,
+        /// Which reading.
+        what: &'static str,
+    },
 }
 
 /// Name of a state, as the API reports it.
@@ -91,8 +108,8 @@ pub fn state_name(s: DaemonState) -> &'static str {
     }
 }
 
-/// Counters kept by the core (monotonic since start).
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
+/// Counters kept by the core (monotonic since start); the API's `counters`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
 pub struct Counters {
     /// Ticks run.
     pub ticks: u64,
@@ -106,8 +123,10 @@ pub struct Counters {
     pub foreign_master: u64,
     /// Frames reported lost by counter gaps.
     pub lost_frames: u64,
-    /// Faults latched, per [`FaultCode::index`].
-    pub faults: [u64; 9],
+    /// Faults latched, per [`FaultCode::index`] (each cause counted when it
+    /// joins the set of active causes).
+    #[serde(serialize_with = "super::fault::serialize_fault_counts")]
+    pub faults: [u64; FaultCode::COUNT],
     /// Ticks on which a force command was clamped to the limit.
     pub force_clamped: u64,
     /// Commands accepted.
@@ -120,6 +139,12 @@ pub struct Counters {
     pub grasps: u64,
     /// Grasps given up because no contact came within `safety.approach_timeout_ms`.
     pub approach_timeouts: u64,
+    /// Commands whose deadline had passed when the loop took them (not executed).
+    pub commands_expired: u64,
+    /// Sensor samples flagged `RliSaturated` (ξ clipped at the receiver's top).
+    pub rli_saturated: u64,
+    /// Sensor samples flagged `TofBelowMin` (object nearer than the O-ToF's minimum range).
+    pub tof_below_min: u64,
 }
 
 /// One tick's state, for telemetry. `Copy`, fixed size.
@@ -129,8 +154,10 @@ pub struct Record {
     pub t_ns: u64,
     /// State.
     pub state: u8,
-    /// Fault code (0 none).
+    /// Fault code (0 none): `estop` while an e-stop is latched, else the first fault.
     pub fault: u8,
+    /// Every latched cause, [`FaultSet::bits`].
+    pub causes: u32,
     /// x_j [m].
     pub x: [f64; 2],
     /// ẋ_j [m/s].
@@ -196,8 +223,10 @@ pub struct Snapshot {
     pub t_ns: u64,
     /// State.
     pub state: DaemonState,
-    /// Latched fault.
+    /// The first fault latched (with its time and finger), kept until clear.
     pub fault: Option<Fault>,
+    /// Every cause latched now.
+    pub causes: FaultSet,
     /// All streams seen.
     pub ready: bool,
     /// Bus state.
@@ -257,6 +286,31 @@ struct FeedbackIn {
     rx_ns: u64,
 }
 
+/// What [`Core::detect`] found: every cause present, the first with its finger.
+#[derive(Debug, Clone, Copy, Default)]
+struct Detected {
+    now_ns: u64,
+    set: FaultSet,
+    finger: [Option<u8>; FaultCode::COUNT],
+    first: Option<Fault>,
+}
+
+impl Detected {
+    fn add(&mut self, code: FaultCode, finger: Option<usize>) {
+        let finger = finger.map(|j| j as u8);
+        if self.set.insert(code) {
+            self.finger[code.index()] = finger;
+        }
+        if self.first.is_none() {
+            self.first = Some(Fault {
+                code,
+                finger,
+                at_ns: self.now_ns,
+            });
+        }
+    }
+}
+
 /// Stream indices of our transmit counters.
 const TX_CMD: [usize; 2] = [0, 1];
 const TX_STATUS: usize = 2;
@@ -275,9 +329,15 @@ pub struct Core {
     watchdog_grace_ns: u64,
     status_period_ns: u64,
     e2e_window_ns: u64,
+    drive_enable_timeout_ns: u64,
 
     state: DaemonState,
     fault: Option<Fault>,
+    causes: FaultSet,
+    /// `safety.start_policy = "disabled"`: zero torque until the first motion command.
+    limp: bool,
+    /// Since when each drive, commanded enabled, has not reported `Enabled`.
+    enable_pending_since: [Option<u64>; 2],
     bus: BusState,
     sensors: [Option<SensorIn>; 2],
     feedback: [Option<FeedbackIn>; 2],
@@ -313,8 +373,12 @@ impl Core {
             watchdog_grace_ns: ms(2.0 * cfg.can.command_watchdog_ms),
             status_period_ns: ms(cfg.can.status_period_ms),
             e2e_window_ns: ms(cfg.safety.e2e_window_ms),
+            drive_enable_timeout_ns: ms(cfg.safety.drive_enable_timeout_ms),
             state: DaemonState::Idle,
             fault: None,
+            causes: FaultSet::EMPTY,
+            limp: cfg.safety.start_policy == StartPolicy::Disabled,
+            enable_pending_since: [None; 2],
             bus: BusState::ErrorActive,
             sensors: [None; 2],
             feedback: [None; 2],
@@ -347,9 +411,58 @@ impl Core {
         self.state
     }
 
-    /// Latched fault.
+    /// The first fault latched (kept until clear).
     pub fn fault(&self) -> Option<Fault> {
         self.fault
+    }
+
+    /// Every cause latched now.
+    pub fn causes(&self) -> FaultSet {
+        self.causes
+    }
+
+    /// Starts latched in an e-stop, as after a restart that found the
+    /// persisted latch: zero torque until `clear`.
+    pub fn restore_estop(&mut self, now_ns: u64) {
+        self.latch(now_ns, FaultCode::EStop, None);
+    }
+
+    /// The code the bus and the telemetry report: `estop` while one is
+    /// latched (it decides the drives' state), else the first fault.
+    fn reported_code(&self) -> u8 {
+        if self.causes.contains(FaultCode::EStop) {
+            FaultCode::EStop.code()
+        } else {
+            self.fault.map_or(0, |f| f.code.code())
+        }
+    }
+
+    /// Counts a command the loop refused because its deadline had passed.
+    pub fn note_expired(&mut self) {
+        self.counters.commands_expired += 1;
+        self.counters.commands_rejected += 1;
+    }
+
+    /// Frames for an orderly exit: both drives disabled at zero torque. The
+    /// runtime sends them for a few periods before the loop ends, so the
+    /// drives stop at once instead of holding the last force until their
+    /// watchdog trips.
+    pub fn safe_stop(&mut self, now_ns: u64) -> TxFrames {
+        self.ctrl.stop();
+        let mut out = TxFrames::default();
+        for f in Finger::ALL {
+            let m = Message::MotorCommand(
+                f,
+                MotorCommand {
+                    force: 0.0,
+                    enable: false,
+                    mode: DriveMode::Disabled,
+                },
+            );
+            self.encode(now_ns, TX_CMD[f.index()], &m, &mut out);
+        }
+        self.last_enable = [false; 2];
+        out
     }
 
     /// All four input streams have arrived at least once.
@@ -373,6 +486,7 @@ impl Core {
             t_ns: self.last.t_ns,
             state: self.state,
             fault: self.fault,
+            causes: self.causes,
             ready: self.ready(),
             bus: self.bus,
             record: self.last,
@@ -397,6 +511,8 @@ impl Core {
                 match d.message {
                     Message::SensorSample(f, s) => {
                         let j = f.index();
+                        self.counters.rli_saturated += u64::from(s.rli_saturated);
+                        self.counters.tof_below_min += u64::from(s.tof_below_min);
                         let (t_ns, resync) = self.clocks[j].map(s.sample_time_us, rx_ns);
                         self.counters.clock_resyncs += u64::from(resync);
                         self.sensors[j] = Some(SensorIn {
@@ -521,6 +637,7 @@ impl Core {
         };
         match cmd {
             Command::EStop => {
+                // Always wins: recorded and zero torque even with another fault latched.
                 self.latch(now_ns, FaultCode::EStop, None);
                 Ok(())
             }
@@ -534,14 +651,31 @@ impl Core {
                 // drive does not come back within it.
                 let saved = self.ready_since_ns;
                 self.ready_since_ns = saved.map(|_| now_ns);
-                // Refused while any cause is present, also after an e-stop.
-                // E2E errors count until their window expires.
-                if let Some(p) = self.detect(now_ns) {
+                self.enable_pending_since = [None; 2];
+                // Refused while any cause is present (E2E errors count until
+                // their window expires); the causes that are gone leave the
+                // set, so `status` shows what still blocks. An e-stop is a
+                // request, not a condition: only a clear that succeeds ends
+                // it, so a refused clear never lets the drives out of zero torque.
+                let present = self.detect(now_ns);
+                if let Some(p) = present.first {
                     self.ready_since_ns = saved;
+                    let estop = self.causes.contains(FaultCode::EStop);
+                    self.causes = self.causes.intersection(present.set);
+                    if estop {
+                        self.causes.insert(FaultCode::EStop);
+                    }
+                    for c in present.set.iter() {
+                        if self.causes.insert(c) {
+                            self.counters.faults[c.index()] += 1;
+                        }
+                    }
                     return Err(CommandError::FaultPersists(p.code));
                 }
                 self.e2e_window_errors = 0;
                 self.fault = None;
+                self.causes = FaultSet::EMPTY;
+                self.limp = false; // the grace restarted above
                 self.state = DaemonState::Idle;
                 self.hold_target = self.positions().unwrap_or(self.x_open);
                 Ok(())
@@ -567,7 +701,29 @@ impl Core {
                 }
                 let g = self.resolve_gains(f_d, d_pd)?;
                 let s = self.sample().ok_or(CommandError::NotReady)?;
+                for (j, sensor) in self.sensors.iter().enumerate() {
+                    let Some(sensor) = sensor else { continue };
+                    let what = if sensor.msg.tof_below_min {
+                        "O-ToF is below its minimum range: the object is already at the fingertip, W cannot be measured"
+                    } else if sensor.msg.rli_saturated {
+                        "O-RLI is saturated: the fingertip already presses on the object"
+                    } else {
+                        continue;
+                    };
+                    return Err(CommandError::CannotMeasure {
+                        finger: j as u8 + 1,
+                        what,
+                    });
+                }
                 let width = self.ctrl.start(&s, g).map_err(CommandError::Start)?;
+                if width < self.safety.min_object_width {
+                    self.ctrl.stop();
+                    return Err(CommandError::NarrowObject {
+                        width,
+                        min: self.safety.min_object_width,
+                    });
+                }
+                self.end_limp(now_ns);
                 self.counters.grasps += 1;
                 self.grasp = Some(GraspReport {
                     start_ns: now_ns,
@@ -589,6 +745,7 @@ impl Core {
                     Ok(())
                 }
                 DaemonState::Idle | DaemonState::Releasing => {
+                    self.end_limp(now_ns);
                     self.hold_target = self.x_open;
                     self.state = DaemonState::Releasing;
                     Ok(())
@@ -599,6 +756,7 @@ impl Core {
                 DaemonState::Fault => Err(wrong(self.state)),
                 _ => {
                     self.ctrl.stop();
+                    self.end_limp(now_ns);
                     self.hold_target = self.positions().unwrap_or(self.x_open);
                     self.state = DaemonState::Idle;
                     Ok(())
@@ -607,58 +765,78 @@ impl Core {
         }
     }
 
-    /// The first fault condition present now, if any.
-    fn detect(&self, now_ns: u64) -> Option<Fault> {
-        let fault = |code, finger: Option<usize>| {
-            Some(Fault {
-                code,
-                finger: finger.map(|j| j as u8),
-                at_ns: now_ns,
-            })
+    /// Ends the start policy "disabled": the drives are enabled from now on.
+    /// A drive that tripped its watchdog while it got disabled commands
+    /// resets on the Enable 0 → 1 edge that follows, so the re-enable grace
+    /// starts now (as after a clear).
+    fn end_limp(&mut self, now_ns: u64) {
+        if std::mem::replace(&mut self.limp, false) {
+            self.ready_since_ns = self.ready_since_ns.map(|_| now_ns);
+        }
+    }
+
+    /// Every fault condition present now, and the first of them.
+    fn detect(&self, now_ns: u64) -> Detected {
+        let mut d = Detected {
+            now_ns,
+            ..Detected::default()
         };
         if self.bus == BusState::BusOff {
-            return fault(FaultCode::BusOff, None);
+            d.add(FaultCode::BusOff, None);
         }
         if self.e2e_window_errors >= self.safety.e2e_error_threshold
             && now_ns.saturating_sub(self.e2e_window_start_ns) <= self.e2e_window_ns
         {
-            return fault(FaultCode::E2eErrors, None);
+            d.add(FaultCode::E2eErrors, None);
         }
-        let ready_since = self.ready_since_ns?;
+        let Some(ready_since) = self.ready_since_ns else {
+            return d;
+        };
         for j in 0..2 {
-            let s = self.sensors[j]?;
-            if now_ns.saturating_sub(s.rx_ns) > self.sensor_timeout_ns {
-                return fault(FaultCode::SensorTimeout, Some(j));
+            if let Some(s) = self.sensors[j] {
+                if now_ns.saturating_sub(s.rx_ns) > self.sensor_timeout_ns {
+                    d.add(FaultCode::SensorTimeout, Some(j));
+                }
+                if s.msg.sensor_fault {
+                    d.add(FaultCode::SensorFault, Some(j));
+                }
             }
-            if s.msg.sensor_fault {
-                return fault(FaultCode::SensorFault, Some(j));
-            }
-            let f = self.feedback[j]?;
+            let Some(f) = self.feedback[j] else { continue };
             if now_ns.saturating_sub(f.rx_ns) > self.feedback_timeout_ns {
-                return fault(FaultCode::FeedbackTimeout, Some(j));
+                d.add(FaultCode::FeedbackTimeout, Some(j));
             }
             let st = f.msg.status;
-            let watchdog =
-                st.watchdog_tripped && now_ns.saturating_sub(ready_since) > self.watchdog_grace_ns;
-            if st.fault || st.overcurrent || watchdog {
-                return fault(FaultCode::DriveFault, Some(j));
+            // Only while the drives are meant to be enabled: with the start
+            // policy "disabled" a tripped drive waits for its Enable edge.
+            let expect_enabled = !(self.limp && self.state == DaemonState::Idle);
+            let watchdog = expect_enabled
+                && st.watchdog_tripped
+                && now_ns.saturating_sub(ready_since) > self.watchdog_grace_ns;
+            // Commanded enabled, not reporting Enabled (and not in the
+            // watchdog handshake, which has its own grace) for too long.
+            let not_enabled = self.enable_pending_since[j]
+                .is_some_and(|t| now_ns.saturating_sub(t) > self.drive_enable_timeout_ns);
+            if st.fault || st.overcurrent || watchdog || not_enabled {
+                d.add(FaultCode::DriveFault, Some(j));
             }
             let x = f.msg.position;
             if x < self.travel.0[j] || x > self.travel.1[j] {
-                return fault(FaultCode::TravelLimit, Some(j));
+                d.add(FaultCode::TravelLimit, Some(j));
             }
         }
-        None
+        d
     }
 
     fn latch(&mut self, now_ns: u64, code: FaultCode, finger: Option<u8>) {
+        if self.causes.insert(code) {
+            self.counters.faults[code.index()] += 1;
+        }
         if self.fault.is_none() {
             self.fault = Some(Fault {
                 code,
                 finger,
                 at_ns: now_ns,
             });
-            self.counters.faults[code.index()] += 1;
         }
         self.ctrl.stop();
         self.state = DaemonState::Fault;
@@ -709,9 +887,11 @@ impl Core {
     /// One period: supervise, control, and the frames to send.
     pub fn tick(&mut self, now_ns: u64) -> (TxFrames, Record) {
         self.counters.ticks += 1;
-        if self.fault.is_none() {
-            if let Some(f) = self.detect(now_ns) {
-                self.latch(now_ns, f.code, f.finger);
+        // Every cause is latched as it appears, also while another is latched.
+        let found = self.detect(now_ns);
+        for code in found.set.iter() {
+            if !self.causes.contains(code) {
+                self.latch(now_ns, code, found.finger[code.index()]);
             }
         }
         let sample = self.sample();
@@ -729,12 +909,14 @@ impl Core {
         let mut cmd = (DriveMode::Disabled, false, [0.0; 2]);
         match (self.state, sample) {
             (DaemonState::Fault, _) => {
-                let estop = self.fault.map(|f| f.code) == Some(FaultCode::EStop);
+                // An e-stop always wins: zero torque whatever else is latched.
+                let estop = self.causes.contains(FaultCode::EStop);
                 if self.safety.safe_state == SafeState::HoldOpen && !estop {
                     cmd = (DriveMode::HoldOpen, true, [0.0; 2]);
                 }
             }
-            (_, None) => {} // not ready: zero torque
+            (_, None) => {}                                 // not ready: zero torque
+            (DaemonState::Idle, Some(_)) if self.limp => {} // start policy "disabled"
             (DaemonState::Idle | DaemonState::Releasing, Some(s)) => {
                 cmd = (DriveMode::Force, true, self.hold(s.x, s.v));
                 if self.state == DaemonState::Releasing
@@ -759,7 +941,8 @@ impl Core {
             }
         }
         rec.state = self.state as u8;
-        rec.fault = self.fault.map_or(0, |f| f.code.code());
+        rec.fault = self.reported_code();
+        rec.causes = self.causes.bits();
 
         let mut out = TxFrames::default();
         for f in Finger::ALL {
@@ -772,6 +955,17 @@ impl Core {
                 && self.state != DaemonState::Fault;
             let enable = cmd.1 && !(tripped && self.last_enable[j]);
             self.last_enable[j] = enable;
+            // Enabled-bit supervision: only while enable is held (the
+            // watchdog handshake alternates it and has its own grace).
+            let reports_enabled = self.feedback[j].is_some_and(|fb| fb.msg.status.enabled);
+            self.enable_pending_since[j] = match (
+                enable && !tripped && !reports_enabled,
+                self.enable_pending_since[j],
+            ) {
+                (false, _) => None,
+                (true, None) => Some(now_ns),
+                (true, since) => since,
+            };
             let force = if enable { cmd.2[j] } else { 0.0 };
             rec.u[j] = force;
             let m = Message::MotorCommand(

@@ -42,6 +42,9 @@ impl FaultCode {
         FaultCode::EStop,
     ];
 
+    /// How many codes there are (size of per-code tables).
+    pub const COUNT: usize = Self::ALL.len();
+
     /// The code on the bus.
     pub fn code(self) -> u8 {
         self as u8
@@ -73,6 +76,20 @@ impl FaultCode {
     }
 }
 
+/// Serialises per-code counts as `{name: count}` in [`FaultCode::ALL`] order
+/// (the API's `counters.faults`).
+pub fn serialize_fault_counts<S: serde::Serializer>(
+    counts: &[u64; FaultCode::COUNT],
+    s: S,
+) -> Result<S::Ok, S::Error> {
+    use serde::ser::SerializeMap;
+    let mut m = s.serialize_map(Some(FaultCode::COUNT))?;
+    for c in FaultCode::ALL {
+        m.serialize_entry(c.name(), &counts[c.index()])?;
+    }
+    m.end()
+}
+
 /// A fault with where and when it happened.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 pub struct Fault {
@@ -82,4 +99,87 @@ pub struct Fault {
     pub finger: Option<u8>,
     /// Loop time of detection [ns].
     pub at_ns: u64,
+}
+
+/// The set of fault causes latched now, one bit per [`FaultCode::index`].
+/// `Copy`, fixed size: the RT core keeps it without allocating.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash)]
+pub struct FaultSet(u32);
+
+impl FaultSet {
+    /// No cause.
+    pub const EMPTY: FaultSet = FaultSet(0);
+
+    fn bit(code: FaultCode) -> u32 {
+        1 << code.index()
+    }
+
+    /// Whether `code` is in the set.
+    pub fn contains(self, code: FaultCode) -> bool {
+        self.0 & Self::bit(code) != 0
+    }
+
+    /// Adds `code`; true if it was not there yet.
+    pub fn insert(&mut self, code: FaultCode) -> bool {
+        let new = !self.contains(code);
+        self.0 |= Self::bit(code);
+        new
+    }
+
+    /// Removes `code`.
+    pub fn remove(&mut self, code: FaultCode) {
+        self.0 &= !Self::bit(code);
+    }
+
+    /// Whether no cause is set.
+    pub fn is_empty(self) -> bool {
+        self.0 == 0
+    }
+
+    /// Causes in both sets.
+    pub fn intersection(self, other: FaultSet) -> FaultSet {
+        FaultSet(self.0 & other.0)
+    }
+
+    /// The causes, in code order.
+    pub fn iter(self) -> impl Iterator<Item = FaultCode> {
+        FaultCode::ALL
+            .into_iter()
+            .filter(move |c| self.contains(*c))
+    }
+
+    /// The raw bits (bit `code.index()` per cause).
+    pub fn bits(self) -> u32 {
+        self.0
+    }
+
+    /// The set with these raw bits (unknown bits are kept, and ignored by [`FaultSet::iter`]).
+    pub fn from_bits(bits: u32) -> Self {
+        Self(bits)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fault_set_keeps_every_cause() {
+        let mut s = FaultSet::EMPTY;
+        assert!(s.insert(FaultCode::SensorTimeout));
+        assert!(s.insert(FaultCode::EStop));
+        assert!(!s.insert(FaultCode::EStop));
+        assert_eq!(
+            s.iter().collect::<Vec<_>>(),
+            [FaultCode::SensorTimeout, FaultCode::EStop]
+        );
+        s.remove(FaultCode::SensorTimeout);
+        assert!(!s.contains(FaultCode::SensorTimeout) && s.contains(FaultCode::EStop));
+        let mut only = FaultSet::EMPTY;
+        only.insert(FaultCode::BusOff);
+        assert!(s.intersection(only).is_empty());
+        for c in FaultCode::ALL {
+            assert!(c.index() < 32, "FaultSet holds 32 codes");
+        }
+    }
 }

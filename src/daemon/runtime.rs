@@ -14,7 +14,8 @@
 //! - API client threads submit commands through [`ControlHandle`].
 
 use super::core::{state_name, Command, CommandError, Core, Record, Snapshot};
-use crate::can::{CanTransport, TransportStats};
+use super::fault::{FaultCode, FaultSet};
+use crate::can::{CanTransport, Rx, TransportStats};
 use crate::config::Config;
 use crate::rt::stats::StatsCell;
 use crate::rt::{self, LoopControl, LoopHandle, LoopStats, RtError};
@@ -27,8 +28,11 @@ use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-/// Frames read per tick at most, so a flooded bus cannot starve the loop.
+/// Reads per tick at most (data and error frames alike), so a flooded bus
+/// or an error storm cannot starve the loop.
 pub const MAX_RX_PER_TICK: usize = 64;
+/// Periods of zero-torque commands sent on an orderly stop before the loop ends.
+pub const SAFE_STOP_TICKS: u32 = 3;
 /// Frames read per tick until the core is ready: the backlog queued between
 /// opening the socket and the first tick is drained at once, so the streams'
 /// newest frames (not stale ones) decide readiness and timeouts.
@@ -69,6 +73,9 @@ pub enum SubmitError {
     /// The loop did not answer in time (overloaded or stopped).
     #[error("the real-time loop did not answer within {0:?}")]
     Timeout(Duration),
+    /// The deadline passed before the loop took it; it was not executed.
+    #[error("the request expired before the real-time loop took it; not executed")]
+    Expired,
     /// The daemon is shutting down.
     #[error("shutting down")]
     ShuttingDown,
@@ -78,12 +85,51 @@ pub enum SubmitError {
 struct Request {
     seq: u64,
     cmd: Command,
+    /// Loop time (CLOCK_MONOTONIC) after which the loop refuses it.
+    deadline_ns: u64,
+}
+
+/// Why the loop did not execute a request.
+#[derive(Debug, Clone, Copy)]
+enum Refusal {
+    Rejected(CommandError),
+    Expired,
 }
 
 #[derive(Debug, Clone, Copy)]
 struct Reply {
     seq: u64,
-    result: Result<(), CommandError>,
+    result: Result<(), Refusal>,
+}
+
+/// The e-stop path that nothing can block: API threads and the SIGUSR1
+/// handler only touch atomics; the loop reads them at the top of every tick,
+/// before it reads the bus or the command queue.
+#[derive(Debug, Default)]
+pub struct EStopLine {
+    /// Requests posted (API).
+    requested: AtomicU64,
+    /// Requests the loop has acted on (the highest `requested` value seen).
+    taken: AtomicU64,
+    /// Set by the signal handler (async-signal-safe: one atomic store).
+    signal: Arc<AtomicBool>,
+}
+
+impl EStopLine {
+    /// Posts an e-stop; returns its sequence number.
+    pub fn post(&self) -> u64 {
+        self.requested.fetch_add(1, Ordering::AcqRel) + 1
+    }
+
+    /// Whether the loop has acted on request `seq`.
+    pub fn taken(&self, seq: u64) -> bool {
+        self.taken.load(Ordering::Acquire) >= seq
+    }
+
+    /// The flag a signal handler sets (`signal_hook::flag::register`).
+    pub fn signal_flag(&self) -> Arc<AtomicBool> {
+        self.signal.clone()
+    }
 }
 
 /// What the loop publishes besides the core's snapshot.
@@ -109,20 +155,36 @@ pub struct RtTask<T: CanTransport> {
     telem_dropped: Arc<AtomicU64>,
     stop: Arc<AtomicBool>,
     rx_errors: u64,
+    estop: Arc<EStopLine>,
+    estop_seen: u64,
+    /// Safe-stop periods sent so far once `stop` was seen.
+    stopping: u32,
 }
 
 impl<T: CanTransport> RtTask<T> {
     /// One period at loop time `now_ns`.
     pub fn tick(&mut self, tick: u64, now_ns: u64) -> LoopControl {
+        // E-stop first: before the bus, the queue or anything else.
+        let posted = self.estop.requested.load(Ordering::Acquire);
+        let signalled = self.estop.signal.swap(false, Ordering::AcqRel);
+        if posted != self.estop_seen || signalled {
+            let _ = self.core.handle_command(now_ns, Command::EStop);
+            self.estop_seen = posted;
+            self.estop.taken.store(posted, Ordering::Release);
+        }
+        if self.stopping > 0 || self.stop.load(Ordering::Relaxed) {
+            return self.safe_stop_tick(now_ns);
+        }
         let budget = if self.core.ready() {
             MAX_RX_PER_TICK
         } else {
             MAX_RX_STARTUP
         };
         for _ in 0..budget {
-            match self.transport.try_recv() {
-                Ok(Some(f)) => self.core.handle_frame(now_ns, &f),
-                Ok(None) => break,
+            match self.transport.recv() {
+                Ok(Rx::Data(f)) => self.core.handle_frame(now_ns, &f),
+                Ok(Rx::Error) => {} // bus state and counters updated; read on
+                Ok(Rx::Empty) => break,
                 Err(_) => {
                     self.rx_errors += 1;
                     break;
@@ -131,7 +193,15 @@ impl<T: CanTransport> RtTask<T> {
         }
         self.core.handle_bus_state(self.transport.bus_state());
         while let Ok(req) = self.cmd_rx.pop() {
-            let result = self.core.handle_command(now_ns, req.cmd);
+            let result = if now_ns > req.deadline_ns {
+                // The client was told "timeout" or gave up: never act on it late.
+                self.core.note_expired();
+                Err(Refusal::Expired)
+            } else {
+                self.core
+                    .handle_command(now_ns, req.cmd)
+                    .map_err(Refusal::Rejected)
+            };
             let _ = self.reply_tx.push(Reply {
                 seq: req.seq,
                 result,
@@ -152,11 +222,27 @@ impl<T: CanTransport> RtTask<T> {
                 rx_errors: self.rx_errors,
             });
         }
-        if self.stop.load(Ordering::Relaxed) {
+        LoopControl::Continue
+    }
+
+    /// An orderly stop: zero-torque, disabled commands for
+    /// [`SAFE_STOP_TICKS`] periods, then the loop ends.
+    fn safe_stop_tick(&mut self, now_ns: u64) -> LoopControl {
+        let frames = self.core.safe_stop(now_ns);
+        for f in frames.iter() {
+            let _ = self.transport.try_send(f);
+        }
+        self.stopping += 1;
+        if self.stopping >= SAFE_STOP_TICKS {
             LoopControl::Stop
         } else {
             LoopControl::Continue
         }
+    }
+
+    /// The e-stop line of this task.
+    pub fn estop_line(&self) -> Arc<EStopLine> {
+        self.estop.clone()
     }
 
     /// The core (for tests).
@@ -200,6 +286,9 @@ fn task<T: CanTransport>(
             telem_dropped: dropped.clone(),
             stop,
             rx_errors: 0,
+            estop: Arc::new(EStopLine::default()),
+            estop_seen: 0,
+            stopping: 0,
         },
         Outer {
             cmd_tx,
@@ -214,7 +303,8 @@ fn task<T: CanTransport>(
 /// A task with in-test ends of its rings: `(task, commands, telemetry)`.
 /// For tests that drive [`RtTask::tick`] themselves.
 pub fn test_task<T: CanTransport>(cfg: &Config, transport: T) -> (RtTask<T>, TestEnds) {
-    let (t, o, _) = task(cfg, transport, Arc::new(AtomicBool::new(false)));
+    let stop = Arc::new(AtomicBool::new(false));
+    let (t, o, _) = task(cfg, transport, stop.clone());
     (
         t,
         TestEnds {
@@ -222,6 +312,7 @@ pub fn test_task<T: CanTransport>(cfg: &Config, transport: T) -> (RtTask<T>, Tes
             telem_rx: o.telem_rx,
             snap_rx: o.snap_rx,
             reply_rx: o.reply_rx,
+            stop,
         },
     )
 }
@@ -232,12 +323,50 @@ pub struct TestEnds {
     reply_rx: Consumer<Reply>,
     telem_rx: Consumer<Record>,
     snap_rx: Consumer<LiveSnapshot>,
+    stop: Arc<AtomicBool>,
 }
 
 impl TestEnds {
-    /// Queues a command for the next tick.
+    /// Queues a command for the next tick (no deadline).
     pub fn command(&mut self, cmd: Command) {
-        let _ = self.cmd_tx.push(Request { seq: 0, cmd });
+        self.command_until(cmd, u64::MAX);
+    }
+
+    /// Queues a command the loop must take by loop time `deadline_ns`.
+    pub fn command_until(&mut self, cmd: Command, deadline_ns: u64) {
+        let _ = self.cmd_tx.push(Request {
+            seq: 0,
+            cmd,
+            deadline_ns,
+        });
+    }
+
+    /// The verdicts of the commands answered so far, in order (`Err(None)`:
+    /// expired; `Err(Some(e))`: refused by the core).
+    pub fn replies(&mut self) -> Vec<Result<(), Option<CommandError>>> {
+        let mut v = Vec::new();
+        while let Ok(r) = self.reply_rx.pop() {
+            v.push(r.result.map_err(|e| match e {
+                Refusal::Rejected(c) => Some(c),
+                Refusal::Expired => None,
+            }));
+        }
+        v
+    }
+
+    /// Asks the loop to stop (an orderly stop: the safe-stop periods follow).
+    pub fn request_stop(&self) {
+        self.stop.store(true, Ordering::Relaxed);
+    }
+
+    /// Drains telemetry and snapshots (not the replies); returns the records drained.
+    pub fn drain_telemetry(&mut self) -> usize {
+        let mut n = 0;
+        while self.telem_rx.pop().is_ok() {
+            n += 1;
+        }
+        while self.snap_rx.pop().is_ok() {}
+        n
     }
 
     /// Drains the rings (telemetry, snapshots, replies); returns the records drained.
@@ -262,35 +391,80 @@ pub struct ControlHandle {
     telem_dropped: Arc<AtomicU64>,
     stopping: Arc<AtomicBool>,
     started: Instant,
+    estop: Arc<EStopLine>,
+    period: Duration,
 }
 
 impl ControlHandle {
     /// Submits a command and waits for the loop's verdict (effective at the
-    /// tick that answers). Serialised: one command in flight at a time.
+    /// tick that answers). Serialised: one command in flight at a time (the
+    /// e-stop has its own path, [`ControlHandle::estop`]).
+    ///
+    /// The request carries the deadline `now + timeout`: the loop refuses it
+    /// once that has passed ([`SubmitError::Expired`]), so a command the
+    /// client was told timed out is never executed later.
     pub fn submit(&self, cmd: Command, timeout: Duration) -> Result<(), SubmitError> {
         if self.stopping.load(Ordering::Relaxed) {
             return Err(SubmitError::ShuttingDown);
         }
+        if cmd == Command::EStop {
+            return self.estop(timeout);
+        }
+        let t0 = Instant::now();
+        let deadline_ns = rt::clock::now_ns().saturating_add(timeout.as_nanos() as u64);
         let mut g = self.link.lock().unwrap_or_else(|p| p.into_inner());
         let (tx, rx, seq) = &mut *g;
         *seq += 1;
         let want = *seq;
-        if tx.push(Request { seq: want, cmd }).is_err() {
+        if tx
+            .push(Request {
+                seq: want,
+                cmd,
+                deadline_ns,
+            })
+            .is_err()
+        {
             return Err(SubmitError::Timeout(timeout));
         }
-        let t0 = Instant::now();
+        // Past the deadline the loop refuses the request and says so within a
+        // tick; wait that long too, so the verdict is known when it can be.
+        let wait = timeout + 3 * self.period;
         loop {
             while let Ok(r) = rx.pop() {
                 if r.seq == want {
-                    return r.result.map_err(SubmitError::Rejected);
+                    return r.result.map_err(|e| match e {
+                        Refusal::Rejected(c) => SubmitError::Rejected(c),
+                        Refusal::Expired => SubmitError::Expired,
+                    });
                 }
                 // A reply to an earlier request that timed out: drop it.
             }
-            if t0.elapsed() > timeout {
+            if t0.elapsed() > wait {
+                // The loop is stalled; it will refuse the request when it runs.
                 return Err(SubmitError::Timeout(timeout));
             }
             std::thread::sleep(Duration::from_micros(200));
         }
+    }
+
+    /// Emergency stop: posted on the [`EStopLine`] (no queue, no lock), then
+    /// waits up to `timeout` for the loop to confirm it acted. A timeout
+    /// leaves the request posted: the loop acts on it when it next runs.
+    pub fn estop(&self, timeout: Duration) -> Result<(), SubmitError> {
+        let seq = self.estop.post();
+        let t0 = Instant::now();
+        while !self.estop.taken(seq) {
+            if t0.elapsed() > timeout {
+                return Err(SubmitError::Timeout(timeout));
+            }
+            std::thread::sleep(Duration::from_micros(50));
+        }
+        Ok(())
+    }
+
+    /// The e-stop line (for a signal handler: [`EStopLine::signal_flag`]).
+    pub fn estop_line(&self) -> Arc<EStopLine> {
+        self.estop.clone()
     }
 
     /// The latest snapshot (at most ~10 ms old), once the loop has published one.
@@ -344,15 +518,26 @@ impl ControlHandle {
     }
 }
 
+impl From<SubmitError> for super::api::BackendError {
+    fn from(e: SubmitError) -> Self {
+        use super::api::BackendError;
+        match e {
+            SubmitError::Rejected(c) => BackendError::Rejected(c),
+            SubmitError::Timeout(_) => BackendError::Timeout,
+            SubmitError::Expired => BackendError::Expired,
+            SubmitError::ShuttingDown => BackendError::ShuttingDown,
+        }
+    }
+}
+
 impl super::api::Backend for ControlHandle {
     fn command(&self, cmd: Command) -> Result<(), super::api::BackendError> {
-        use super::api::BackendError;
-        self.submit(cmd, Duration::from_millis(500))
-            .map_err(|e| match e {
-                SubmitError::Rejected(c) => BackendError::Rejected(c),
-                SubmitError::Timeout(_) => BackendError::Timeout,
-                SubmitError::ShuttingDown => BackendError::ShuttingDown,
-            })
+        Ok(self.submit(cmd, Duration::from_millis(500))?)
+    }
+
+    fn estop(&self) -> Result<(), super::api::BackendError> {
+        // Not refused while shutting down: the stop is zero torque anyway.
+        Ok(ControlHandle::estop(self, Duration::from_millis(500))?)
     }
 
     fn snapshot(&self) -> Snapshot {
@@ -373,6 +558,10 @@ pub struct StartOptions {
     pub capture: bool,
     /// Speak sd_notify (READY, STATUS, WATCHDOG) when `NOTIFY_SOCKET` is set.
     pub notify: bool,
+    /// Persist a latched e-stop here (created when one latches, removed by
+    /// the clear that ends it); a file present at start latches the e-stop
+    /// before the first tick. None: not persisted.
+    pub latch_file: Option<PathBuf>,
 }
 
 /// Header of the telemetry CSV.
@@ -407,6 +596,54 @@ struct Housekeeping {
     heartbeat: rt::runner::Heartbeat,
     latest: Arc<ControlHandle>,
     stop: Arc<AtomicBool>,
+    latch: Option<LatchFile>,
+}
+
+/// The persisted e-stop latch, kept in step with the telemetry's causes.
+struct LatchFile {
+    path: PathBuf,
+    /// What the file says now (present = latched).
+    present: bool,
+}
+
+impl LatchFile {
+    fn new(path: PathBuf) -> Self {
+        let present = path.exists();
+        Self { path, present }
+    }
+
+    /// Makes the file match `latched`; logs a failure once per change.
+    fn sync(&mut self, latched: bool, t_s: f64) {
+        if latched == self.present {
+            return;
+        }
+        let r = if latched {
+            write_latch(&self.path, t_s)
+        } else {
+            match std::fs::remove_file(&self.path) {
+                Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(e),
+                _ => Ok(()),
+            }
+        };
+        match r {
+            Ok(()) => {
+                tracing::info!(file = %self.path.display(), latched, "e-stop latch file updated")
+            }
+            Err(e) => tracing::error!(file = %self.path.display(), latched, error = %e,
+                "cannot update the e-stop latch file: a restart will not remember this e-stop"),
+        }
+        // Not retried every 5 ms: one error line per change, not a flood.
+        self.present = latched;
+    }
+}
+
+fn write_latch(path: &std::path::Path, t_s: f64) -> std::io::Result<()> {
+    let mut f = File::create(path)?;
+    writeln!(
+        f,
+        "e-stop latched at loop time {t_s:.3} s; `proxgripctl clear` ends it"
+    )?;
+    f.sync_all()
 }
 
 impl Housekeeping {
@@ -426,6 +663,10 @@ impl Housekeeping {
         loop {
             let stopping = self.stop.load(Ordering::Relaxed);
             while let Ok(r) = self.telem_rx.pop() {
+                if let Some(l) = &mut self.latch {
+                    let estop = FaultSet::from_bits(r.causes).contains(FaultCode::EStop);
+                    l.sync(estop, r.t_ns as f64 * 1e-9);
+                }
                 if (r.state, r.fault) != last {
                     log_change(last, &r);
                     last = (r.state, r.fault);
@@ -563,6 +804,13 @@ impl Daemon {
         };
         let stop = Arc::new(AtomicBool::new(false));
         let (mut task, outer, dropped) = task(cfg, transport, stop.clone());
+        let latch = opts.latch_file.clone().map(LatchFile::new);
+        if let Some(l) = latch.as_ref().filter(|l| l.present) {
+            tracing::warn!(file = %l.path.display(),
+                "an e-stop was latched before this start: starting latched at zero torque until `clear`");
+            task.core.restore_estop(0);
+        }
+        let estop = task.estop_line();
         let mut rtc = cfg.rt;
         rtc.period_ns = (cfg.control.period * 1e9).round() as u64;
         let loop_handle = rt::spawn(&rtc, move |t| task.tick(t.tick, t.wake_ns))?;
@@ -575,6 +823,8 @@ impl Daemon {
             telem_dropped: dropped,
             stopping: stop.clone(),
             started: Instant::now(),
+            estop,
+            period: Duration::from_nanos(rtc.period_ns),
         });
         let hk = Housekeeping {
             telem_rx: outer.telem_rx,
@@ -585,6 +835,7 @@ impl Daemon {
             heartbeat: loop_handle.heartbeat(),
             latest: control.clone(),
             stop: stop.clone(),
+            latch,
         };
         let housekeeping = std::thread::Builder::new()
             .name("proxgrip-hk".into())

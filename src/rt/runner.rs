@@ -182,6 +182,7 @@ where
             .name(name.into())
             .stack_size(cfg.prefault_stack_bytes + STACK_MARGIN)
             .spawn(move || {
+                super::sched::block_signals_on_current_thread();
                 let applied = match apply_current_thread(&cfg) {
                     Ok(a) => a,
                     Err(e) => {

@@ -210,6 +210,46 @@ fn warn_once(flag: &AtomicBool, err: &RtError) {
     }
 }
 
+/// Signals the RT thread never takes: the termination signals and the
+/// daemon's SIGUSR1 e-stop trigger. Process-directed signals go to a thread
+/// that does not block them, so their handlers (and a default action's
+/// exit path) never run on, or interrupt, the loop thread.
+pub const BLOCKED_SIGNALS: [libc::c_int; 6] = [
+    libc::SIGTERM,
+    libc::SIGINT,
+    libc::SIGHUP,
+    libc::SIGQUIT,
+    libc::SIGUSR1,
+    libc::SIGUSR2,
+];
+
+/// Blocks [`BLOCKED_SIGNALS`] on the calling thread (`pthread_sigmask`).
+pub fn block_signals_on_current_thread() {
+    // SAFETY: `set` is a plain sigset_t initialised by sigemptyset before use;
+    // pthread_sigmask changes only the calling thread's mask and accepts a
+    // null old-set pointer.
+    unsafe {
+        let mut set: libc::sigset_t = std::mem::zeroed();
+        libc::sigemptyset(&mut set);
+        for sig in BLOCKED_SIGNALS {
+            libc::sigaddset(&mut set, sig);
+        }
+        let rc = libc::pthread_sigmask(libc::SIG_BLOCK, &set, std::ptr::null_mut());
+        debug_assert_eq!(rc, 0);
+    }
+}
+
+/// Whether `sig` is blocked on the calling thread.
+pub fn signal_blocked_on_current_thread(sig: libc::c_int) -> bool {
+    // SAFETY: querying the mask (null new set) writes only into `old`, a
+    // plain sigset_t; sigismember reads it.
+    unsafe {
+        let mut old: libc::sigset_t = std::mem::zeroed();
+        libc::pthread_sigmask(libc::SIG_BLOCK, std::ptr::null(), &mut old);
+        libc::sigismember(&old, sig) == 1
+    }
+}
+
 /// Applies `cfg` to the calling thread, in this order: CPU affinity,
 /// `mlockall`, stack pre-fault, SCHED_FIFO.
 ///

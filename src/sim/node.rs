@@ -45,6 +45,9 @@ pub struct SimFaults {
     pub drive_fault: [bool; 2],
     /// Drive j ignores commands (applies zero torque) but still reports.
     pub motor_unresponsive: [bool; 2],
+    /// Drive j cannot enable its power stage (STO low, DC bus off): zero
+    /// torque and `Enabled` stays 0 whatever it is commanded.
+    pub drive_no_enable: [bool; 2],
     /// Probability that a sent frame's CRC byte is corrupted.
     pub corrupt_rate: f64,
     /// Sensor frames are held this long before they go on the bus [ms]
@@ -72,6 +75,7 @@ impl Default for SimFaults {
             sensor_fault_flag: [false; 2],
             drive_fault: [false; 2],
             motor_unresponsive: [false; 2],
+            drive_no_enable: [false; 2],
             corrupt_rate: 0.0,
             sensor_delay_ms: 0.0,
             sensor_jitter_ms: 0.0,
@@ -350,6 +354,9 @@ impl SimGripper {
             }
             return 0.0;
         };
+        if self.faults.drive_no_enable[j] {
+            return 0.0; // power stage off: braking as when disabled
+        }
         if self.faults.motor_unresponsive[j] {
             self.braking[j] = false; // a broken drive: the finger is limp
             return 0.0;
@@ -449,7 +456,9 @@ impl SimGripper {
                     position: st.x[j],
                     velocity: st.v[j],
                     status: DriveStatus {
-                        enabled: self.command[j].is_some_and(|(c, _)| c.enable) && !self.tripped[j],
+                        enabled: self.command[j].is_some_and(|(c, _)| c.enable)
+                            && !self.tripped[j]
+                            && !self.faults.drive_no_enable[j],
                         watchdog_tripped: self.tripped[j],
                         overcurrent: false,
                         fault: self.faults.drive_fault[j],

@@ -1,8 +1,6 @@
 //! JSON views of the core's [`Snapshot`]: what `status` returns.
 
-use serde::ser::{Serialize, SerializeMap, Serializer};
-
-use crate::can::{BusState, DecodeStats};
+use crate::can::BusState;
 use crate::daemon::core::state_name;
 use crate::daemon::{Counters, Fault, FaultCode, GraspReport, Snapshot};
 
@@ -21,8 +19,11 @@ pub fn bus_state_name(b: BusState) -> &'static str {
 pub struct StatusView {
     /// State name (`idle`, `approaching`, `contact`, `holding`, `releasing`, `fault`).
     pub state: &'static str,
-    /// Latched fault, or null.
+    /// The first fault latched (kept until clear), or null.
     pub fault: Option<FaultView>,
+    /// Every cause latched now, by name in code order (`estop` among them
+    /// decides zero torque); empty when no fault is latched.
+    pub causes: Vec<&'static str>,
     /// All sensor and drive streams have arrived.
     pub ready: bool,
     /// CAN bus state name.
@@ -52,7 +53,7 @@ pub struct StatusView {
     /// Current or last grasp, or null.
     pub grasp: Option<GraspView>,
     /// Core counters since start.
-    pub counters: CountersView,
+    pub counters: Counters,
 }
 
 /// A latched fault.
@@ -102,51 +103,6 @@ pub struct GraspView {
     pub d_pd: f64,
 }
 
-/// Core counters.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
-pub struct CountersView {
-    /// Ticks run.
-    pub ticks: u64,
-    /// Frames received.
-    pub rx_frames: u64,
-    /// Decode outcomes.
-    pub decode: DecodeStats,
-    /// Bad frames on our IDs.
-    pub bad_frames: u64,
-    /// Frames with our master IDs sent by another node.
-    pub foreign_master: u64,
-    /// Frames lost by counter gaps.
-    pub lost_frames: u64,
-    /// Faults latched, by code name.
-    pub faults: FaultCounts,
-    /// Ticks with a clamped force command.
-    pub force_clamped: u64,
-    /// Commands accepted.
-    pub commands_ok: u64,
-    /// Commands refused.
-    pub commands_rejected: u64,
-    /// Sensor clock re-anchorings.
-    pub clock_resyncs: u64,
-    /// Grasps started.
-    pub grasps: u64,
-    /// Grasps given up without contact.
-    pub approach_timeouts: u64,
-}
-
-/// Per-code fault counts; serialized as `{name: count}` in [`FaultCode::ALL`] order.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct FaultCounts(pub [u64; 9]);
-
-impl Serialize for FaultCounts {
-    fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
-        let mut m = s.serialize_map(Some(FaultCode::ALL.len()))?;
-        for c in FaultCode::ALL {
-            m.serialize_entry(c.name(), &self.0[c.index()])?;
-        }
-        m.end()
-    }
-}
-
 impl From<&Fault> for FaultView {
     fn from(f: &Fault) -> Self {
         Self {
@@ -176,32 +132,13 @@ impl From<&GraspReport> for GraspView {
     }
 }
 
-impl From<&Counters> for CountersView {
-    fn from(c: &Counters) -> Self {
-        Self {
-            ticks: c.ticks,
-            rx_frames: c.rx_frames,
-            decode: c.decode,
-            bad_frames: c.bad_frames,
-            foreign_master: c.foreign_master,
-            lost_frames: c.lost_frames,
-            faults: FaultCounts(c.faults),
-            force_clamped: c.force_clamped,
-            commands_ok: c.commands_ok,
-            commands_rejected: c.commands_rejected,
-            clock_resyncs: c.clock_resyncs,
-            grasps: c.grasps,
-            approach_timeouts: c.approach_timeouts,
-        }
-    }
-}
-
 impl From<&Snapshot> for StatusView {
     fn from(s: &Snapshot) -> Self {
         let r = &s.record;
         Self {
             state: state_name(s.state),
             fault: s.fault.as_ref().map(FaultView::from),
+            causes: s.causes.iter().map(FaultCode::name).collect(),
             ready: s.ready,
             bus: bus_state_name(s.bus),
             t_ns: s.t_ns,
@@ -219,7 +156,7 @@ impl From<&Snapshot> for StatusView {
                 d_pd: s.gains.d_pd,
             },
             grasp: s.grasp.as_ref().map(GraspView::from),
-            counters: (&s.counters).into(),
+            counters: s.counters,
         }
     }
 }
@@ -234,10 +171,10 @@ mod tests {
     fn fault_counts_are_named_in_code_order() {
         let mut c = Counters::default();
         c.faults[FaultCode::EStop.index()] = 2;
-        let v = serde_json::to_value(CountersView::from(&c)).unwrap();
+        let v = serde_json::to_value(c).unwrap();
         assert_eq!(v["faults"]["estop"], 2);
         assert_eq!(v["faults"]["bus_off"], 0);
-        assert_eq!(v["faults"].as_object().unwrap().len(), 9);
+        assert_eq!(v["faults"].as_object().unwrap().len(), FaultCode::COUNT);
     }
 
     #[test]
@@ -255,6 +192,12 @@ mod tests {
                 finger: None,
                 at_ns: 5,
             }),
+            causes: {
+                let mut c = crate::daemon::fault::FaultSet::EMPTY;
+                c.insert(FaultCode::BusOff);
+                c.insert(FaultCode::EStop);
+                c
+            },
             ready: true,
             bus: BusState::BusOff,
             record: Record::default(),
@@ -269,6 +212,7 @@ mod tests {
         assert_eq!(v["state"], "contact");
         assert_eq!(v["bus"], "bus_off");
         assert_eq!(v["fault"]["code"], "bus_off");
+        assert_eq!(v["causes"], serde_json::json!(["bus_off", "estop"]));
         assert_eq!(v["fault"]["code_number"], 3);
         assert_eq!(v["grasp"]["contact_s"], 0.5);
         assert!(v["grasp"]["holding_s"].is_null());

@@ -1,0 +1,140 @@
+//! The whole runtime (RT loop, housekeeping, control handle) against the
+//! in-process simulated gripper: the e-stop line, the persisted e-stop latch
+//! across a restart, and the e-stop beside a busy command queue. Bounded
+//! waits only; no timing assertions.
+
+use proxgrip::can::ringbus;
+use proxgrip::config::Config;
+use proxgrip::daemon::runtime::{Daemon, StartOptions};
+use proxgrip::daemon::{Command, FaultCode};
+use proxgrip::sim::realtime;
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+fn cfg() -> Config {
+    let mut c = Config::default();
+    c.rt.require_realtime = false;
+    c.rt.lock_memory = false;
+    // A loaded 2-core test machine: lenient stream timeouts.
+    c.can.sensor_timeout_ms = 50.0;
+    c.can.feedback_timeout_ms = 50.0;
+    c.can.command_watchdog_ms = 100.0;
+    c.safety.drive_enable_timeout_ms = 500.0;
+    c
+}
+
+fn start(cfg: &Config, latch: &Path) -> (Daemon, realtime::GripperThread) {
+    let (d, g) = ringbus::link(256);
+    let sim = realtime::spawn(cfg, g, 5).expect("sim gripper");
+    let opts = StartOptions {
+        latch_file: Some(latch.to_path_buf()),
+        ..StartOptions::default()
+    };
+    let daemon = Daemon::start(cfg, d, opts).expect("daemon");
+    assert!(daemon.wait_ready(Duration::from_secs(5)), "not ready");
+    (daemon, sim)
+}
+
+fn stop(daemon: Daemon, sim: realtime::GripperThread) {
+    daemon.shutdown().expect("shutdown");
+    sim.handle.request_stop();
+    let _ = sim.handle.join();
+}
+
+fn wait(what: &str, secs: u64, mut f: impl FnMut() -> bool) {
+    let t0 = Instant::now();
+    while !f() {
+        assert!(
+            t0.elapsed() < Duration::from_secs(secs),
+            "timed out: {what}"
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
+fn estop_latched(d: &Daemon) -> bool {
+    d.control()
+        .snapshot()
+        .is_some_and(|s| s.core.causes.contains(FaultCode::EStop))
+}
+
+/// Failed before the latch was persisted: a daemon restarted after an
+/// e-stop came up unlatched, holding the fingers.
+#[test]
+fn an_estop_survives_a_restart_until_clear() {
+    let dir = tempfile::tempdir().unwrap();
+    let latch = dir.path().join("estop.latch");
+    let cfg = cfg();
+    let (daemon, sim) = start(&cfg, &latch);
+    assert!(!latch.exists());
+    daemon
+        .control()
+        .estop(Duration::from_secs(2))
+        .expect("e-stop confirmed by the loop");
+    wait("e-stop in the snapshot", 2, || estop_latched(&daemon));
+    wait("latch file written", 2, || latch.exists());
+    stop(daemon, sim);
+
+    let (daemon, sim) = start(&cfg, &latch);
+    // Latched before the first tick: the first snapshot already says so.
+    wait("first snapshot", 2, || {
+        daemon.control().snapshot().is_some()
+    });
+    assert!(estop_latched(&daemon), "restarted daemon starts latched");
+    let grasp = Command::Grasp {
+        f_d: None,
+        d_pd: None,
+    };
+    assert!(daemon
+        .control()
+        .submit(grasp, Duration::from_secs(1))
+        .is_err());
+    daemon
+        .control()
+        .submit(Command::ClearFault, Duration::from_secs(1))
+        .expect("clear");
+    wait("latch file removed", 2, || !latch.exists());
+    stop(daemon, sim);
+
+    let (daemon, sim) = start(&cfg, &latch);
+    wait("first snapshot", 2, || {
+        daemon.control().snapshot().is_some()
+    });
+    assert!(!estop_latched(&daemon), "a cleared e-stop stays cleared");
+    stop(daemon, sim);
+}
+
+/// The e-stop does not queue behind other clients' commands: four threads
+/// keep the command path busy while it is posted.
+#[test]
+fn estop_gets_through_a_busy_command_path() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = cfg();
+    let (daemon, sim) = start(&cfg, &dir.path().join("estop.latch"));
+    let ctl = daemon.control();
+    let stop_flag = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let busy: Vec<_> = (0..4)
+        .map(|_| {
+            let (ctl, stop_flag) = (ctl.clone(), stop_flag.clone());
+            std::thread::spawn(move || {
+                while !stop_flag.load(std::sync::atomic::Ordering::Relaxed) {
+                    let _ = ctl.submit(
+                        Command::SetGains {
+                            f_d: None,
+                            d_pd: Some(900.0),
+                        },
+                        Duration::from_millis(200),
+                    );
+                }
+            })
+        })
+        .collect();
+    std::thread::sleep(Duration::from_millis(50));
+    ctl.estop(Duration::from_secs(2)).expect("e-stop confirmed");
+    wait("e-stop in the snapshot", 2, || estop_latched(&daemon));
+    stop_flag.store(true, std::sync::atomic::Ordering::Relaxed);
+    for t in busy {
+        t.join().unwrap();
+    }
+    stop(daemon, sim);
+}
