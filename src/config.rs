@@ -389,7 +389,7 @@ impl Default for SafetyConfig {
             open_tolerance: 0.001,
             start_policy: StartPolicy::Hold,
             latch_file: None,
-            drive_enable_timeout_ms: 50.0,
+            drive_enable_timeout_ms: 100.0,
             min_object_width: 0.005,
         }
     }

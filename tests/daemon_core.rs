@@ -646,9 +646,9 @@ fn drive_that_never_reports_enabled_is_a_drive_fault() {
         drive_no_enable: [false, true],
         ..SimFaults::default()
     });
-    // safety.drive_enable_timeout_ms = 50: detected after 50 ms, not before.
+    // safety.drive_enable_timeout_ms = 100: detected after 100 ms, not before.
     let n = l.run_until(200, |l, _| l.core.fault().is_some());
-    assert!((50..=55).contains(&n), "after {n} ticks");
+    assert!((100..=105).contains(&n), "after {n} ticks");
     let f = l.core.fault().unwrap();
     assert_eq!((f.code, f.finger), (FaultCode::DriveFault, Some(1)));
     l.gripper.set_faults(SimFaults::default());

@@ -78,6 +78,21 @@ fn grasp_ticks_allocate_nothing() {
         "the measured ticks cover the whole grasp"
     );
     assert!(task.core().fault().is_none());
+    // The e-stop line, an expired request, a latched fault, and the safe stop.
+    let line = task.estop_line();
+    line.post();
+    tick(&mut task, 6100, true);
+    assert_eq!(task.core().state(), DaemonState::Fault);
+    ends.command_until(Command::ClearFault, 0);
+    for k in 6101..6200 {
+        tick(&mut task, k, true);
+    }
+    assert_eq!(task.core().counters().commands_expired, 1);
+    ends.request_stop();
+    for k in 6200..6200 + u64::from(proxgrip::daemon::runtime::SAFE_STOP_TICKS) {
+        tick(&mut task, k, true);
+    }
+    ends.drain();
     assert_eq!(
         counted.allocs, 0,
         "{} bytes allocated in the loop",

@@ -384,3 +384,160 @@ fn hil_sim_exit_codes() {
         serde_json::from_str(String::from_utf8_lossy(&o.stdout).trim()).expect("report JSON");
     assert!(v["report"]["bus"]["tx_ok"].as_u64().unwrap() > 100, "{v}");
 }
+
+/// The last command of each finger in `cmds`.
+fn last_per_finger(
+    cmds: &[(
+        u64,
+        proxgrip::can::Finger,
+        proxgrip::can::codec::MotorCommand,
+    )],
+) -> [Option<proxgrip::can::codec::MotorCommand>; 2] {
+    let mut last = [None; 2];
+    for (_, f, c) in cmds {
+        last[f.index()] = Some(*c);
+    }
+    last
+}
+
+fn zero_torque(c: &proxgrip::can::codec::MotorCommand) -> bool {
+    !c.enable && c.force == 0.0 && c.mode == proxgrip::can::codec::DriveMode::Disabled
+}
+
+/// Issue 9: an e-stop while a `hold_open` fault is latched switches the
+/// drives from HoldOpen to zero torque (before: answered ok, kept HoldOpen).
+#[test]
+fn hil_estop_during_a_hold_open_fault_is_zero_torque() {
+    let Some(env) = env("hil_estop_during_a_hold_open_fault_is_zero_torque") else {
+        return;
+    };
+    let (cfg_path, cfg) = env.config("[safety]\nsafe_state = \"hold_open\"\n");
+    let (mut d, mut sim, bus) = pair(&env, &cfg_path, &cfg, &[]);
+    let Some(mut api) = api_or_pending(&env, &cfg, "e-stop during a hold_open fault") else {
+        return;
+    };
+    grasp_to_holding(&env, &bus, &mut api, "grasp");
+    let t_fault = monotonic_now_ns();
+    sim.inject(
+        &proxgrip::sim::node::SimFaults {
+            sensor_silent: [true, false],
+            ..Default::default()
+        },
+        None,
+    );
+    bus.wait_status(t_fault, env.patient(Duration::from_secs(3)), |_, f| f == 1)
+        .unwrap_or_else(|| panic!("no sensor_timeout\n{}", d.tail()));
+    wait_for(env.patient(Duration::from_secs(2)), || {
+        bus.commands(t_fault)
+            .iter()
+            .any(|(_, _, c)| c.mode == proxgrip::can::codec::DriveMode::HoldOpen)
+            .then_some(())
+    })
+    .expect("hold_open safe state on the bus");
+    let t_estop = monotonic_now_ns();
+    api.command(Cmd::EStop).expect("estop");
+    let (t_seen, _, code, _) = bus
+        .wait_status(t_estop, env.patient(Duration::from_secs(2)), |_, f| f == 9)
+        .unwrap_or_else(|| panic!("the bus never reported estop\n{}", d.tail()));
+    std::thread::sleep(env.patient(Duration::from_millis(100)));
+    let after = bus.commands(t_seen);
+    assert!(!after.is_empty());
+    assert!(
+        after.iter().all(|(_, _, c)| zero_torque(c)),
+        "commands after the e-stop: {:?}",
+        &after[..after.len().min(6)]
+    );
+    let first_zero = bus
+        .commands(t_estop)
+        .iter()
+        .find(|(_, _, c)| zero_torque(c))
+        .map(|(t, _, _)| *t)
+        .unwrap();
+    note(
+        env.test,
+        &format!(
+            "estop (code {code}) → first zero-torque frame {:.2} ms after proxgripctl started",
+            (first_zero - t_estop) as f64 * 1e-6
+        ),
+    );
+    sim.clear();
+    std::thread::sleep(env.patient(Duration::from_millis(200)));
+    api.command(Cmd::Clear)
+        .expect("clear after the sensor returned");
+    assert!(d.alive());
+}
+
+/// Issue 9: SIGTERM (systemctl stop) ends with zero-torque commands on the
+/// bus (before: the loop stopped and the drives kept the last force until
+/// their watchdog tripped).
+#[test]
+fn hil_sigterm_sends_zero_torque_before_exit() {
+    let Some(env) = env("hil_sigterm_sends_zero_torque_before_exit") else {
+        return;
+    };
+    let (cfg_path, cfg) = env.config("");
+    let (mut d, _sim, bus) = pair(&env, &cfg_path, &cfg, &[]);
+    if let Some(mut api) = api_or_pending(&env, &cfg, "grasp before SIGTERM") {
+        grasp_to_holding(&env, &bus, &mut api, "grasp");
+    }
+    let t_term = monotonic_now_ns();
+    let st = d.signal_and_wait(libc::SIGTERM, Duration::from_secs(10));
+    assert!(st.is_some_and(|s| s.success()), "exit {st:?}\n{}", d.tail());
+    std::thread::sleep(Duration::from_millis(50));
+    let cmds = bus.commands(t_term);
+    let last = last_per_finger(&cmds);
+    for (j, c) in last.iter().enumerate() {
+        let c = c.unwrap_or_else(|| panic!("no command of finger {j} after SIGTERM"));
+        assert!(zero_torque(&c), "finger {j}'s last command {c:?}");
+    }
+    let tail_zero = cmds
+        .iter()
+        .rev()
+        .take_while(|(_, _, c)| zero_torque(c))
+        .count();
+    assert!(
+        tail_zero >= 6,
+        "{tail_zero} zero-torque frames at the end (3 periods × 2 drives)"
+    );
+}
+
+/// Issue 9: a daemon restarted (even by kill -9) after an e-stop starts
+/// latched at zero torque until `clear` (before: it came up idle, holding).
+#[test]
+fn hil_restart_after_estop_starts_latched() {
+    let Some(env) = env("hil_restart_after_estop_starts_latched") else {
+        return;
+    };
+    let (cfg_path, cfg) = env.config("");
+    let (mut d, _sim, bus) = pair(&env, &cfg_path, &cfg, &[]);
+    let Some(mut api) = api_or_pending(&env, &cfg, "restart after e-stop") else {
+        return;
+    };
+    api.command(Cmd::EStop).expect("estop");
+    let latch = cfg.latch_path();
+    wait_for(env.patient(Duration::from_secs(2)), || {
+        latch.exists().then_some(())
+    })
+    .unwrap_or_else(|| panic!("no latch file {}\n{}", latch.display(), d.tail()));
+    assert!(d
+        .signal_and_wait(libc::SIGKILL, Duration::from_secs(5))
+        .is_some());
+    let t1 = monotonic_now_ns();
+    let mut d2 = start_daemon(&env, &cfg_path, "proxgripd-restarted");
+    bus.wait_status(t1, env.patient(Duration::from_secs(5)), |_, f| f == 9)
+        .unwrap_or_else(|| panic!("restarted daemon not latched in estop\n{}", d2.tail()));
+    std::thread::sleep(env.patient(Duration::from_millis(200)));
+    let cmds = bus.commands(t1);
+    assert!(!cmds.is_empty() && cmds.iter().all(|(_, _, c)| zero_torque(c)));
+    wait_for(env.patient(Duration::from_secs(5)), || {
+        cfg.api.socket.exists().then_some(())
+    });
+    assert!(
+        api.command(Cmd::Grasp).is_err(),
+        "grasp refused while latched"
+    );
+    api.command(Cmd::Clear).expect("clear");
+    wait_idle(&env, &bus, monotonic_now_ns(), "after clear");
+    assert!(!latch.exists(), "clear removes the latch file");
+    assert!(d2.alive());
+}

@@ -165,6 +165,13 @@ impl Env {
     pub fn config(&self, extra: &str) -> (PathBuf, Config) {
         let b = &self.bounds;
         let lock = matches!(self.at, Where::Native);
+        // The drives' Enabled bit lags by the guest's stalls too.
+        let enable = format!("drive_enable_timeout_ms = {:.1}\n", 2.0 * b.watchdog_ms);
+        let extra_with_safety = if extra.contains("[safety]\n") {
+            extra.replacen("[safety]\n", &format!("[safety]\n{enable}"), 1)
+        } else {
+            format!("[safety]\n{enable}\n{extra}")
+        };
         let text = format!(
             "[can]\ninterface = \"{iface}\"\nsensor_timeout_ms = {t:.1}\nfeedback_timeout_ms = {t:.1}\n\
              command_watchdog_ms = {w:.1}\n\n[rt]\nrequire_realtime = false\nlock_memory = {lock}\n\n\
@@ -172,6 +179,7 @@ impl Env {
             iface = self.iface,
             t = b.stream_timeout_ms,
             w = b.watchdog_ms,
+            extra = extra_with_safety,
             api = self.path("api.sock").display(),
         );
         let p = self.path("config.toml");
