@@ -342,6 +342,10 @@ fn bad_requests_name_the_problem_and_keep_the_connection() {
             "unknown field `extra`",
         ),
         (r#"{"id":4,"cmd":"grasp","f_d":"hard"}"#, "invalid type"),
+        // The wrong type names the argument (typed parse, no generic value first).
+        (r#"{"id":4,"cmd":"grasp","f_d":"hard"}"#, "`f_d`"),
+        (r#"{"id":4,"cmd":"set_gains","d_pd":[]}"#, "`d_pd`"),
+        (r#"{"id":1,"id":2,"cmd":"ping"}"#, "duplicate field `id`"),
         (r#"{"id":5}"#, "missing field `cmd`"),
         (r#"{"id":"six","cmd":"ping"}"#, "`id`"),
         (r#"[1,2]"#, "object"),

@@ -1,11 +1,15 @@
 //! The wire format: one JSON object per line each way (`docs/api.md`).
 //!
 //! A request line is `{"id": <optional u64>, "cmd": "<name>", ...args}`; the
-//! `id` is an envelope field, checked here, and the rest must be exactly one
-//! [`Request`]. A reply echoes the `id` and carries either `result` or `error`.
+//! `id` is an envelope field, taken out of the map while serde reads it, and
+//! the rest must be exactly one [`Request`]. The line is deserialized into the
+//! typed [`Request`] in one pass (no `serde_json::Value` in between). A reply
+//! echoes the `id` and carries either `result` or `error`.
 
+use std::fmt;
 use std::io::{self, BufRead};
 
+use serde::de::{self, DeserializeSeed, Deserializer, IntoDeserializer, MapAccess, Visitor};
 use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value};
 
@@ -25,10 +29,18 @@ pub enum Request {
     /// Start a grasp from idle, optionally overriding F_d [N] and D_pd [N·s].
     Grasp {
         /// F_d [N].
-        #[serde(default, skip_serializing_if = "Option::is_none")]
+        #[serde(
+            default,
+            skip_serializing_if = "Option::is_none",
+            deserialize_with = "de_f_d"
+        )]
         f_d: Option<f64>,
         /// D_pd [N·s].
-        #[serde(default, skip_serializing_if = "Option::is_none")]
+        #[serde(
+            default,
+            skip_serializing_if = "Option::is_none",
+            deserialize_with = "de_d_pd"
+        )]
         d_pd: Option<f64>,
     },
     /// Open the fingers, then idle.
@@ -42,10 +54,18 @@ pub enum Request {
     /// Change the default F_d / D_pd (D_pd also applies to a running grasp).
     SetGains {
         /// F_d [N].
-        #[serde(default, skip_serializing_if = "Option::is_none")]
+        #[serde(
+            default,
+            skip_serializing_if = "Option::is_none",
+            deserialize_with = "de_f_d"
+        )]
         f_d: Option<f64>,
         /// D_pd [N·s].
-        #[serde(default, skip_serializing_if = "Option::is_none")]
+        #[serde(
+            default,
+            skip_serializing_if = "Option::is_none",
+            deserialize_with = "de_d_pd"
+        )]
         d_pd: Option<f64>,
     },
 }
@@ -84,8 +104,11 @@ pub enum ErrorKind {
     BadRequest,
     /// The line exceeded `api.max_request_bytes`; the connection is closed.
     TooLarge,
-    /// `api.max_clients` clients are connected; the connection is closed.
+    /// `api.max_clients` clients, or `api.max_clients_per_uid` of the
+    /// peer's uid, are connected; the connection is closed.
     Busy,
+    /// The peer's user is not allowed (SO_PEERCRED check); the connection is closed.
+    Forbidden,
     /// Sensor and drive frames have not all arrived yet.
     NotReady,
     /// The command does not apply in the current state.
@@ -114,6 +137,7 @@ impl ErrorKind {
             ErrorKind::BadRequest => "bad_request",
             ErrorKind::TooLarge => "too_large",
             ErrorKind::Busy => "busy",
+            ErrorKind::Forbidden => "forbidden",
             ErrorKind::NotReady => "not_ready",
             ErrorKind::WrongState => "wrong_state",
             ErrorKind::OutOfRange => "out_of_range",
@@ -222,33 +246,189 @@ pub struct BadRequest {
     pub message: String,
 }
 
-/// Parses one request line (UTF-8 checked, trailing whitespace allowed).
+/// Parses one request line (UTF-8 checked, trailing whitespace allowed)
+/// straight into a [`Request`]; the `id` is kept even when the rest is bad.
 pub fn parse_request(line: &[u8]) -> Result<(Option<u64>, Request), BadRequest> {
-    let bad = |id, message: String| BadRequest { id, message };
-    let text = std::str::from_utf8(line).map_err(|e| {
-        bad(
-            None,
-            format!("request is not valid UTF-8 (at byte {})", e.valid_up_to()),
-        )
+    let text = std::str::from_utf8(line).map_err(|e| BadRequest {
+        id: None,
+        message: format!("request is not valid UTF-8 (at byte {})", e.valid_up_to()),
     })?;
-    let value: Value =
-        serde_json::from_str(text).map_err(|e| bad(None, format!("invalid JSON: {e}")))?;
-    let Value::Object(mut map) = value else {
-        return Err(bad(None, "request must be a JSON object".into()));
-    };
-    let id = match map.remove("id") {
-        None | Some(Value::Null) => None,
-        Some(v) => Some(
-            v.as_u64()
-                .ok_or_else(|| bad(None, format!("`id` must be an unsigned integer, got {v}")))?,
-        ),
-    };
-    if !map.contains_key("cmd") {
-        return Err(bad(id, "missing field `cmd`".into()));
+    let mut id = IdSlot::default();
+    let mut de = serde_json::Deserializer::from_str(text);
+    let parsed = Request::deserialize(Envelope {
+        inner: &mut de,
+        id: &mut id,
+    })
+    .and_then(|r| de.end().map(|()| r));
+    match parsed {
+        Ok(req) => Ok((id.value, req)),
+        Err(e) => Err(BadRequest {
+            // The error may have come before `id` was reached: read it alone.
+            id: if id.seen { id.value } else { id_only(text) },
+            message: match e.classify() {
+                serde_json::error::Category::Syntax | serde_json::error::Category::Eof => {
+                    format!("invalid JSON: {e}")
+                }
+                _ => format!("bad request: {e}"),
+            },
+        }),
     }
-    let req = Request::deserialize(Value::Object(map))
-        .map_err(|e| bad(id, format!("bad request: {e}")))?;
-    Ok((id, req))
+}
+
+/// The `id` of a line whose request is bad (error path only).
+fn id_only(text: &str) -> Option<u64> {
+    #[derive(Deserialize)]
+    struct IdOnly {
+        #[serde(default, deserialize_with = "de_id")]
+        id: Option<u64>,
+    }
+    serde_json::from_str::<IdOnly>(text).ok()?.id
+}
+
+#[derive(Default)]
+struct IdSlot {
+    seen: bool,
+    value: Option<u64>,
+}
+
+/// A deserializer that hands the request object to [`Request`]'s derived
+/// (internally tagged) impl with the `id` key taken out into an [`IdSlot`].
+struct Envelope<'s, D> {
+    inner: D,
+    id: &'s mut IdSlot,
+}
+
+impl<'de, D: Deserializer<'de>> Deserializer<'de> for Envelope<'_, D> {
+    type Error = D::Error;
+
+    fn deserialize_any<V: Visitor<'de>>(self, visitor: V) -> Result<V::Value, D::Error> {
+        self.inner.deserialize_any(EnvelopeVisitor {
+            inner: visitor,
+            id: self.id,
+        })
+    }
+
+    serde::forward_to_deserialize_any! {
+        bool i8 i16 i32 i64 i128 u8 u16 u32 u64 u128 f32 f64 char str string
+        bytes byte_buf option unit unit_struct newtype_struct seq tuple
+        tuple_struct map struct enum identifier ignored_any
+    }
+}
+
+struct EnvelopeVisitor<'s, V> {
+    inner: V,
+    id: &'s mut IdSlot,
+}
+
+impl<'de, V: Visitor<'de>> Visitor<'de> for EnvelopeVisitor<'_, V> {
+    type Value = V::Value;
+
+    fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
+        f.write_str("a JSON object (the request)")
+    }
+
+    fn visit_map<A: MapAccess<'de>>(self, map: A) -> Result<V::Value, A::Error> {
+        self.inner.visit_map(WithoutId { map, id: self.id })
+    }
+}
+
+/// The request's map minus its `id` entry.
+struct WithoutId<'s, A> {
+    map: A,
+    id: &'s mut IdSlot,
+}
+
+impl<'de, A: MapAccess<'de>> MapAccess<'de> for WithoutId<'_, A> {
+    type Error = A::Error;
+
+    fn next_key_seed<K: DeserializeSeed<'de>>(
+        &mut self,
+        seed: K,
+    ) -> Result<Option<K::Value>, A::Error> {
+        loop {
+            let Some(key) = self.map.next_key::<String>()? else {
+                return Ok(None);
+            };
+            if key != "id" {
+                return seed.deserialize(key.into_deserializer()).map(Some);
+            }
+            if self.id.seen {
+                return Err(de::Error::duplicate_field("id"));
+            }
+            self.id.seen = true;
+            self.id.value = self.map.next_value_seed(IdSeed)?;
+        }
+    }
+
+    fn next_value_seed<S: DeserializeSeed<'de>>(&mut self, seed: S) -> Result<S::Value, A::Error> {
+        self.map.next_value_seed(seed)
+    }
+}
+
+/// `id`: an unsigned integer or null, named in the error.
+struct IdSeed;
+
+impl<'de> DeserializeSeed<'de> for IdSeed {
+    type Value = Option<u64>;
+    fn deserialize<D: Deserializer<'de>>(self, d: D) -> Result<Option<u64>, D::Error> {
+        de_id(d)
+    }
+}
+
+fn de_id<'de, D: Deserializer<'de>>(d: D) -> Result<Option<u64>, D::Error> {
+    struct V;
+    impl<'de> Visitor<'de> for V {
+        type Value = Option<u64>;
+        fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
+            f.write_str("`id` as an unsigned integer or null")
+        }
+        fn visit_unit<E>(self) -> Result<Option<u64>, E> {
+            Ok(None)
+        }
+        fn visit_none<E>(self) -> Result<Option<u64>, E> {
+            Ok(None)
+        }
+        fn visit_u64<E>(self, v: u64) -> Result<Option<u64>, E> {
+            Ok(Some(v))
+        }
+    }
+    d.deserialize_any(V)
+}
+
+/// An optional number argument whose type error names it.
+struct NamedNumber(&'static str);
+
+impl<'de> Visitor<'de> for NamedNumber {
+    type Value = Option<f64>;
+    fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
+        write!(f, "`{}` as a number", self.0)
+    }
+    fn visit_unit<E>(self) -> Result<Option<f64>, E> {
+        Ok(None)
+    }
+    fn visit_none<E>(self) -> Result<Option<f64>, E> {
+        Ok(None)
+    }
+    fn visit_some<D: Deserializer<'de>>(self, d: D) -> Result<Option<f64>, D::Error> {
+        d.deserialize_any(self)
+    }
+    fn visit_f64<E>(self, v: f64) -> Result<Option<f64>, E> {
+        Ok(Some(v))
+    }
+    fn visit_u64<E>(self, v: u64) -> Result<Option<f64>, E> {
+        Ok(Some(v as f64))
+    }
+    fn visit_i64<E>(self, v: i64) -> Result<Option<f64>, E> {
+        Ok(Some(v as f64))
+    }
+}
+
+fn de_f_d<'de, D: Deserializer<'de>>(d: D) -> Result<Option<f64>, D::Error> {
+    d.deserialize_any(NamedNumber("f_d"))
+}
+
+fn de_d_pd<'de, D: Deserializer<'de>>(d: D) -> Result<Option<f64>, D::Error> {
+    d.deserialize_any(NamedNumber("d_pd"))
 }
 
 /// The `result` of commands that change state: they take effect at the next
@@ -275,8 +455,22 @@ pub fn read_line_bounded(
     buf: &mut Vec<u8>,
     max: usize,
 ) -> io::Result<LineRead> {
+    read_line_bounded_with(r, buf, max, |_| Ok(()))
+}
+
+/// [`read_line_bounded`] that calls `before_fill(started)` before every
+/// refill of `r` (`started`: the line has at least one byte), so the caller
+/// can set the socket's timeout to what is left of its deadlines or fail
+/// with `TimedOut`.
+pub fn read_line_bounded_with(
+    r: &mut impl BufRead,
+    buf: &mut Vec<u8>,
+    max: usize,
+    mut before_fill: impl FnMut(bool) -> io::Result<()>,
+) -> io::Result<LineRead> {
     buf.clear();
     loop {
+        before_fill(!buf.is_empty())?;
         let chunk = match r.fill_buf() {
             Ok(c) => c,
             Err(e) if e.kind() == io::ErrorKind::Interrupted => continue,
@@ -354,6 +548,34 @@ mod tests {
         assert_eq!(
             parse_request(br#"{"id":3,"cmd":"fly"}"#).unwrap_err().id,
             Some(3)
+        );
+        // The id is found also after the error and in any key order.
+        assert_eq!(
+            parse_request(br#"{"cmd":"fly","id":4}"#).unwrap_err().id,
+            Some(4)
+        );
+        assert_eq!(
+            parse_request(br#"{"f_d":1,"cmd":"grasp","id":5}"#).unwrap(),
+            (
+                Some(5),
+                Request::Grasp {
+                    f_d: Some(1.0),
+                    d_pd: None
+                }
+            )
+        );
+        assert!(kind_of(r#"{"cmd":"grasp","d_pd":"a"}"#).contains("`d_pd`"));
+        assert!(kind_of(r#"{"id":1,"id":2,"cmd":"ping"}"#).contains("duplicate field `id`"));
+        assert!(kind_of(r#"{"cmd":"ping"} x"#).contains("invalid JSON"));
+        assert_eq!(
+            parse_request(br#"{"id":null,"cmd":"grasp","f_d":null}"#).unwrap(),
+            (
+                None,
+                Request::Grasp {
+                    f_d: None,
+                    d_pd: None
+                }
+            )
         );
     }
 
