@@ -368,18 +368,39 @@ impl Default for SafetyConfig {
     }
 }
 
-/// Control API (Unix socket, JSON lines).
+/// Control API (Unix socket, JSON lines; `docs/api.md`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ApiConfig {
     /// Socket path.
     pub socket: PathBuf,
-    /// Socket file mode (octal in TOML: 0o660).
+    /// Socket file mode (octal in TOML: 0o660). Both sockets are created
+    /// with it atomically (never wider, whatever the umask).
     pub socket_mode: u32,
+    /// Group that owns both sockets (name or numeric gid); unset: the group
+    /// the socket is created with (the daemon's effective group, or the
+    /// directory's group if it is set-gid).
+    pub socket_group: Option<String>,
+    /// The e-stop socket (accepts only `{"cmd":"estop"}`); unset:
+    /// `<socket's stem>.estop.sock` beside `socket`.
+    pub estop_socket: Option<PathBuf>,
+    /// Users allowed to connect (names or numeric uids), checked with
+    /// SO_PEERCRED on every connection.
+    pub allowed_users: Vec<String>,
+    /// Groups whose members may connect (names or numeric gids; primary or
+    /// supplementary group of the peer process); unset: the socket's group.
+    pub allowed_groups: Option<Vec<String>>,
     /// Longest request line [bytes].
     pub max_request_bytes: usize,
     /// Most clients connected at once.
     pub max_clients: usize,
+    /// Most clients connected at once with the same uid (a value above
+    /// `max_clients` has no effect).
+    pub max_clients_per_uid: usize,
+    /// A request line must be complete within this long of its first byte [ms].
+    pub request_timeout_ms: u64,
+    /// A connection that completes no request for this long is dropped [ms].
+    pub idle_timeout_ms: u64,
 }
 
 impl Default for ApiConfig {
@@ -387,9 +408,35 @@ impl Default for ApiConfig {
         Self {
             socket: PathBuf::from("/run/proxgrip/proxgripd.sock"),
             socket_mode: 0o660,
+            socket_group: None,
+            estop_socket: None,
+            allowed_users: vec!["root".into()],
+            allowed_groups: None,
             max_request_bytes: 4096,
             max_clients: 16,
+            max_clients_per_uid: 8,
+            request_timeout_ms: 2000,
+            idle_timeout_ms: 60_000,
         }
+    }
+}
+
+impl ApiConfig {
+    /// The e-stop socket: `estop_socket`, else [`ApiConfig::estop_socket_beside`] `socket`.
+    pub fn estop_socket_path(&self) -> PathBuf {
+        self.estop_socket
+            .clone()
+            .unwrap_or_else(|| Self::estop_socket_beside(&self.socket))
+    }
+
+    /// The default e-stop socket for a main socket path:
+    /// `/run/proxgrip/proxgripd.sock` → `/run/proxgrip/proxgripd.estop.sock`.
+    pub fn estop_socket_beside(socket: &Path) -> PathBuf {
+        let stem = socket
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "proxgripd".into());
+        socket.with_file_name(format!("{stem}.estop.sock"))
     }
 }
 
@@ -716,6 +763,57 @@ impl Config {
         }
         if !(1..=1024).contains(&a.max_clients) {
             c.fail("api.max_clients", a.max_clients, "1 to 1024");
+        }
+        if !(1..=1024).contains(&a.max_clients_per_uid) {
+            c.fail(
+                "api.max_clients_per_uid",
+                a.max_clients_per_uid,
+                "1 to 1024",
+            );
+        }
+        if !(10..=60_000).contains(&a.request_timeout_ms) {
+            c.fail(
+                "api.request_timeout_ms",
+                a.request_timeout_ms,
+                "10 to 60000 ms",
+            );
+        }
+        if !(100..=86_400_000).contains(&a.idle_timeout_ms)
+            || a.idle_timeout_ms < a.request_timeout_ms
+        {
+            c.fail(
+                "api.idle_timeout_ms",
+                a.idle_timeout_ms,
+                "100 to 86400000 ms and at least api.request_timeout_ms",
+            );
+        }
+        if let Some(e) = &a.estop_socket {
+            if e.as_os_str().is_empty() || *e == a.socket {
+                c.fail(
+                    "api.estop_socket",
+                    format!("{:?}", e.display().to_string()),
+                    "a socket path other than api.socket",
+                );
+            }
+        }
+        if a.socket_group.as_deref() == Some("") {
+            c.fail("api.socket_group", "\"\"", "a group name or numeric gid");
+        }
+        if a.allowed_users.iter().any(String::is_empty) {
+            c.fail(
+                "api.allowed_users",
+                format!("{:?}", a.allowed_users),
+                "user names or numeric uids (no empty names)",
+            );
+        }
+        if let Some(g) = &a.allowed_groups {
+            if g.iter().any(String::is_empty) {
+                c.fail(
+                    "api.allowed_groups",
+                    format!("{g:?}"),
+                    "group names or numeric gids (no empty names)",
+                );
+            }
         }
         if !(16..=1 << 22).contains(&self.telemetry.ring_capacity) {
             c.fail(

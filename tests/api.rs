@@ -3,7 +3,7 @@
 //! background thread in virtual time; raw lines, the client and `proxgripctl`.
 
 use std::io::{BufRead, BufReader, Read, Write};
-use std::os::unix::fs::PermissionsExt;
+use std::os::unix::fs::{MetadataExt, PermissionsExt};
 use std::os::unix::net::UnixStream;
 use std::path::{Path, PathBuf};
 use std::process::Command as Proc;
@@ -640,4 +640,539 @@ fn ctl_talks_to_the_daemon() {
         err.contains(gone.to_str().unwrap()) && err.contains("proxgripd running"),
         "{err}"
     );
+}
+
+// ---- hardened socket (issue 9) ----
+
+#[path = "support/hostile.rs"]
+mod hostile;
+
+/// Records every call; `estop()` is the path the API must use for e-stops.
+struct Recorder {
+    estops: Mutex<Vec<Instant>>,
+    commands: Mutex<Vec<Command>>,
+    snapshot: Snapshot,
+}
+
+impl Recorder {
+    fn new() -> Arc<Self> {
+        Arc::new(Self {
+            estops: Mutex::new(Vec::new()),
+            commands: Mutex::new(Vec::new()),
+            snapshot: proxgrip::daemon::Core::new(&Config::default()).snapshot(),
+        })
+    }
+    fn estops(&self) -> Vec<Instant> {
+        self.estops.lock().unwrap().clone()
+    }
+}
+
+impl Backend for Recorder {
+    fn command(&self, cmd: Command) -> Result<(), BackendError> {
+        self.commands.lock().unwrap().push(cmd);
+        Ok(())
+    }
+    fn estop(&self) -> Result<(), BackendError> {
+        self.estops.lock().unwrap().push(Instant::now());
+        Ok(())
+    }
+    fn snapshot(&self) -> Snapshot {
+        self.snapshot
+    }
+    fn stats(&self) -> Value {
+        json!({"loop": {}})
+    }
+}
+
+/// A server on a fresh temp dir with a [`Recorder`] behind it.
+fn recorder_server(
+    tweak: impl FnOnce(&mut ApiConfig),
+    t: ApiTimeouts,
+) -> (TempDir, Arc<Recorder>, ApiServer) {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = ApiConfig {
+        socket: dir.path().join("run/proxgripd.sock"),
+        ..ApiConfig::default()
+    };
+    tweak(&mut cfg);
+    let rec = Recorder::new();
+    let mut s = ApiServer::bind_with(&cfg, Arc::clone(&rec) as _, t).unwrap();
+    s.serve().unwrap();
+    (dir, rec, s)
+}
+
+/// Log lines written through a subscriber installed for this thread (the
+/// server's threads inherit the subscriber current at bind).
+#[derive(Clone, Default)]
+struct Captured(Arc<Mutex<Vec<u8>>>);
+
+impl Captured {
+    fn install(&self) -> tracing::subscriber::DefaultGuard {
+        let me = self.clone();
+        let sub = tracing_subscriber::fmt()
+            .with_writer(move || me.clone())
+            .with_ansi(false)
+            .with_max_level(tracing::Level::DEBUG)
+            .finish();
+        tracing::subscriber::set_default(sub)
+    }
+    fn lines(&self) -> Vec<String> {
+        String::from_utf8_lossy(&self.0.lock().unwrap())
+            .lines()
+            .map(str::to_owned)
+            .collect()
+    }
+}
+
+impl Write for Captured {
+    fn write(&mut self, b: &[u8]) -> std::io::Result<usize> {
+        self.0.lock().unwrap().extend_from_slice(b);
+        Ok(b.len())
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        Ok(())
+    }
+}
+
+/// `key=value` of a log line, as a number.
+fn field(line: &str, key: &str) -> Option<u64> {
+    let at = line.find(&format!(" {key}="))? + key.len() + 2;
+    line[at..]
+        .split(|c: char| !c.is_ascii_digit())
+        .next()?
+        .parse()
+        .ok()
+}
+
+// Fails on the code before the peer check (no `allowed_users`; everyone
+// who can open the socket is served).
+#[test]
+fn peer_check_refuses_users_not_allowed() {
+    let not_us = (std::fs::metadata("/proc/self").unwrap().uid() + 4242).to_string();
+    let (_d, rec, s) = recorder_server(
+        |a| {
+            a.allowed_users = vec![not_us.clone()];
+            a.allowed_groups = Some(vec![]);
+        },
+        ApiTimeouts::default(),
+    );
+    for path in [s.path().to_path_buf(), s.estop_path().to_path_buf()] {
+        let mut raw = Raw::new(&path);
+        raw.send(b"{\"cmd\":\"estop\"}\n");
+        let r = raw.reply();
+        let (kind, msg) = err_of(&r);
+        assert_eq!(kind, ErrorKind::Forbidden, "{msg}");
+        assert!(
+            msg.contains("not allowed") && msg.contains("api.allowed_users"),
+            "{msg}"
+        );
+        assert!(raw.closed());
+    }
+    assert!(rec.estops().is_empty() && rec.commands.lock().unwrap().is_empty());
+    assert_eq!(s.stats().refused_forbidden, 2);
+    assert_eq!(s.clients(), 0);
+
+    // A group that is allowed names itself in the hint.
+    let (_d, _rec, s) = recorder_server(
+        |a| {
+            a.allowed_users = vec![];
+            a.allowed_groups = Some(vec!["4243".into()]);
+        },
+        ApiTimeouts::default(),
+    );
+    let r = Raw::new(s.path()).reply();
+    let (kind, msg) = err_of(&r);
+    assert_eq!(kind, ErrorKind::Forbidden);
+    assert!(msg.contains("join group `4243`"), "{msg}");
+
+    // The default allows root (the tests run as root) and the socket's group.
+    let (_d, _rec, s) = recorder_server(|_| {}, ApiTimeouts::default());
+    assert!(Raw::new(s.path()).ask(r#"{"cmd":"ping"}"#).ok);
+    assert_eq!(s.stats().refused_forbidden, 0);
+
+    // A user that does not exist is a bind error naming the key.
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = ApiConfig {
+        socket: dir.path().join("s.sock"),
+        allowed_users: vec!["no-such-user-proxgrip".into()],
+        ..ApiConfig::default()
+    };
+    let e = ApiServer::bind(&cfg, Recorder::new()).err().unwrap();
+    assert!(e.to_string().contains("api.allowed_users"), "{e}");
+    assert!(!cfg.socket.exists(), "a failed bind leaves no socket");
+}
+
+// Fails on the code before the peer check (no uid/pid in the lines).
+#[test]
+fn command_log_lines_carry_peer_uid_and_pid() {
+    let cap = Captured::default();
+    let _g = cap.install();
+    let (_d, _rec, s) = recorder_server(|_| {}, ApiTimeouts::default());
+    let mut raw = Raw::new(s.path());
+    assert!(raw.ask(r#"{"id":7,"cmd":"stop"}"#).ok);
+    assert!(raw.ask(r#"{"id":8,"cmd":"estop"}"#).ok);
+    s.shutdown();
+    let pid = std::process::id().to_string();
+    for cmd in ["stop", "estop"] {
+        let line = cap
+            .lines()
+            .into_iter()
+            .find(|l| l.contains("API command accepted") && l.contains(&format!("cmd=\"{cmd}\"")))
+            .unwrap_or_else(|| panic!("no log line for {cmd}: {:#?}", cap.lines()));
+        assert_eq!(field(&line, "uid"), Some(0), "{line}");
+        assert_eq!(
+            field(&line, "pid").map(|p| p.to_string()),
+            Some(pid.clone()),
+            "{line}"
+        );
+    }
+}
+
+/// inotify events (mask, name) under `dir` since `fd` was set up.
+fn inotify_events(fd: i32) -> Vec<(u32, String)> {
+    let mut buf = vec![0u8; 64 * 1024];
+    let mut out = Vec::new();
+    loop {
+        // SAFETY: `buf` is valid for writes of its length; `fd` is a
+        // non-blocking inotify descriptor owned by the caller.
+        let n = unsafe { libc::read(fd, buf.as_mut_ptr().cast(), buf.len()) };
+        if n <= 0 {
+            return out;
+        }
+        let mut at = 0;
+        while at < n as usize {
+            let head = 16; // wd, mask, cookie, len: 4 × u32
+            let mask = u32::from_ne_bytes(buf[at + 4..at + 8].try_into().unwrap());
+            let len = u32::from_ne_bytes(buf[at + 12..at + 16].try_into().unwrap()) as usize;
+            let name = String::from_utf8_lossy(&buf[at + head..at + head + len])
+                .trim_end_matches('\0')
+                .to_owned();
+            out.push((mask, name));
+            at += head + len;
+        }
+    }
+}
+
+// Fails on the code before (chmod after bind: an IN_ATTRIB on the socket's
+// name after it appeared, mode 0777 under umask 0 until then; directory 0777).
+#[test]
+fn sockets_appear_with_their_final_mode() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    std::fs::create_dir(&run).unwrap();
+    let cfg = ApiConfig {
+        socket: run.join("sub/api.sock"),
+        socket_mode: 0o640,
+        ..ApiConfig::default()
+    };
+    // The daemon creates the missing directory 0750; watch it from birth
+    // by watching its parent too.
+    std::fs::create_dir(run.join("sub")).unwrap();
+    // SAFETY: plain syscalls on descriptors and a NUL-terminated path we own.
+    let fd = unsafe { libc::inotify_init1(libc::IN_NONBLOCK | libc::IN_CLOEXEC) };
+    assert!(fd >= 0);
+    let sub = std::ffi::CString::new(run.join("sub").as_os_str().as_encoded_bytes()).unwrap();
+    // SAFETY: as above.
+    let wd = unsafe {
+        libc::inotify_add_watch(
+            fd,
+            sub.as_ptr(),
+            libc::IN_CREATE | libc::IN_ATTRIB | libc::IN_MOVED_TO,
+        )
+    };
+    assert!(wd >= 0);
+    // umask is process-wide: 0 makes any window with bind's default mode
+    // (0777 & !umask) world-writable, the worst case. Other tests here
+    // create files with explicit modes (tempfile: 0600/0700), so they are
+    // not affected; the old umask is restored below.
+    // SAFETY: umask only swaps the process's file-creation mask.
+    let old = unsafe { libc::umask(0) };
+    let s = ApiServer::bind(&cfg, Recorder::new());
+    // SAFETY: as above.
+    unsafe { libc::umask(old) };
+    let s = s.unwrap();
+    let events = inotify_events(fd);
+    // SAFETY: `fd` is ours and not used after this.
+    unsafe { libc::close(fd) };
+    for p in [s.path(), s.estop_path()] {
+        let m = std::fs::symlink_metadata(p).unwrap();
+        assert_eq!(m.permissions().mode() & 0o7777, 0o640, "{}", p.display());
+        let name = p.file_name().unwrap().to_str().unwrap();
+        assert!(
+            events
+                .iter()
+                .any(|(m, n)| n == name && m & libc::IN_CREATE != 0),
+            "{name} not created in place: {events:?}"
+        );
+        // Nothing changed the file's metadata after it appeared at its name.
+        assert!(
+            !events
+                .iter()
+                .any(|(m, n)| n == name && m & libc::IN_ATTRIB != 0),
+            "{name} changed after it appeared (chmod after bind?): {events:?}"
+        );
+    }
+    // No private staging directory is left behind.
+    let mut names: Vec<_> = std::fs::read_dir(run.join("sub"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .collect();
+    names.sort();
+    assert_eq!(names, ["api.estop.sock", "api.sock"]);
+    s.shutdown();
+
+    // A directory the daemon creates is 0750, whatever the umask.
+    let cfg = ApiConfig {
+        socket: run.join("new/deeper/api.sock"),
+        ..ApiConfig::default()
+    };
+    // SAFETY: as above.
+    let old = unsafe { libc::umask(0) };
+    let s = ApiServer::bind(&cfg, Recorder::new());
+    // SAFETY: as above.
+    unsafe { libc::umask(old) };
+    let mut s = s.unwrap();
+    s.serve().unwrap();
+    for d in ["new", "new/deeper"] {
+        let m = std::fs::metadata(run.join(d)).unwrap();
+        assert_eq!(m.permissions().mode() & 0o7777, 0o750, "{d}");
+    }
+    assert!(Raw::new(s.path()).ask(r#"{"cmd":"ping"}"#).ok);
+}
+
+// Fails on the code before (the deadline was per read: a byte every 100 ms
+// kept the connection for ever; blank lines reset the idle timer).
+#[test]
+fn trickling_client_is_dropped_at_the_request_deadline() {
+    let t = ApiTimeouts {
+        request: Duration::from_millis(300),
+        idle: Duration::from_millis(800),
+        ..ApiTimeouts::default()
+    };
+    let (_d, _rec, s) = recorder_server(|_| {}, t);
+    let mut raw = Raw::new(s.path());
+    raw.r
+        .get_ref()
+        .set_read_timeout(Some(Duration::from_millis(100)))
+        .unwrap();
+    let t0 = Instant::now();
+    let line = br#"{"cmd":"status"}"#;
+    let mut got = None;
+    for (i, b) in line.iter().cycle().enumerate().take(100) {
+        if raw.r.get_mut().write_all(&[*b]).is_err() {
+            break;
+        }
+        let mut l = String::new();
+        match raw.r.read_line(&mut l) {
+            Ok(n) if n > 0 => {
+                got = Some((i, serde_json::from_str::<Reply>(&l).unwrap()));
+                break;
+            }
+            Ok(_) => break,
+            Err(_) => {}
+        }
+    }
+    let elapsed = t0.elapsed();
+    let (_, r) = got.expect("no reply: the trickling client was never dropped");
+    let (kind, msg) = err_of(&r);
+    assert_eq!(kind, ErrorKind::BadRequest);
+    assert!(msg.contains("300 ms"), "{msg}");
+    assert!(raw.closed());
+    assert!(elapsed >= Duration::from_millis(300), "{elapsed:?}");
+    assert!(elapsed < Duration::from_secs(5), "{elapsed:?}");
+    assert_eq!(s.stats().request_timeouts, 1);
+
+    // Blank lines are not requests: the idle deadline still passes.
+    let mut raw = Raw::new(s.path());
+    let t0 = Instant::now();
+    let mut open = true;
+    while open && t0.elapsed() < Duration::from_secs(5) {
+        open = raw.r.get_mut().write_all(b"\n").is_ok();
+        std::thread::sleep(Duration::from_millis(50));
+        open &= s.stats().idle_timeouts == 0;
+    }
+    assert_eq!(
+        s.stats().idle_timeouts,
+        1,
+        "blank lines held the connection"
+    );
+    assert!(raw.closed());
+    // A real request resets the idle deadline.
+    let mut raw = Raw::new(s.path());
+    for _ in 0..4 {
+        std::thread::sleep(Duration::from_millis(400));
+        assert!(raw.ask(r#"{"cmd":"ping"}"#).ok);
+    }
+}
+
+// Fails on the code before (no per-uid bound).
+#[test]
+fn per_uid_bound_refuses_the_next_connection() {
+    let (_d, _rec, s) = recorder_server(|a| a.max_clients_per_uid = 2, ApiTimeouts::default());
+    let mut a = Raw::new(s.path());
+    let mut b = Raw::new(s.path());
+    assert!(a.ask(r#"{"cmd":"ping"}"#).ok);
+    assert!(b.ask(r#"{"cmd":"ping"}"#).ok);
+    let mut c = Raw::new(s.path());
+    let r = c.reply();
+    let (kind, msg) = err_of(&r);
+    assert_eq!(kind, ErrorKind::Busy);
+    assert!(
+        msg.contains("uid 0") && msg.contains("max 2 per user"),
+        "{msg}"
+    );
+    assert!(msg.contains("estop.sock"), "{msg}");
+    assert!(c.closed());
+    assert_eq!(s.stats().refused_per_uid, 1);
+    drop(b);
+    let end = Instant::now() + TIMEOUT;
+    while s.clients() > 1 {
+        assert!(Instant::now() < end);
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    assert!(Raw::new(s.path()).ask(r#"{"cmd":"ping"}"#).ok);
+}
+
+// Fails on the code before (one log line per bad request).
+#[test]
+fn bad_request_flood_logs_a_bounded_number_of_lines() {
+    let cap = Captured::default();
+    let _g = cap.install();
+    let (_d, _rec, s) = recorder_server(|_| {}, ApiTimeouts::default());
+    let t0 = Instant::now();
+    let mut raw = Raw::new(s.path());
+    for i in 0..1000 {
+        raw.send(b"not json\n");
+        assert_eq!(err_of(&raw.reply()).0, ErrorKind::BadRequest);
+        if i % 50 == 0 {
+            // Commands in between are all logged.
+            assert!(raw.ask(r#"{"cmd":"stop"}"#).ok);
+        }
+    }
+    let secs = t0.elapsed().as_secs();
+    assert_eq!(s.stats().bad_requests, 1000);
+    s.shutdown();
+    let lines = cap.lines();
+    let bad: Vec<&String> = lines
+        .iter()
+        .filter(|l| l.contains("API bad request"))
+        .collect();
+    assert!(!bad.is_empty(), "the first bad request is logged");
+    assert!(bad[0].contains("invalid JSON"), "{}", bad[0]);
+    assert_eq!(field(bad[0], "suppressed"), Some(0));
+    assert!(
+        bad.len() as u64 <= secs + 2,
+        "{} lines in {secs} s: {bad:#?}",
+        bad.len()
+    );
+    // Nothing is lost: lines + held-back counts + the last summary = 1000.
+    let held: u64 = bad.iter().map(|l| field(l, "suppressed").unwrap()).sum();
+    let last = lines
+        .iter()
+        .find(|l| l.contains("not logged individually"))
+        .map_or(0, |l| field(l, "bad_requests").unwrap());
+    assert_eq!(bad.len() as u64 + held + last, 1000, "{bad:#?}");
+    let stops = lines
+        .iter()
+        .filter(|l| l.contains("API command accepted") && l.contains("cmd=\"stop\""))
+        .count();
+    assert_eq!(stops, 20);
+}
+
+// Fails on the code before (estop went through `command`; no e-stop socket).
+#[test]
+fn estop_uses_backend_estop_on_both_sockets() {
+    let (_d, rec, s) = recorder_server(|_| {}, ApiTimeouts::default());
+    let r = Raw::new(s.path()).ask(r#"{"id":3,"cmd":"estop"}"#);
+    assert_eq!((r.ok, r.id), (true, Some(3)));
+    assert_eq!(rec.estops().len(), 1);
+    let r = Raw::new(s.estop_path()).ask(r#"{"id":4,"cmd":"estop"}"#);
+    assert_eq!((r.ok, r.id), (true, Some(4)));
+    assert_eq!(rec.estops().len(), 2);
+    assert!(
+        rec.commands.lock().unwrap().is_empty(),
+        "estop went through command()"
+    );
+    // The e-stop socket serves nothing else, one line per connection.
+    let mut raw = Raw::new(s.estop_path());
+    let r = raw.ask(r#"{"id":5,"cmd":"status"}"#);
+    let (kind, msg) = err_of(&r);
+    assert_eq!((kind, r.id), (ErrorKind::BadRequest, Some(5)));
+    assert!(msg.contains("only") && msg.contains("estop"), "{msg}");
+    assert!(raw.closed());
+    // A connection that sends nothing is closed after the e-stop deadline.
+    let mut idle = Raw::new(s.estop_path());
+    assert!(idle.closed());
+    assert_eq!(s.stats().estop_socket_dropped, 1);
+    assert_eq!(s.stats().estops, 2);
+}
+
+// Fails on the code before (no e-stop socket: with every slot held the
+// e-stop was refused `busy`).
+#[test]
+fn estop_gets_through_sixteen_hostile_clients() {
+    let t = ApiTimeouts {
+        // The worst case for the main socket: hostile clients keep their
+        // slots as long as the deadlines let them.
+        request: Duration::from_secs(30),
+        idle: Duration::from_secs(60),
+        ..ApiTimeouts::default()
+    };
+    let (_d, rec, s) = recorder_server(
+        |a| {
+            a.max_clients = 16;
+            a.max_clients_per_uid = 16;
+        },
+        t,
+    );
+    let mix = hostile::Mix::sixteen();
+    assert_eq!(mix.main_clients(), 16);
+    let h = hostile::Hostile::start(s.path(), s.estop_path(), mix);
+    let end = Instant::now() + TIMEOUT;
+    while s.clients() < 16 || h.counts().flood_lines.load(Ordering::Relaxed) < 1000 {
+        assert!(
+            Instant::now() < end,
+            "hostile clients did not take the slots"
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    // The main socket is full: a normal client is refused.
+    let r = Raw::new(s.path()).reply();
+    assert_eq!(err_of(&r).0, ErrorKind::Busy);
+
+    let t0 = Instant::now();
+    let via = ApiClient::estop(s.estop_path(), s.path(), TIMEOUT).unwrap();
+    let arrived = rec.estops();
+    assert_eq!(via, s.estop_path());
+    assert_eq!(arrived.len(), 1, "Backend::estop() was not reached");
+    assert!(arrived[0] >= t0);
+    // Generous: timing claims belong in a benchmark.
+    assert!(
+        arrived[0] - t0 < Duration::from_secs(1),
+        "{:?}",
+        arrived[0] - t0
+    );
+
+    // proxgripctl takes the same path.
+    let (code, out, err) = ctl(&["--socket", s.path().to_str().unwrap(), "estop"]);
+    assert_eq!(code, 0, "{err}");
+    assert!(out.contains("estop.sock"), "{out}");
+    assert_eq!(rec.estops().len(), 2);
+    assert_eq!(s.clients(), 16, "the hostile clients still hold every slot");
+    h.stop();
+    assert!(rec.commands.lock().unwrap().is_empty());
+}
+
+#[test]
+fn ctl_estop_falls_back_to_the_main_socket() {
+    let (_d, rec, s) = recorder_server(|_| {}, ApiTimeouts::default());
+    // The e-stop socket is gone (e.g. removed by hand): the main socket takes it.
+    std::fs::remove_file(s.estop_path()).unwrap();
+    let (code, out, err) = ctl(&["--socket", s.path().to_str().unwrap(), "estop"]);
+    assert_eq!(code, 0, "{err}");
+    assert!(
+        out.contains(&format!("via {}", s.path().display())),
+        "{out}"
+    );
+    assert_eq!(rec.estops().len(), 1);
 }

@@ -60,7 +60,8 @@ enum Cmd {
     Release,
     /// End the grasp and hold the fingers where they are.
     Stop,
-    /// Emergency stop (zero torque, latched until `clear`).
+    /// Emergency stop (zero torque, latched until `clear`), on the e-stop
+    /// socket first, then the main socket.
     Estop,
     /// Clear a latched fault.
     Clear,
@@ -169,6 +170,15 @@ fn socket_path(cli: &Cli) -> Result<PathBuf, Failure> {
     })
 }
 
+/// The e-stop socket: beside `--socket`, else `[api]` of `--config`, else the default.
+fn estop_socket_path(cli: &Cli) -> Result<PathBuf, Failure> {
+    Ok(match (&cli.socket, &cli.config) {
+        (Some(s), _) => ApiConfig::estop_socket_beside(s),
+        (None, Some(c)) => load_config(c)?.api.estop_socket_path(),
+        (None, None) => ApiConfig::default().estop_socket_path(),
+    })
+}
+
 fn connect(cli: &Cli) -> Result<ApiClient, Failure> {
     let path = socket_path(cli)?;
     Ok(ApiClient::connect(
@@ -225,7 +235,16 @@ fn run(cli: &Cli) -> Result<(), Failure> {
         }
         Cmd::Release => simple(Request::Release {}),
         Cmd::Stop => simple(Request::Stop {}),
-        Cmd::Estop => simple(Request::Estop {}),
+        Cmd::Estop => {
+            // The e-stop socket first: nothing on the main socket can block it.
+            let via = ApiClient::estop(
+                &estop_socket_path(cli)?,
+                &socket_path(cli)?,
+                Duration::from_secs_f64(cli.timeout),
+            )?;
+            println!("ok: estop accepted (via {})", via.display());
+            Ok(())
+        }
         Cmd::Clear => simple(Request::Clear {}),
         Cmd::SetGains { f_d, d_pd } => simple(Request::SetGains {
             f_d: *f_d,

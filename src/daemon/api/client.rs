@@ -13,6 +13,10 @@ use super::protocol::{read_line_bounded, ErrorKind, LineRead, Reply, Request};
 /// Longest reply line the client accepts [bytes].
 pub const MAX_REPLY_BYTES: usize = 1 << 20;
 
+/// How long [`ApiClient::estop`] gives the e-stop socket before it tries
+/// the main socket (the daemon answers there at once or not at all).
+pub const ESTOP_SOCKET_TIMEOUT: Duration = Duration::from_millis(500);
+
 /// Why a request did not produce a result.
 #[derive(Debug, thiserror::Error)]
 pub enum ClientError {
@@ -99,6 +103,33 @@ impl ApiClient {
     /// The socket path.
     pub fn path(&self) -> &Path {
         &self.path
+    }
+
+    /// Emergency stop: on the e-stop socket `estop_path` first (its own
+    /// thread in the daemon; hostile clients on the main socket cannot
+    /// block it), then, if that cannot be reached or does not answer
+    /// within [`ESTOP_SOCKET_TIMEOUT`], on the main socket `main_path`.
+    /// Returns the socket that accepted it. A `forbidden` refusal is final
+    /// (the main socket applies the same check).
+    pub fn estop(
+        estop_path: &Path,
+        main_path: &Path,
+        timeout: Duration,
+    ) -> Result<PathBuf, ClientError> {
+        let first = ApiClient::connect(estop_path, timeout.min(ESTOP_SOCKET_TIMEOUT))
+            .and_then(|mut c| c.request(&Request::Estop {}));
+        match first {
+            Ok(_) => return Ok(estop_path.to_path_buf()),
+            Err(
+                e @ ClientError::Refused {
+                    kind: ErrorKind::Forbidden,
+                    ..
+                },
+            ) => return Err(e),
+            Err(e) => tracing::debug!(error = %e, "e-stop socket failed; trying the main socket"),
+        }
+        ApiClient::connect(main_path, timeout)?.request(&Request::Estop {})?;
+        Ok(main_path.to_path_buf())
     }
 
     /// Sends `req` and returns its `result`; a refusal is [`ClientError::Refused`].

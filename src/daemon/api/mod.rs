@@ -14,13 +14,14 @@
 //! [`Snapshot`]: crate::daemon::Snapshot
 
 pub mod client;
+pub mod peer;
 pub mod protocol;
 pub mod server;
 pub mod view;
 
 pub use client::{ApiClient, ClientError};
 pub use protocol::{ErrorBody, ErrorKind, Reply, Request};
-pub use server::{ApiError, ApiServer, ApiTimeouts};
+pub use server::{ApiError, ApiServer, ApiStats, ApiTimeouts, LogLimiter};
 pub use view::StatusView;
 
 use crate::daemon::{Command, CommandError, Snapshot};
