@@ -1176,3 +1176,46 @@ fn ctl_estop_falls_back_to_the_main_socket() {
     );
     assert_eq!(rec.estops().len(), 1);
 }
+
+#[test]
+fn api_config_keys_are_checked_with_their_position() {
+    let dir = tempfile::tempdir().unwrap();
+    let good = dir.path().join("good.toml");
+    std::fs::write(
+        &good,
+        "[api]\nallowed_users = [\"root\", \"1000\"]\nallowed_groups = [\"proxgrip\"]\n\
+         socket_group = \"proxgrip\"\nmax_clients_per_uid = 4\nrequest_timeout_ms = 500\n\
+         idle_timeout_ms = 30000\nestop_socket = \"/run/proxgrip/e.sock\"\n",
+    )
+    .unwrap();
+    let (code, _, err) = ctl(&["check-config", good.to_str().unwrap()]);
+    assert_eq!(code, 0, "{err}");
+    let c = Config::from_file(&good).unwrap();
+    assert_eq!(c.api.estop_socket_path(), Path::new("/run/proxgrip/e.sock"));
+    assert_eq!(
+        Config::default().api.estop_socket_path(),
+        Path::new("/run/proxgrip/proxgripd.estop.sock")
+    );
+    for (body, key) in [
+        ("max_clients_per_uid = 0", "api.max_clients_per_uid"),
+        ("request_timeout_ms = 1", "api.request_timeout_ms"),
+        (
+            "idle_timeout_ms = 1000\nrequest_timeout_ms = 2000",
+            "api.idle_timeout_ms",
+        ),
+        (
+            "estop_socket = \"/run/proxgrip/proxgripd.sock\"",
+            "api.estop_socket",
+        ),
+        ("allowed_users = [\"\"]", "api.allowed_users"),
+    ] {
+        let f = dir.path().join("bad.toml");
+        std::fs::write(&f, format!("[api]\n{body}\n")).unwrap();
+        let (code, _, err) = ctl(&["check-config", f.to_str().unwrap()]);
+        assert_eq!(code, 2, "{body}");
+        assert!(
+            err.contains(key) && err.contains("bad.toml:"),
+            "{body}: {err}"
+        );
+    }
+}

@@ -12,8 +12,9 @@
 //! deadlines are wall-clock, not per read, so trickling bytes does not hold
 //! a slot); at most `api.max_clients` clients, `api.max_clients_per_uid` of
 //! one uid. Bad requests and refused connections are counted, logged once,
-//! then at most one line a second carrying the count of those not logged
-//! ([`LogLimiter`]); nothing else is rate-limited.
+//! then at most one line a second carrying the count of those not logged;
+//! command lines at most 20 a second after a burst of 50 ([`LogLimiter`]).
+//! Nothing outside the API is rate-limited.
 
 use std::collections::HashMap;
 use std::fs;
@@ -202,44 +203,63 @@ impl Counters {
     }
 }
 
-/// Lets one line of a kind through, then at most one per `interval`; each
-/// line carries how many were held back since the previous one. Used only
-/// for what a client can trigger at will (bad requests, refused
-/// connections), so a fault logged elsewhere is never held back.
+/// Rate limit for log lines a client can trigger at will (bad requests,
+/// refused connections, commands): a token bucket of `burst` lines refilled
+/// with one line per `interval`. Each line that gets through carries how
+/// many were held back since the previous one, so counts are never lost.
+/// Only the API's own lines go through it: a fault logged elsewhere is
+/// never held back, and a client flood cannot make journald's per-service
+/// rate limit drop the daemon's fault lines.
 #[derive(Debug)]
 pub struct LogLimiter {
+    burst: f64,
     interval: Duration,
-    state: Mutex<(Option<Instant>, u64)>,
+    state: Mutex<Bucket>,
+}
+
+#[derive(Debug)]
+struct Bucket {
+    tokens: f64,
+    at: Option<Instant>,
+    held: u64,
 }
 
 impl LogLimiter {
-    /// A limiter passing at most one line per `interval`.
-    pub fn new(interval: Duration) -> Self {
+    /// At most `burst` lines at once, then one per `interval`.
+    pub fn new(burst: u32, interval: Duration) -> Self {
+        let burst = f64::from(burst.max(1));
         Self {
+            burst,
             interval,
-            state: Mutex::new((None, 0)),
+            state: Mutex::new(Bucket {
+                tokens: burst,
+                at: None,
+                held: 0,
+            }),
         }
     }
 
     /// `Some(held back since the last line)` if this event is to be logged.
     pub fn admit(&self) -> Option<u64> {
         let now = Instant::now();
-        let mut s = self.state.lock().unwrap_or_else(|p| p.into_inner());
-        match s.0 {
-            Some(t) if now.duration_since(t) < self.interval => {
-                s.1 += 1;
-                None
-            }
-            _ => {
-                s.0 = Some(now);
-                Some(std::mem::take(&mut s.1))
-            }
+        let mut b = self.state.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some(at) = b.at {
+            let refill = now.duration_since(at).as_secs_f64() / self.interval.as_secs_f64();
+            b.tokens = (b.tokens + refill).min(self.burst);
+        }
+        b.at = Some(now);
+        if b.tokens >= 1.0 {
+            b.tokens -= 1.0;
+            Some(std::mem::take(&mut b.held))
+        } else {
+            b.held += 1;
+            None
         }
     }
 
     /// Events held back and not yet reported (for a last line at shutdown).
     pub fn take_pending(&self) -> u64 {
-        std::mem::take(&mut self.state.lock().unwrap_or_else(|p| p.into_inner()).1)
+        std::mem::take(&mut self.state.lock().unwrap_or_else(|p| p.into_inner()).held)
     }
 }
 
@@ -295,8 +315,12 @@ struct Shared {
     stop: AtomicBool,
     conns: Mutex<Conns>,
     counters: Counters,
+    /// Bad requests: the first, then one line a second.
     bad_log: LogLimiter,
+    /// Refused or timed-out connections: the first, then one line a second.
     conn_log: LogLimiter,
+    /// Commands (accepted or rejected): 50 at once, then 20 a second.
+    cmd_log: LogLimiter,
     /// The subscriber current at bind: the server's threads log through it
     /// (the global one in the daemon, a test's scoped one in tests).
     dispatch: tracing::Dispatch,
@@ -382,8 +406,9 @@ impl ApiServer {
                 stop: AtomicBool::new(false),
                 conns: Mutex::new(Conns::default()),
                 counters: Counters::default(),
-                bad_log: LogLimiter::new(Duration::from_secs(1)),
-                conn_log: LogLimiter::new(Duration::from_secs(1)),
+                bad_log: LogLimiter::new(1, Duration::from_secs(1)),
+                conn_log: LogLimiter::new(1, Duration::from_secs(1)),
+                cmd_log: LogLimiter::new(50, Duration::from_millis(50)),
                 dispatch: tracing::dispatcher::get_default(Clone::clone),
             }),
             closed: false,
@@ -477,11 +502,13 @@ impl ApiServer {
         let held = (
             self.shared.bad_log.take_pending(),
             self.shared.conn_log.take_pending(),
+            self.shared.cmd_log.take_pending(),
         );
-        if held != (0, 0) {
+        if held != (0, 0, 0) {
             info!(
                 bad_requests = held.0,
-                refused_connections = held.1,
+                connections = held.1,
+                commands = held.2,
                 "API: events not logged individually since the last line"
             );
         }
@@ -928,14 +955,23 @@ impl Shared {
         r: Result<(), BackendError>,
     ) -> Reply {
         let (uid, pid) = (peer.uid, peer.pid);
+        let log = self.cmd_log.admit();
         match r {
             Ok(()) => {
-                info!(conn, uid, pid, id, cmd, via, "API command accepted");
+                if let Some(suppressed) = log {
+                    info!(
+                        conn,
+                        uid, pid, id, cmd, via, suppressed, "API command accepted"
+                    );
+                }
                 Reply::ok(id, protocol::accepted())
             }
             Err(e) => {
                 let kind = ErrorKind::from(&e);
-                info!(conn, uid, pid, id, cmd, via, %kind, reason = %e, "API command rejected");
+                if let Some(suppressed) = log {
+                    info!(conn, uid, pid, id, cmd, via, %kind, reason = %e, suppressed,
+                        "API command rejected");
+                }
                 Reply::err(id, kind, e.to_string())
             }
         }
@@ -1133,5 +1169,28 @@ impl Shared {
             ),
             Err(b) => self.bad_request(conn, peer, &b),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn limiter_passes_the_first_then_one_per_interval_and_counts_the_rest() {
+        let l = LogLimiter::new(1, Duration::from_millis(200));
+        assert_eq!(l.admit(), Some(0));
+        for _ in 0..99 {
+            assert_eq!(l.admit(), None);
+        }
+        std::thread::sleep(Duration::from_millis(250));
+        assert_eq!(l.admit(), Some(99));
+        assert_eq!(l.admit(), None);
+        assert_eq!(l.take_pending(), 1);
+        assert_eq!(l.take_pending(), 0);
+
+        let l = LogLimiter::new(3, Duration::from_secs(60));
+        let passed = (0..10).filter(|_| l.admit().is_some()).count();
+        assert_eq!(passed, 3);
     }
 }
