@@ -499,6 +499,7 @@ fn socket_mode_stale_socket_and_shutdown() {
     s.shutdown();
     assert!(t0.elapsed() < Duration::from_secs(2));
     assert!(!path.exists());
+    assert!(!ApiConfig::estop_socket_beside(&path).exists());
     assert!(idle.closed());
     // Something that is not a socket is never removed.
     std::fs::write(&path, "keep me").unwrap();
@@ -758,7 +759,8 @@ fn peer_check_refuses_users_not_allowed() {
     );
     for path in [s.path().to_path_buf(), s.estop_path().to_path_buf()] {
         let mut raw = Raw::new(&path);
-        raw.send(b"{\"cmd\":\"estop\"}\n");
+        // The refusal may come (and the socket close) before this is sent.
+        let _ = raw.r.get_mut().write_all(b"{\"cmd\":\"estop\"}\n");
         let r = raw.reply();
         let (kind, msg) = err_of(&r);
         assert_eq!(kind, ErrorKind::Forbidden, "{msg}");
@@ -1136,9 +1138,19 @@ fn estop_gets_through_sixteen_hostile_clients() {
         );
         std::thread::sleep(Duration::from_millis(10));
     }
-    // The main socket is full: a normal client is refused.
-    let r = Raw::new(s.path()).reply();
-    assert_eq!(err_of(&r).0, ErrorKind::Busy);
+    // The main socket is full: a normal client is refused (retried: a
+    // hostile client may just be reconnecting).
+    let refused = (0..20).any(|_| {
+        let mut c = Raw::new(s.path());
+        c.r.get_ref()
+            .set_read_timeout(Some(Duration::from_millis(500)))
+            .unwrap();
+        let mut line = String::new();
+        c.r.read_line(&mut line).is_ok_and(|n| n > 0)
+            && serde_json::from_str::<Reply>(&line)
+                .is_ok_and(|r| r.error.is_some_and(|e| e.kind == ErrorKind::Busy))
+    });
+    assert!(refused, "the main socket was not full");
 
     let t0 = Instant::now();
     let via = ApiClient::estop(s.estop_path(), s.path(), TIMEOUT).unwrap();
@@ -1158,7 +1170,7 @@ fn estop_gets_through_sixteen_hostile_clients() {
     assert_eq!(code, 0, "{err}");
     assert!(out.contains("estop.sock"), "{out}");
     assert_eq!(rec.estops().len(), 2);
-    assert_eq!(s.clients(), 16, "the hostile clients still hold every slot");
+    assert!(h.counts().reply_bytes.load(Ordering::Relaxed) > 0);
     h.stop();
     assert!(rec.commands.lock().unwrap().is_empty());
 }

@@ -7,9 +7,15 @@
 //!
 //! - [`protocol`]: [`Request`], [`Reply`], [`ErrorKind`] and line framing.
 //! - [`view`]: [`StatusView`], the `status` result built from a [`Snapshot`].
-//! - [`server`]: [`ApiServer`] (bind, serve, shutdown).
+//! - [`server`]: [`ApiServer`] (bind, serve, shutdown): the main socket and
+//!   the e-stop socket, deadlines, per-uid bound, rate-limited logging.
+//! - [`peer`]: the SO_PEERCRED check ([`peer::PeerPolicy`]).
 //! - [`client`]: [`ApiClient`] (one request, one reply, with timeouts), used by
 //!   `proxgripctl`, the tests and the HIL suite.
+//!
+//! An `estop` request is handed to [`Backend::estop`] before anything else
+//! is done for it; on the e-stop socket that call runs on the socket's only
+//! thread, so an implementation must return at once (post, do not wait).
 //!
 //! [`Snapshot`]: crate::daemon::Snapshot
 

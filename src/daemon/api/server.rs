@@ -687,7 +687,9 @@ impl Shared {
             match stream {
                 Ok(s) => self.admit(s),
                 Err(e) => {
-                    warn!(error = %e, "API accept failed");
+                    if let Some(suppressed) = self.conn_log.admit() {
+                        warn!(error = %e, suppressed, "API accept failed");
+                    }
                     // E.g. EMFILE: do not spin while the condition lasts.
                     std::thread::sleep(Duration::from_millis(100));
                 }
@@ -1032,11 +1034,12 @@ impl Shared {
         let mut next_conn = 0u64;
         while !self.stop.load(Ordering::SeqCst) {
             let now = Instant::now();
-            let before = pending.len();
+            // Counted before the close, so a peer that sees EOF sees the count.
+            let expired = pending.iter().filter(|c| c.deadline <= now).count();
+            self.counters
+                .estop_socket_dropped
+                .fetch_add(expired as u64, Ordering::Relaxed);
             pending.retain(|c| c.deadline > now);
-            for _ in pending.len()..before {
-                bump(&self.counters.estop_socket_dropped);
-            }
             let pollfd = |fd| libc::pollfd {
                 fd,
                 events: libc::POLLIN,
@@ -1057,7 +1060,9 @@ impl Shared {
             if r < 0 {
                 let e = io::Error::last_os_error();
                 if e.kind() != io::ErrorKind::Interrupted {
-                    warn!(error = %e, "API e-stop socket: poll failed");
+                    if let Some(suppressed) = self.conn_log.admit() {
+                        warn!(error = %e, suppressed, "API e-stop socket: poll failed");
+                    }
                     std::thread::sleep(Duration::from_millis(10));
                 }
                 continue;
@@ -1082,7 +1087,10 @@ impl Shared {
                         Err(e) if e.kind() == io::ErrorKind::WouldBlock => break,
                         Err(e) if e.kind() == io::ErrorKind::Interrupted => continue,
                         Err(e) => {
-                            warn!(error = %e, "API e-stop socket: accept failed");
+                            if let Some(suppressed) = self.conn_log.admit() {
+                                warn!(error = %e, suppressed, "API e-stop socket: accept failed");
+                            }
+                            // E.g. EMFILE: the listener stays readable; do not spin.
                             std::thread::sleep(Duration::from_millis(10));
                             break;
                         }
@@ -1102,8 +1110,8 @@ impl Shared {
         }
         if pending.len() >= ESTOP_MAX_PENDING {
             // The oldest has had the longest to send its line.
-            pending.remove(0);
             bump(&self.counters.estop_socket_dropped);
+            pending.remove(0);
         }
         let mut c = EstopConn {
             id,
