@@ -7,6 +7,7 @@
 //! `cargo run --release --example estop_latency -- --cycles 200 --hostile 16`
 //! `... -- --iface vcan0` runs daemon and simulated gripper on SocketCAN.
 //!
+//! The hostile clients are `tests/support/hostile.rs` (the API tests' mix).
 //! The stamp is taken where the daemon's RT thread hands the frame to the
 //! transport (a wrapper around it), on CLOCK_MONOTONIC like the request's.
 
@@ -162,8 +163,23 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut server = ApiServer::bind(&cfg.api, backend)?;
     server.serve()?;
 
+    let estop_sock = server.estop_path().to_path_buf();
     let stop = Arc::new(AtomicBool::new(false));
-    let hostile = hostile::spawn(&sock, args.hostile, stop.clone());
+    // The mix (6 slow senders, 6 half-open, 4 flooders on the main
+    // socket, 4 squatters on the e-stop socket), scaled to --hostile.
+    let mix = if args.hostile == 0 {
+        None
+    } else {
+        let n = args.hostile;
+        Some(hostile::Mix {
+            slow: n * 6 / 16,
+            half_open: n * 6 / 16,
+            flooders: n - 2 * (n * 6 / 16),
+            estop_squatters: n / 4,
+            slow_interval: Duration::from_secs(1),
+        })
+    };
+    let hostile = mix.map(|m| hostile::Hostile::start(&sock, &estop_sock, m));
     let busy: Vec<_> = (0..args.busy)
         .map(|_| {
             let (ctl, stop) = (ctl.clone(), stop.clone());
@@ -201,7 +217,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         seen_at.store(0, Ordering::Release);
         let t0 = now_ns();
         armed_at.store(t0, Ordering::Release);
-        if let Err(e) = hostile::estop(&sock) {
+        if let Err(e) = send_estop(&estop_sock, &sock) {
             failures += 1;
             eprintln!("estop request failed: {e}");
         }
@@ -237,7 +253,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     for t in busy {
         let _ = t.join();
     }
-    hostile::join(hostile);
+    if let Some(h) = hostile {
+        h.stop();
+    }
     server.shutdown();
     let down = daemon.shutdown()?;
     gripper.handle.request_stop();
@@ -286,63 +304,12 @@ fn tempfile_dir() -> std::io::Result<std::path::PathBuf> {
     Ok(d)
 }
 
-/// Hostile clients and the e-stop request (replaced by the shared generator
-/// once it lands).
-mod hostile {
-    use proxgrip::daemon::api::{ApiClient, Request};
-    use std::io::Write;
-    use std::os::unix::net::UnixStream;
-    use std::path::Path;
-    use std::sync::atomic::{AtomicBool, Ordering};
-    use std::sync::Arc;
-    use std::thread::JoinHandle;
-    use std::time::Duration;
+#[path = "../tests/support/hostile.rs"]
+mod hostile;
 
-    pub fn spawn(sock: &Path, n: usize, stop: Arc<AtomicBool>) -> Vec<JoinHandle<()>> {
-        (0..n)
-            .map(|i| {
-                let (sock, stop) = (sock.to_path_buf(), stop.clone());
-                std::thread::spawn(move || {
-                    let Ok(mut s) = UnixStream::connect(&sock) else {
-                        return;
-                    };
-                    match i % 3 {
-                        // Slow sender: one byte a second.
-                        0 => {
-                            while !stop.load(Ordering::Relaxed) {
-                                let _ = s.write_all(b"{");
-                                std::thread::sleep(Duration::from_millis(200));
-                            }
-                        }
-                        // Half-open: connect and say nothing.
-                        1 => {
-                            while !stop.load(Ordering::Relaxed) {
-                                std::thread::sleep(Duration::from_millis(50));
-                            }
-                        }
-                        // Flooder: pipelined status requests and garbage.
-                        _ => {
-                            let _ = s.set_write_timeout(Some(Duration::from_millis(50)));
-                            while !stop.load(Ordering::Relaxed) {
-                                let _ = s.write_all(b"{\"cmd\":\"status\"}\nnot json\n");
-                            }
-                        }
-                    }
-                })
-            })
-            .collect()
-    }
-
-    pub fn join(v: Vec<JoinHandle<()>>) {
-        for t in v {
-            let _ = t.join();
-        }
-    }
-
-    pub fn estop(sock: &Path) -> Result<(), String> {
-        let mut c = ApiClient::connect(sock, Duration::from_secs(1)).map_err(|e| e.to_string())?;
-        c.request(&Request::Estop {})
-            .map(|_| ())
-            .map_err(|e| e.to_string())
-    }
+/// What `proxgripctl estop` does: the e-stop socket first, then the main socket.
+fn send_estop(estop: &std::path::Path, main: &std::path::Path) -> Result<(), String> {
+    proxgrip::daemon::api::ApiClient::estop(estop, main, Duration::from_secs(1))
+        .map(|_| ())
+        .map_err(|e| e.to_string())
 }

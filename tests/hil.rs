@@ -20,6 +20,9 @@ mod support;
 #[path = "hil/scenarios.rs"]
 mod scenarios;
 
+#[path = "support/hostile.rs"]
+mod hostile;
+
 use proxgrip::can::candump::decode_log;
 use proxgrip::can::socket::monotonic_now_ns;
 use proxgrip::config::Config;
@@ -540,4 +543,70 @@ fn hil_restart_after_estop_starts_latched() {
     wait_idle(&env, &bus, monotonic_now_ns(), "after clear");
     assert!(!latch.exists(), "clear removes the latch file");
     assert!(d2.alive());
+}
+
+/// Issue 9: `proxgripctl estop` reaches the drives with 16 hostile clients
+/// holding the main socket's slots (slow senders, half-open, flooders) and
+/// squatters on the e-stop socket (before: refused `busy`).
+#[test]
+fn hil_estop_gets_through_hostile_clients() {
+    let Some(env) = env("hil_estop_gets_through_hostile_clients") else {
+        return;
+    };
+    let (cfg_path, cfg) = env.config("");
+    let (mut d, _sim, bus) = pair(&env, &cfg_path, &cfg, &[]);
+    let Some(mut api) = api_or_pending(&env, &cfg, "e-stop with hostile clients") else {
+        return;
+    };
+    grasp_to_holding(&env, &bus, &mut api, "grasp");
+    let h = hostile::Hostile::start(
+        &cfg.api.socket,
+        &cfg.api.estop_socket_path(),
+        hostile::Mix::sixteen(),
+    );
+    std::thread::sleep(env.patient(Duration::from_millis(500)));
+    let mut lat_ms = Vec::new();
+    for round in 0..3 {
+        let t0 = monotonic_now_ns();
+        let o = Command::new(env!("CARGO_BIN_EXE_proxgripctl"))
+            .arg("--socket")
+            .arg(&cfg.api.socket)
+            .arg("estop")
+            .output()
+            .expect("proxgripctl estop");
+        assert!(
+            o.status.success(),
+            "round {round}: proxgripctl estop: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        let first = wait_for(env.patient(Duration::from_secs(2)), || {
+            bus.commands(t0)
+                .iter()
+                .find(|(_, _, c)| zero_torque(c))
+                .map(|(t, _, _)| *t)
+        })
+        .unwrap_or_else(|| panic!("round {round}: no zero-torque frame\n{}", d.tail()));
+        lat_ms.push((first - t0) as f64 * 1e-6);
+        bus.wait_status(t0, env.patient(Duration::from_secs(2)), |_, f| f == 9)
+            .expect("estop on the bus");
+        // clear through the hostile load too (a fresh connection may be
+        // refused while all slots are held: retry within the patience).
+        wait_for(env.patient(Duration::from_secs(10)), || {
+            api.command(Cmd::Clear).ok()
+        })
+        .unwrap_or_else(|| panic!("round {round}: clear never got a slot"));
+        wait_idle(&env, &bus, monotonic_now_ns(), "after clear");
+    }
+    let dropped = h
+        .counts()
+        .dropped
+        .load(std::sync::atomic::Ordering::Relaxed);
+    h.stop();
+    note(
+        env.test,
+        &format!(
+            "proxgripctl estop (process start included) → first zero-torque frame: {lat_ms:.1?} ms; hostile connections dropped by the daemon: {dropped}"
+        ),
+    );
+    assert!(d.alive());
 }
