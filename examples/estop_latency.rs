@@ -12,7 +12,7 @@
 //! transport (a wrapper around it), on CLOCK_MONOTONIC like the request's.
 
 use clap::Parser;
-use proxgrip::can::codec::MotorCommand;
+use proxgrip::can::codec::{DriveMode, MotorCommand};
 use proxgrip::can::{
     ringbus, CanTransport, Codec, Frame, Message, MessageKind, Rx, SocketCanTransport,
     TransportError, TransportStats,
@@ -65,12 +65,14 @@ impl<T: CanTransport> CanTransport for Tap<T> {
         let r = self.inner.try_send(frame);
         if self.armed_at.load(Ordering::Acquire) != 0 && self.seen_at.load(Ordering::Acquire) == 0 {
             if let Ok(d) = self.codec.decode(frame) {
+                // The e-stop's frame: Disabled, not an enable-low tick of the
+                // watchdog handshake.
                 if let Message::MotorCommand(
                     _,
                     MotorCommand {
                         enable: false,
                         force,
-                        ..
+                        mode: DriveMode::Disabled,
                     },
                 ) = d.message
                 {

@@ -798,6 +798,16 @@ impl Config {
             f.drive_enable_timeout_ms,
             Positive,
         );
+        if f.drive_enable_timeout_ms.is_finite()
+            && self.can.command_watchdog_ms.is_finite()
+            && f.drive_enable_timeout_ms < self.can.command_watchdog_ms
+        {
+            c.fail(
+                "safety.drive_enable_timeout_ms",
+                f.drive_enable_timeout_ms,
+                "at least can.command_watchdog_ms (a drive needs some periods to report Enabled)",
+            );
+        }
         c.num("safety.min_object_width", f.min_object_width, Positive);
         let cw = self.can.command_watchdog_ms;
         for (key, v) in [
@@ -1056,6 +1066,11 @@ mod tests {
             ),
             (
                 "[safety]\ndrive_enable_timeout_ms = -1.0\n",
+                "safety.drive_enable_timeout_ms",
+                2,
+            ),
+            (
+                "[safety]\ndrive_enable_timeout_ms = 0.5\n",
                 "safety.drive_enable_timeout_ms",
                 2,
             ),

@@ -674,3 +674,24 @@ fn a_tiny_measured_width_cannot_start_a_grasp() {
     let mut l = ready(&cfg);
     l.command(grasp()).unwrap();
 }
+
+/// Review finding: `clear` ended the start policy "disabled", so a restart
+/// after an e-stop with that policy applied hold force at the clear.
+#[test]
+fn start_policy_disabled_outlives_a_clear() {
+    use proxgrip::config::StartPolicy;
+    let mut cfg = Config::default();
+    cfg.safety.start_policy = StartPolicy::Disabled;
+    let mut l = InLoop::new(&cfg);
+    let mut mon = Monitor::new(&l, &cfg);
+    l.core.restore_estop(l.now_ns());
+    l.run_until(300, |_, _| false);
+    l.command(Command::ClearFault).unwrap();
+    mon.commands();
+    l.run_until(50, |_, _| false);
+    let cmds = mon.commands();
+    assert!(cmds.iter().all(|(_, c)| is_zero_torque(c)), "{cmds:?}");
+    l.command(Command::Stop).unwrap();
+    l.run_until(5, |_, _| false);
+    assert!(mon.commands().iter().all(|(_, c)| c.enable));
+}

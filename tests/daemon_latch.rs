@@ -104,8 +104,8 @@ fn an_estop_survives_a_restart_until_clear() {
     stop(daemon, sim);
 }
 
-/// The e-stop does not queue behind other clients' commands: four threads
-/// keep the command path busy while it is posted.
+/// The e-stop does not wait for the command path: four threads keep it busy
+/// (one request in flight at a time, behind its mutex) while it is posted.
 #[test]
 fn estop_gets_through_a_busy_command_path() {
     let dir = tempfile::tempdir().unwrap();
@@ -137,4 +137,42 @@ fn estop_gets_through_a_busy_command_path() {
         t.join().unwrap();
     }
     stop(daemon, sim);
+}
+
+/// Review finding: the client was told `ok` before anything was persisted
+/// (housekeeping wrote the file up to a few ms later, or never if the loop
+/// hung). Now the file exists when `estop()` returns.
+#[test]
+fn the_latch_file_exists_when_the_estop_is_acknowledged() {
+    let dir = tempfile::tempdir().unwrap();
+    let latch = dir.path().join("estop.latch");
+    let (daemon, sim) = start(&cfg(), &latch);
+    daemon
+        .control()
+        .estop(Duration::from_secs(2))
+        .expect("e-stop");
+    assert!(latch.exists(), "persisted before the answer");
+    stop(daemon, sim);
+    assert!(latch.exists(), "still latched after the stop");
+}
+
+/// Review finding: an e-stop (here SIGUSR1's flag) taken during the orderly
+/// stop published no record, and housekeeping stopped with the loop, so the
+/// restart forgot it.
+#[test]
+fn an_estop_during_the_orderly_stop_is_persisted() {
+    let dir = tempfile::tempdir().unwrap();
+    let latch = dir.path().join("estop.latch");
+    let (daemon, sim) = start(&cfg(), &latch);
+    daemon.request_stop();
+    daemon
+        .control()
+        .estop_line()
+        .signal_flag()
+        .store(true, std::sync::atomic::Ordering::Release);
+    stop(daemon, sim);
+    assert!(
+        latch.exists(),
+        "the e-stop taken while stopping was persisted"
+    );
 }

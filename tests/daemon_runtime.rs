@@ -212,3 +212,43 @@ fn the_estop_line_is_taken_at_the_top_of_the_next_tick() {
     r.step();
     assert!(r.task.core().causes().contains(FaultCode::EStop));
 }
+
+/// Review finding: a `clear` queued in the tick that took an e-stop undid it
+/// (the line was read before the queue): no zero-torque frame was ever sent.
+#[test]
+fn a_clear_in_the_same_tick_cannot_undo_an_estop() {
+    let cfg = Config::default();
+    let mut r = Rig::new(&cfg);
+    r.run(100);
+    r.commands();
+    r.ends.command(Command::ClearFault);
+    let seq = r.task.estop_line().post();
+    r.step();
+    assert!(r.task.estop_line().taken(seq));
+    assert!(r.task.core().causes().contains(FaultCode::EStop));
+    let cmds = r.commands();
+    assert!(!cmds.is_empty() && cmds.iter().all(zero_torque), "{cmds:?}");
+}
+
+/// Review finding: the loop compared the deadline with its wake time, so a
+/// request the client had given up on could still run after a preemption.
+/// A request its client abandoned is never executed.
+#[test]
+fn an_abandoned_request_is_never_executed() {
+    let cfg = Config::default();
+    let mut r = Rig::new(&cfg);
+    r.run(100);
+    r.ends.command(Command::Grasp {
+        f_d: None,
+        d_pd: None,
+    });
+    assert!(r.ends.abandon(), "not yet claimed");
+    r.step();
+    assert_eq!(r.ends.replies(), [Err(None)]);
+    assert_eq!(r.task.core().counters().grasps, 0);
+    // Claimed first: the client can no longer abandon it.
+    r.ends.command(Command::Stop);
+    r.step();
+    assert!(!r.ends.abandon());
+    assert_eq!(r.ends.replies(), [Ok(())]);
+}

@@ -111,6 +111,7 @@ fn sim_grasp(cli: &Cli, cfg: &Config) -> Result<bool, Box<dyn std::error::Error>
         capture: true,
         notify: false,
         latch_file: None,
+        estop_signal: None,
     };
     let daemon = Daemon::start(cfg, daemon_end, opts)?;
     if !daemon.wait_ready(Duration::from_secs(2)) {
@@ -264,21 +265,52 @@ fn plot(
     )
 }
 
+/// Where a latched e-stop is persisted: `safety.latch_file`; else the unit's
+/// state directory (`StateDirectory=`, survives restarts and reboots); else
+/// beside the API socket; without the API and neither, nowhere.
+fn latch_file(cli: &Cli, cfg: &Config) -> Option<PathBuf> {
+    if let Some(p) = &cfg.safety.latch_file {
+        return Some(p.clone());
+    }
+    let state = std::env::var_os("STATE_DIRECTORY")
+        .and_then(|v| {
+            v.to_str()
+                .and_then(|s| s.split(':').next())
+                .map(PathBuf::from)
+        })
+        .filter(|p| !p.as_os_str().is_empty());
+    if let Some(dir) = state {
+        return Some(dir.join("estop.latch"));
+    }
+    (!cli.no_api).then(|| cfg.latch_path())
+}
+
 fn serve(cli: &Cli, cfg: &Config) -> Result<(), Box<dyn std::error::Error>> {
+    // Handlers first, before anything can move a finger: a signal during
+    // start-up must not take the default action (exit without a safe stop).
     let stop = Arc::new(AtomicBool::new(false));
-    signal_hook::flag::register(signal_hook::consts::SIGTERM, stop.clone())?;
-    signal_hook::flag::register(signal_hook::consts::SIGINT, stop.clone())?;
+    for sig in [
+        signal_hook::consts::SIGTERM,
+        signal_hook::consts::SIGINT,
+        signal_hook::consts::SIGHUP,
+    ] {
+        signal_hook::flag::register(sig, stop.clone())?;
+    }
+    // SIGUSR1 is a local e-stop trigger (`systemctl kill -s USR1 proxgripd@can0`):
+    // the handler only sets the flag the loop reads every tick.
+    let estop_signal = Arc::new(AtomicBool::new(false));
+    signal_hook::flag::register(signal_hook::consts::SIGUSR1, estop_signal.clone())?;
+    // SIGUSR2 means nothing here: never the default action (exit).
+    signal_hook::flag::register(
+        signal_hook::consts::SIGUSR2,
+        Arc::new(AtomicBool::new(false)),
+    )?;
     let opts = StartOptions {
         telemetry_csv: cli.telemetry.clone(),
         capture: false,
         notify: true,
-        // Beside the API socket (its directory exists once the server binds)
-        // unless configured; without the API only where configured.
-        latch_file: if cli.no_api {
-            cfg.safety.latch_file.clone()
-        } else {
-            Some(cfg.latch_path())
-        },
+        latch_file: latch_file(cli, cfg),
+        estop_signal: Some(estop_signal),
     };
     let mut sim = None;
     let daemon = if cli.sim {
@@ -296,12 +328,6 @@ fn serve(cli: &Cli, cfg: &Config) -> Result<(), Box<dyn std::error::Error>> {
         tracing::info!(iface = %cfg.can.interface, base_id = cfg.can.base_id, "CAN open");
         Daemon::start(cfg, t, opts)?
     };
-    // SIGUSR1 is a local e-stop trigger (`systemctl kill -s USR1 proxgripd@can0`):
-    // the handler only sets the flag the loop reads at the top of each tick.
-    signal_hook::flag::register(
-        signal_hook::consts::SIGUSR1,
-        daemon.control().estop_line().signal_flag(),
-    )?;
     let server = if cli.no_api {
         None
     } else {
@@ -315,10 +341,11 @@ fn serve(cli: &Cli, cfg: &Config) -> Result<(), Box<dyn std::error::Error>> {
         std::thread::sleep(Duration::from_millis(50));
     }
     let running = daemon.is_running();
+    // The drives first (safe stop), then the API (it joins client threads).
+    let down = daemon.shutdown()?;
     if let Some(s) = server {
         s.shutdown();
     }
-    let down = daemon.shutdown()?;
     if let Some(s) = sim {
         s.handle.request_stop();
         let _ = s.handle.join();

@@ -447,7 +447,7 @@ impl Core {
     /// runtime sends them for a few periods before the loop ends, so the
     /// drives stop at once instead of holding the last force until their
     /// watchdog trips.
-    pub fn safe_stop(&mut self, now_ns: u64) -> TxFrames {
+    pub fn safe_stop(&mut self, now_ns: u64) -> (TxFrames, Record) {
         self.ctrl.stop();
         let mut out = TxFrames::default();
         for f in Finger::ALL {
@@ -462,7 +462,12 @@ impl Core {
             self.encode(now_ns, TX_CMD[f.index()], &m, &mut out);
         }
         self.last_enable = [false; 2];
-        out
+        self.last.t_ns = now_ns;
+        self.last.state = self.state as u8;
+        self.last.fault = self.reported_code();
+        self.last.causes = self.causes.bits();
+        self.last.u = [0.0; 2];
+        (out, self.last)
     }
 
     /// All four input streams have arrived at least once.
@@ -651,7 +656,17 @@ impl Core {
                 // drive does not come back within it.
                 let saved = self.ready_since_ns;
                 self.ready_since_ns = saved.map(|_| now_ns);
-                self.enable_pending_since = [None; 2];
+                // A drive commanded enabled in the hold-open safe state keeps
+                // its Enabled timer: a drive still not enabling blocks the
+                // clear. With zero force nothing was commanded on; the timer
+                // starts with the enable that follows the clear (the fault
+                // re-latches after the timeout if the drive still cannot enable).
+                let saved_pending = self.enable_pending_since;
+                if self.safety.safe_state != SafeState::HoldOpen
+                    || self.causes.contains(FaultCode::EStop)
+                {
+                    self.enable_pending_since = [None; 2];
+                }
                 // Refused while any cause is present (E2E errors count until
                 // their window expires); the causes that are gone leave the
                 // set, so `status` shows what still blocks. An e-stop is a
@@ -660,6 +675,7 @@ impl Core {
                 let present = self.detect(now_ns);
                 if let Some(p) = present.first {
                     self.ready_since_ns = saved;
+                    self.enable_pending_since = saved_pending;
                     let estop = self.causes.contains(FaultCode::EStop);
                     self.causes = self.causes.intersection(present.set);
                     if estop {
@@ -675,7 +691,8 @@ impl Core {
                 self.e2e_window_errors = 0;
                 self.fault = None;
                 self.causes = FaultSet::EMPTY;
-                self.limp = false; // the grace restarted above
+                // The start policy "disabled" outlives a clear: the drives
+                // stay at zero torque until a motion command.
                 self.state = DaemonState::Idle;
                 self.hold_target = self.positions().unwrap_or(self.x_open);
                 Ok(())
@@ -957,9 +974,13 @@ impl Core {
             self.last_enable[j] = enable;
             // Enabled-bit supervision: only while enable is held (the
             // watchdog handshake alternates it and has its own grace).
-            let reports_enabled = self.feedback[j].is_some_and(|fb| fb.msg.status.enabled);
+            // A drive reporting its watchdog trip is covered by the trip's own
+            // grace and handshake (also while faulted, where it is not re-armed).
+            let status = self.feedback[j].map(|fb| fb.msg.status);
+            let reports_enabled = status.is_some_and(|st| st.enabled);
+            let reports_trip = status.is_some_and(|st| st.watchdog_tripped);
             self.enable_pending_since[j] = match (
-                enable && !tripped && !reports_enabled,
+                enable && !reports_trip && !reports_enabled,
                 self.enable_pending_since[j],
             ) {
                 (false, _) => None,

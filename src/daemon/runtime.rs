@@ -89,6 +89,9 @@ struct Request {
     deadline_ns: u64,
 }
 
+/// Marks a request the loop has claimed in [`RtTask`]'s `claim` word.
+const TAKEN: u64 = 1 << 63;
+
 /// Why the loop did not execute a request.
 #[derive(Debug, Clone, Copy)]
 enum Refusal {
@@ -130,6 +133,21 @@ impl EStopLine {
     pub fn signal_flag(&self) -> Arc<AtomicBool> {
         self.signal.clone()
     }
+
+    /// A line whose signal flag is `signal` (registered before the loop
+    /// exists, so a signal during start-up is not lost).
+    pub fn with_signal(signal: Arc<AtomicBool>) -> Self {
+        Self {
+            signal,
+            ..Self::default()
+        }
+    }
+
+    /// Whether a post or a signal waits for the loop.
+    pub fn pending(&self) -> bool {
+        self.signal.load(Ordering::Acquire)
+            || self.requested.load(Ordering::Acquire) != self.taken.load(Ordering::Acquire)
+    }
 }
 
 /// What the loop publishes besides the core's snapshot.
@@ -159,21 +177,19 @@ pub struct RtTask<T: CanTransport> {
     estop_seen: u64,
     /// Safe-stop periods sent so far once `stop` was seen.
     stopping: u32,
+    /// The one request in flight: its `seq` while the client waits, `seq |
+    /// TAKEN` once the loop claimed it, 0 after the client gave up.
+    claim: Arc<AtomicU64>,
 }
 
 impl<T: CanTransport> RtTask<T> {
     /// One period at loop time `now_ns`.
     pub fn tick(&mut self, tick: u64, now_ns: u64) -> LoopControl {
-        // E-stop first: before the bus, the queue or anything else.
-        let posted = self.estop.requested.load(Ordering::Acquire);
-        let signalled = self.estop.signal.swap(false, Ordering::AcqRel);
-        if posted != self.estop_seen || signalled {
-            let _ = self.core.handle_command(now_ns, Command::EStop);
-            self.estop_seen = posted;
-            self.estop.taken.store(posted, Ordering::Release);
-        }
         if self.stopping > 0 || self.stop.load(Ordering::Relaxed) {
-            return self.safe_stop_tick(now_ns);
+            let taken = self.take_estop(now_ns);
+            let c = self.safe_stop_tick(now_ns);
+            self.ack_estop(taken);
+            return c;
         }
         let budget = if self.core.ready() {
             MAX_RX_PER_TICK
@@ -193,8 +209,22 @@ impl<T: CanTransport> RtTask<T> {
         }
         self.core.handle_bus_state(self.transport.bus_state());
         while let Ok(req) = self.cmd_rx.pop() {
-            let result = if now_ns > req.deadline_ns {
-                // The client was told "timeout" or gave up: never act on it late.
+            // Executed only if the client still waits for it: the claim
+            // (a compare-exchange against the client's abandon) decides, so
+            // a request the client was told "timeout" never runs late, also
+            // when this thread was preempted past the deadline.
+            let claimed = self
+                .claim
+                .compare_exchange(
+                    req.seq,
+                    req.seq | TAKEN,
+                    Ordering::AcqRel,
+                    Ordering::Acquire,
+                )
+                .is_ok();
+            // The deadline against loop time (sans-IO: virtual in tests); a
+            // preemption past it is covered by the claim.
+            let result = if !claimed || now_ns > req.deadline_ns {
                 self.core.note_expired();
                 Err(Refusal::Expired)
             } else {
@@ -207,6 +237,10 @@ impl<T: CanTransport> RtTask<T> {
                 result,
             });
         }
+        // The e-stop line after the queue and right before the tick that
+        // produces the frames: a `clear` queued in the same tick can never
+        // undo it, and the latency is the same (frames only leave below).
+        let taken = self.take_estop(now_ns);
         let (frames, rec) = self.core.tick(now_ns);
         for f in frames.iter() {
             // Backpressure and bus-off are counted by the transport; never retry here.
@@ -215,6 +249,7 @@ impl<T: CanTransport> RtTask<T> {
         if self.telem_tx.push(rec).is_err() {
             self.telem_dropped.fetch_add(1, Ordering::Relaxed);
         }
+        self.ack_estop(taken);
         if tick.is_multiple_of(SNAPSHOT_EVERY) {
             let _ = self.snap_tx.push(LiveSnapshot {
                 core: self.core.snapshot(),
@@ -225,12 +260,36 @@ impl<T: CanTransport> RtTask<T> {
         LoopControl::Continue
     }
 
+    /// Latches an e-stop posted on the line (API) or signalled (SIGUSR1);
+    /// returns the post to acknowledge once this tick's record is published
+    /// (so housekeeping never sees "taken" without the record that shows it).
+    fn take_estop(&mut self, now_ns: u64) -> Option<u64> {
+        let posted = self.estop.requested.load(Ordering::Acquire);
+        let signalled = self.estop.signal.swap(false, Ordering::AcqRel);
+        if posted != self.estop_seen || signalled {
+            let _ = self.core.handle_command(now_ns, Command::EStop);
+            self.estop_seen = posted;
+            return Some(posted);
+        }
+        None
+    }
+
+    fn ack_estop(&self, taken: Option<u64>) {
+        if let Some(seq) = taken {
+            self.estop.taken.store(seq, Ordering::Release);
+        }
+    }
+
     /// An orderly stop: zero-torque, disabled commands for
-    /// [`SAFE_STOP_TICKS`] periods, then the loop ends.
+    /// [`SAFE_STOP_TICKS`] periods, then the loop ends. Each period still
+    /// publishes a record, so an e-stop taken now reaches the latch file.
     fn safe_stop_tick(&mut self, now_ns: u64) -> LoopControl {
-        let frames = self.core.safe_stop(now_ns);
+        let (frames, rec) = self.core.safe_stop(now_ns);
         for f in frames.iter() {
             let _ = self.transport.try_send(f);
+        }
+        if self.telem_tx.push(rec).is_err() {
+            self.telem_dropped.fetch_add(1, Ordering::Relaxed);
         }
         self.stopping += 1;
         if self.stopping >= SAFE_STOP_TICKS {
@@ -262,6 +321,7 @@ struct Outer {
     reply_rx: Consumer<Reply>,
     telem_rx: Consumer<Record>,
     snap_rx: Consumer<LiveSnapshot>,
+    claim: Arc<AtomicU64>,
 }
 
 /// Builds an [`RtTask`] and the other ends of its rings.
@@ -275,6 +335,7 @@ fn task<T: CanTransport>(
     let (telem_tx, telem_rx) = RingBuffer::new(cfg.telemetry.ring_capacity);
     let (snap_tx, snap_rx) = RingBuffer::new(SNAPSHOT_RING);
     let dropped = Arc::new(AtomicU64::new(0));
+    let claim = Arc::new(AtomicU64::new(0));
     (
         RtTask {
             core: Core::new(cfg),
@@ -289,12 +350,14 @@ fn task<T: CanTransport>(
             estop: Arc::new(EStopLine::default()),
             estop_seen: 0,
             stopping: 0,
+            claim: claim.clone(),
         },
         Outer {
             cmd_tx,
             reply_rx,
             telem_rx,
             snap_rx,
+            claim,
         },
         dropped,
     )
@@ -313,6 +376,8 @@ pub fn test_task<T: CanTransport>(cfg: &Config, transport: T) -> (RtTask<T>, Tes
             snap_rx: o.snap_rx,
             reply_rx: o.reply_rx,
             stop,
+            claim: o.claim,
+            seq: 0,
         },
     )
 }
@@ -324,6 +389,8 @@ pub struct TestEnds {
     telem_rx: Consumer<Record>,
     snap_rx: Consumer<LiveSnapshot>,
     stop: Arc<AtomicBool>,
+    claim: Arc<AtomicU64>,
+    seq: u64,
 }
 
 impl TestEnds {
@@ -334,11 +401,21 @@ impl TestEnds {
 
     /// Queues a command the loop must take by loop time `deadline_ns`.
     pub fn command_until(&mut self, cmd: Command, deadline_ns: u64) {
+        self.seq += 1;
+        self.claim.store(self.seq, Ordering::Release);
         let _ = self.cmd_tx.push(Request {
-            seq: 0,
+            seq: self.seq,
             cmd,
             deadline_ns,
         });
+    }
+
+    /// Gives up on the last command, as a client whose wait timed out does;
+    /// false if the loop had already claimed it.
+    pub fn abandon(&mut self) -> bool {
+        self.claim
+            .compare_exchange(self.seq, 0, Ordering::AcqRel, Ordering::Acquire)
+            .is_ok()
     }
 
     /// The verdicts of the commands answered so far, in order (`Err(None)`:
@@ -384,6 +461,7 @@ impl TestEnds {
 /// How API threads reach the loop.
 pub struct ControlHandle {
     link: Mutex<(Producer<Request>, Consumer<Reply>, u64)>,
+    claim: Arc<AtomicU64>,
     latest: Mutex<Option<LiveSnapshot>>,
     initial: Snapshot,
     applied: rt::RtApplied,
@@ -392,6 +470,7 @@ pub struct ControlHandle {
     stopping: Arc<AtomicBool>,
     started: Instant,
     estop: Arc<EStopLine>,
+    latch: Option<Arc<LatchFile>>,
     period: Duration,
 }
 
@@ -404,18 +483,19 @@ impl ControlHandle {
     /// once that has passed ([`SubmitError::Expired`]), so a command the
     /// client was told timed out is never executed later.
     pub fn submit(&self, cmd: Command, timeout: Duration) -> Result<(), SubmitError> {
-        if self.stopping.load(Ordering::Relaxed) {
-            return Err(SubmitError::ShuttingDown);
-        }
         if cmd == Command::EStop {
             return self.estop(timeout);
+        }
+        if self.stopping.load(Ordering::Relaxed) {
+            return Err(SubmitError::ShuttingDown);
         }
         let t0 = Instant::now();
         let deadline_ns = rt::clock::now_ns().saturating_add(timeout.as_nanos() as u64);
         let mut g = self.link.lock().unwrap_or_else(|p| p.into_inner());
         let (tx, rx, seq) = &mut *g;
-        *seq += 1;
+        *seq = (*seq + 1) & !TAKEN;
         let want = *seq;
+        self.claim.store(want, Ordering::Release);
         if tx
             .push(Request {
                 seq: want,
@@ -424,23 +504,40 @@ impl ControlHandle {
             })
             .is_err()
         {
+            self.claim.store(0, Ordering::Release);
             return Err(SubmitError::Timeout(timeout));
         }
+        let verdict = |r: Reply| {
+            r.result.map_err(|e| match e {
+                Refusal::Rejected(c) => SubmitError::Rejected(c),
+                Refusal::Expired => SubmitError::Expired,
+            })
+        };
         // Past the deadline the loop refuses the request and says so within a
         // tick; wait that long too, so the verdict is known when it can be.
         let wait = timeout + 3 * self.period;
+        let mut abandoned = false;
         loop {
             while let Ok(r) = rx.pop() {
                 if r.seq == want {
-                    return r.result.map_err(|e| match e {
-                        Refusal::Rejected(c) => SubmitError::Rejected(c),
-                        Refusal::Expired => SubmitError::Expired,
-                    });
+                    return verdict(r);
                 }
-                // A reply to an earlier request that timed out: drop it.
+                // A reply to an earlier request that was abandoned: drop it.
             }
-            if t0.elapsed() > wait {
-                // The loop is stalled; it will refuse the request when it runs.
+            if !abandoned && t0.elapsed() > wait {
+                // Give up, unless the loop has claimed it this very moment:
+                // then it runs now and its reply follows within the tick.
+                if self
+                    .claim
+                    .compare_exchange(want, 0, Ordering::AcqRel, Ordering::Acquire)
+                    .is_ok()
+                {
+                    return Err(SubmitError::Timeout(timeout));
+                }
+                abandoned = true;
+            }
+            if abandoned && t0.elapsed() > wait + Duration::from_secs(1) {
+                // Claimed but no reply: the loop stalled inside the tick.
                 return Err(SubmitError::Timeout(timeout));
             }
             std::thread::sleep(Duration::from_micros(200));
@@ -452,6 +549,11 @@ impl ControlHandle {
     /// leaves the request posted: the loop acts on it when it next runs.
     pub fn estop(&self, timeout: Duration) -> Result<(), SubmitError> {
         let seq = self.estop.post();
+        // Persisted before the answer: an acknowledged e-stop survives a hung
+        // loop (watchdog restart) or a crash right after.
+        if let Some(l) = &self.latch {
+            l.ensure("requested through the API");
+        }
         let t0 = Instant::now();
         while !self.estop.taken(seq) {
             if t0.elapsed() > timeout {
@@ -562,6 +664,10 @@ pub struct StartOptions {
     /// the clear that ends it); a file present at start latches the e-stop
     /// before the first tick. None: not persisted.
     pub latch_file: Option<PathBuf>,
+    /// The e-stop signal flag, registered with the signal handler before the
+    /// daemon starts (`signal_hook::flag::register(SIGUSR1, …)`); a signal
+    /// that came before the loop existed latches on its first tick.
+    pub estop_signal: Option<Arc<AtomicBool>>,
 }
 
 /// Header of the telemetry CSV.
@@ -595,61 +701,102 @@ struct Housekeeping {
     notify: bool,
     heartbeat: rt::runner::Heartbeat,
     latest: Arc<ControlHandle>,
+    /// Set after the loop has ended: a final drain, then the thread ends.
     stop: Arc<AtomicBool>,
-    latch: Option<LatchFile>,
+    latch: Option<Arc<LatchFile>>,
+    estop: Arc<EStopLine>,
 }
 
-/// The persisted e-stop latch, kept in step with the telemetry's causes.
-struct LatchFile {
+/// The persisted e-stop latch. Created by the API thread before it answers
+/// an e-stop (so an `ok` is persisted even if the loop hangs or the process
+/// dies right after), and kept in step with the loop by housekeeping: created
+/// when a record shows an e-stop (SIGUSR1, or a post whose write failed) or a
+/// post is pending; removed only when the loop shows none and no post is
+/// pending. A failed write is retried every second, logged once per second.
+#[derive(Debug)]
+pub struct LatchFile {
     path: PathBuf,
-    /// What the file says now (present = latched).
-    present: bool,
+    last_error_log: Mutex<Option<Instant>>,
 }
 
 impl LatchFile {
     fn new(path: PathBuf) -> Self {
-        let present = path.exists();
-        Self { path, present }
+        Self {
+            path,
+            last_error_log: Mutex::new(None),
+        }
     }
 
-    /// Makes the file match `latched`; logs a failure once per change.
-    fn sync(&mut self, latched: bool, t_s: f64) {
-        if latched == self.present {
-            return;
+    /// The file's path.
+    pub fn path(&self) -> &std::path::Path {
+        &self.path
+    }
+
+    /// Whether the file exists now.
+    pub fn present(&self) -> bool {
+        self.path.exists()
+    }
+
+    /// Creates the file (fsync'ed, with its directory) unless it exists.
+    fn ensure(&self, why: &str) -> bool {
+        if self.present() {
+            return true;
         }
-        let r = if latched {
-            write_latch(&self.path, t_s)
-        } else {
-            match std::fs::remove_file(&self.path) {
-                Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(e),
-                _ => Ok(()),
-            }
-        };
-        match r {
+        match write_latch(&self.path, why) {
             Ok(()) => {
-                tracing::info!(file = %self.path.display(), latched, "e-stop latch file updated")
+                tracing::info!(file = %self.path.display(), why, "e-stop latch file written");
+                true
             }
-            Err(e) => tracing::error!(file = %self.path.display(), latched, error = %e,
-                "cannot update the e-stop latch file: a restart will not remember this e-stop"),
+            Err(e) => {
+                self.log_error(&e, "cannot write the e-stop latch file: a restart would not remember this e-stop (retrying)");
+                false
+            }
         }
-        // Not retried every 5 ms: one error line per change, not a flood.
-        self.present = latched;
+    }
+
+    /// Removes the file if it exists.
+    fn remove(&self) {
+        match std::fs::remove_file(&self.path) {
+            Ok(()) => {
+                tracing::info!(file = %self.path.display(), "e-stop latch file removed (cleared)")
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            Err(e) => self.log_error(
+                &e,
+                "cannot remove the e-stop latch file: a restart would start latched",
+            ),
+        }
+    }
+
+    fn log_error(&self, e: &std::io::Error, msg: &'static str) {
+        let mut last = self
+            .last_error_log
+            .lock()
+            .unwrap_or_else(|p| p.into_inner());
+        if last.is_none_or(|t| t.elapsed() >= Duration::from_secs(1)) {
+            *last = Some(Instant::now());
+            tracing::error!(file = %self.path.display(), error = %e, "{msg}");
+        }
     }
 }
 
-fn write_latch(path: &std::path::Path, t_s: f64) -> std::io::Result<()> {
+fn write_latch(path: &std::path::Path, why: &str) -> std::io::Result<()> {
     let mut f = File::create(path)?;
-    writeln!(
-        f,
-        "e-stop latched at loop time {t_s:.3} s; `proxgripctl clear` ends it"
-    )?;
-    f.sync_all()
+    writeln!(f, "e-stop latched ({why}); `proxgripctl clear` ends it")?;
+    f.sync_all()?;
+    // The directory entry too, so the file survives a power cut right after.
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        File::open(dir)?.sync_all()?;
+    }
+    Ok(())
 }
 
 impl Housekeeping {
     fn run(mut self) -> HousekeepingReport {
         let mut rep = HousekeepingReport::default();
-        let mut last = (u8::MAX, u8::MAX);
+        let mut last = (u8::MAX, u8::MAX, u32::MAX);
+        let mut latched = None;
+        let mut last_latch_try = None::<Instant>;
         let mut ready_sent = false;
         let mut last_bus = None;
         let mut beat = (self.heartbeat.ticks(), Instant::now());
@@ -661,15 +808,13 @@ impl Housekeeping {
         };
         let mut last_watchdog = Instant::now();
         loop {
-            let stopping = self.stop.load(Ordering::Relaxed);
+            let stopping = self.stop.load(Ordering::Acquire);
+            let mut newest_causes = None;
             while let Ok(r) = self.telem_rx.pop() {
-                if let Some(l) = &mut self.latch {
-                    let estop = FaultSet::from_bits(r.causes).contains(FaultCode::EStop);
-                    l.sync(estop, r.t_ns as f64 * 1e-9);
-                }
-                if (r.state, r.fault) != last {
+                newest_causes = Some(r.causes);
+                if (r.state, r.fault, r.causes) != last {
                     log_change(last, &r);
-                    last = (r.state, r.fault);
+                    last = (r.state, r.fault, r.causes);
                     if self.notify {
                         let text = status_text(&r);
                         let _ = sd_notify::notify(false, &[sd_notify::NotifyState::Status(&text)]);
@@ -682,6 +827,28 @@ impl Housekeeping {
                 }
                 if self.capture {
                     rep.captured.push(r);
+                }
+            }
+            if let Some(c) = newest_causes {
+                latched = Some(FaultSet::from_bits(c).contains(FaultCode::EStop));
+            }
+            if let (Some(l), Some(loop_latched)) = (&self.latch, latched) {
+                let pending = self.estop.pending();
+                if loop_latched || pending {
+                    // Retried at most once a second while it fails.
+                    if !l.present()
+                        && last_latch_try.is_none_or(|t| t.elapsed() >= Duration::from_secs(1))
+                    {
+                        last_latch_try = Some(Instant::now());
+                        let why = if pending {
+                            "requested"
+                        } else {
+                            "latched by the loop"
+                        };
+                        l.ensure(why);
+                    }
+                } else if l.present() {
+                    l.remove();
                 }
             }
             let mut newest = None;
@@ -742,7 +909,18 @@ fn state_name_u8(s: u8) -> &'static str {
     crate::can::codec::DaemonState::from_raw(s).map_or("unknown", state_name)
 }
 
-fn log_change(prev: (u8, u8), r: &Record) {
+fn log_change(prev: (u8, u8, u32), r: &Record) {
+    let (was, now) = (FaultSet::from_bits(prev.2), FaultSet::from_bits(r.causes));
+    if prev.2 != u32::MAX {
+        for c in now.iter().filter(|c| !was.contains(*c)) {
+            tracing::error!(
+                cause = c.name(),
+                code = c.code(),
+                t_s = r.t_ns as f64 * 1e-9,
+                "fault cause latched"
+            );
+        }
+    }
     if r.fault != prev.1 && r.fault != 0 {
         tracing::error!(
             fault = fault_name(r.fault),
@@ -764,10 +942,11 @@ fn log_change(prev: (u8, u8), r: &Record) {
 
 /// A running daemon: the RT loop, housekeeping, and the control handle.
 pub struct Daemon {
-    loop_handle: LoopHandle,
-    housekeeping: JoinHandle<HousekeepingReport>,
+    loop_handle: Option<LoopHandle>,
+    housekeeping: Option<JoinHandle<HousekeepingReport>>,
     control: Arc<ControlHandle>,
     stop: Arc<AtomicBool>,
+    hk_stop: Arc<AtomicBool>,
 }
 
 /// What [`Daemon::shutdown`] returns.
@@ -804,18 +983,23 @@ impl Daemon {
         };
         let stop = Arc::new(AtomicBool::new(false));
         let (mut task, outer, dropped) = task(cfg, transport, stop.clone());
-        let latch = opts.latch_file.clone().map(LatchFile::new);
-        if let Some(l) = latch.as_ref().filter(|l| l.present) {
-            tracing::warn!(file = %l.path.display(),
+        if let Some(flag) = &opts.estop_signal {
+            task.estop = Arc::new(EStopLine::with_signal(flag.clone()));
+        }
+        let latch = opts.latch_file.clone().map(|p| Arc::new(LatchFile::new(p)));
+        if let Some(l) = latch.as_ref().filter(|l| l.present()) {
+            tracing::warn!(file = %l.path().display(),
                 "an e-stop was latched before this start: starting latched at zero torque until `clear`");
             task.core.restore_estop(0);
         }
         let estop = task.estop_line();
+        let hk_stop = Arc::new(AtomicBool::new(false));
         let mut rtc = cfg.rt;
         rtc.period_ns = (cfg.control.period * 1e9).round() as u64;
         let loop_handle = rt::spawn(&rtc, move |t| task.tick(t.tick, t.wake_ns))?;
         let control = Arc::new(ControlHandle {
             link: Mutex::new((outer.cmd_tx, outer.reply_rx, 0)),
+            claim: outer.claim,
             latest: Mutex::new(None),
             initial: Core::new(cfg).snapshot(),
             applied: loop_handle.applied(),
@@ -823,7 +1007,8 @@ impl Daemon {
             telem_dropped: dropped,
             stopping: stop.clone(),
             started: Instant::now(),
-            estop,
+            estop: estop.clone(),
+            latch: latch.clone(),
             period: Duration::from_nanos(rtc.period_ns),
         });
         let hk = Housekeeping {
@@ -834,8 +1019,9 @@ impl Daemon {
             notify: opts.notify,
             heartbeat: loop_handle.heartbeat(),
             latest: control.clone(),
-            stop: stop.clone(),
+            stop: hk_stop.clone(),
             latch,
+            estop,
         };
         let housekeeping = std::thread::Builder::new()
             .name("proxgrip-hk".into())
@@ -849,10 +1035,11 @@ impl Daemon {
             "real-time loop running"
         );
         Ok(Daemon {
-            loop_handle,
-            housekeeping,
+            loop_handle: Some(loop_handle),
+            housekeeping: Some(housekeeping),
             control,
             stop,
+            hk_stop,
         })
     }
 
@@ -863,7 +1050,13 @@ impl Daemon {
 
     /// Whether the loop thread is still running.
     pub fn is_running(&self) -> bool {
-        !self.loop_handle.is_finished()
+        self.loop_handle.as_ref().is_some_and(|h| !h.is_finished())
+    }
+
+    /// Asks the loop to stop: it sends the safe-stop frames for
+    /// [`SAFE_STOP_TICKS`] periods and ends. Returns at once.
+    pub fn request_stop(&self) {
+        self.stop.store(true, Ordering::Relaxed);
     }
 
     /// Waits until the core reports ready, or `timeout`.
@@ -878,16 +1071,43 @@ impl Daemon {
         false
     }
 
-    /// Stops the loop (drives see no more commands: their watchdogs zero the
-    /// torque) and the housekeeping thread; returns the final figures.
-    pub fn shutdown(self) -> Result<Shutdown, RuntimeError> {
-        self.stop.store(true, Ordering::Relaxed);
-        let report = self.loop_handle.join()?;
-        let housekeeping = self.housekeeping.join().unwrap_or_default();
+    /// Stops the loop (after [`SAFE_STOP_TICKS`] periods of zero-torque
+    /// commands), then the housekeeping thread after a final drain; returns
+    /// the final figures.
+    pub fn shutdown(mut self) -> Result<Shutdown, RuntimeError> {
+        let (report, housekeeping) = self.stop_threads();
         Ok(Shutdown {
-            loop_stats: report.stats,
-            housekeeping,
+            loop_stats: report?.stats,
+            housekeeping: housekeeping.unwrap_or_default(),
             last: self.control.snapshot(),
         })
+    }
+
+    fn stop_threads(
+        &mut self,
+    ) -> (
+        Result<rt::runner::LoopReport, RtError>,
+        Option<HousekeepingReport>,
+    ) {
+        self.stop.store(true, Ordering::Relaxed);
+        let report = match self.loop_handle.take() {
+            Some(h) => h.join(),
+            None => Err(RtError::Panicked),
+        };
+        // Housekeeping ends after the loop: it sees the last records (an
+        // e-stop taken during the safe stop reaches the latch file).
+        self.hk_stop.store(true, Ordering::Release);
+        let hk = self.housekeeping.take().and_then(|h| h.join().ok());
+        (report, hk)
+    }
+}
+
+impl Drop for Daemon {
+    /// An error path that never calls [`Daemon::shutdown`] still gets the
+    /// safe stop: zero-torque commands before the loop ends.
+    fn drop(&mut self) {
+        if self.loop_handle.is_some() {
+            let _ = self.stop_threads();
+        }
     }
 }
