@@ -772,6 +772,38 @@ fn peer_check_refuses_users_not_allowed() {
     }
     assert!(rec.estops().is_empty() && rec.commands.lock().unwrap().is_empty());
     assert_eq!(s.stats().refused_forbidden, 2);
+    // The client reports the refusal whether it arrives before or after its
+    // request is written (the daemon closes without reading).
+    for _ in 0..20 {
+        let e = ApiClient::connect(s.path(), TIMEOUT)
+            .unwrap()
+            .request(&Request::Status {})
+            .unwrap_err();
+        assert!(
+            matches!(
+                e,
+                ClientError::Refused {
+                    kind: ErrorKind::Forbidden,
+                    ..
+                }
+            ),
+            "{e}"
+        );
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    let e = ApiClient::estop(s.estop_path(), s.path(), TIMEOUT).unwrap_err();
+    assert!(
+        matches!(
+            e,
+            ClientError::Refused {
+                kind: ErrorKind::Forbidden,
+                ..
+            }
+        ),
+        "{e}"
+    );
+    let before = s.stats().refused_forbidden;
+    assert_eq!(before, 23);
     assert_eq!(s.clients(), 0);
 
     // A group that is allowed names itself in the hint.

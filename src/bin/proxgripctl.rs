@@ -143,6 +143,11 @@ impl From<ClientError> for Failure {
 }
 
 fn main() -> ExitCode {
+    // `proxgripctl status | head` should end quietly when the reader goes
+    // away, as other CLI tools do, not panic in println! on EPIPE.
+    // SAFETY: called before any other thread exists; SIG_DFL is a valid
+    // disposition for SIGPIPE.
+    unsafe { libc::signal(libc::SIGPIPE, libc::SIG_DFL) };
     let cli = Cli::parse();
     match run(&cli) {
         Ok(()) => ExitCode::SUCCESS,

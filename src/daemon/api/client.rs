@@ -152,7 +152,14 @@ impl ApiClient {
         self.next_id += 1;
         let mut line = req.to_line(Some(id));
         line.push('\n');
-        self.send_raw(line.as_bytes())?;
+        if let Err(e) = self.send_raw(line.as_bytes()) {
+            // A refusal on connect (`busy`, `forbidden`) may have closed the
+            // socket before our request: its reply is still there to read.
+            return match self.read_reply() {
+                Ok(r) if !r.ok => Ok(r),
+                _ => Err(e),
+            };
+        }
         let reply = self.read_reply()?;
         match reply.id {
             Some(got) if got != id => Err(self.bad(format!("id {got}, expected {id}"))),
