@@ -638,8 +638,11 @@ impl super::api::Backend for ControlHandle {
     }
 
     fn estop(&self) -> Result<(), super::api::BackendError> {
+        // Runs on the e-stop socket's only thread: a short wait for the
+        // loop's confirmation (normally one period). On timeout the e-stop
+        // stays posted and persisted; the loop takes it when it runs.
         // Not refused while shutting down: the stop is zero torque anyway.
-        Ok(ControlHandle::estop(self, Duration::from_millis(500))?)
+        Ok(ControlHandle::estop(self, Duration::from_millis(50))?)
     }
 
     fn snapshot(&self) -> Snapshot {
