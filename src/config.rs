@@ -126,9 +126,12 @@ impl Default for ImpactReductionConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct DeformationConfig {
-    /// M_a,A [kg] (eq. 10).
+    /// M_a,A (eq. 10). The paper prints "kg"; with K_i in N/m and f_pd in N
+    /// (eq. 6: N·s × 1/s), eq. 10 is dimensionally right with M_a,A in
+    /// N·s²/(N/m) = m·s² (numerically the paper's 1).
     pub m_aa: f64,
-    /// D_a,A [N·s/m] (eq. 10).
+    /// D_a,A (eq. 10). The paper prints "N·s/m"; eq. 10 needs
+    /// N/(N/(m·s)) = m·s (numerically the paper's 10).
     pub d_aa: f64,
     /// F_d: desired grasping force at static equilibrium [N] (eq. 12).
     pub f_d: f64,
@@ -139,7 +142,12 @@ pub struct DeformationConfig {
     /// D_pd: gain of the virtual force f_pd [N·s] (eq. 6). 0 disables adaptation.
     pub d_pd: f64,
     /// Lowest K_i the adaptation may reach [N/m]; K_i never exceeds K_i,init.
+    /// A bound holds K_i without losing what it cut off: the impulse beyond it
+    /// is kept, so an opposite impulse later first pays it back.
     pub k_i_floor: f64,
+    /// Once open, the contact gate of eq. 6 closes only when both O-ToF read
+    /// l₁ + l₂ > ε + this [m]; an invalid (out-of-range) reading never closes it.
+    pub gate_hysteresis: f64,
 }
 
 impl Default for DeformationConfig {
@@ -152,6 +160,7 @@ impl Default for DeformationConfig {
             epsilon: 0.005,
             d_pd: 900.0,
             k_i_floor: 1.0,
+            gate_hysteresis: 0.005,
         }
     }
 }
@@ -169,7 +178,9 @@ pub struct ControlConfig {
     /// Tolerance on the ε comparison of eq. 6 [m], absorbing O-ToF quantisation.
     pub epsilon_tolerance: f64,
     /// Sanity bound on |ξ̇/ξ| [1/s]; a physical grasp stays far below it
-    /// (|c|·|l̇| ≈ 63·0.1 in the paper's runs), a glitching sensor does not.
+    /// (|c|·|l̇| ≈ 63·0.1 in the paper's runs). A change beyond it is spread
+    /// over the following samples, never dropped (the sample gate rejects
+    /// glitches before this).
     pub max_log_rate: f64,
     /// Longest sample interval integrated in one step [s]; a longer gap is
     /// integrated as this (the daemon faults on such gaps anyway).
@@ -180,6 +191,60 @@ pub struct ControlConfig {
     pub impact_reduction: ImpactReductionConfig,
     /// Layer A.
     pub deformation: DeformationConfig,
+    /// Sample plausibility and stuck-sensor detection.
+    pub plausibility: PlausibilityConfig,
+}
+
+/// Sample plausibility in front of the controller and stuck-sensor detection
+/// (`src/control/plausibility.rs`, docs/robustness.md).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PlausibilityConfig {
+    /// Off: every finite sample reaches the controller as it is (comparison runs).
+    pub enabled: bool,
+    /// Allowed |Δ ln ξ| between accepted samples beyond what motion explains
+    /// [1] (0.1 ≈ 10 %; 1 % sensor noise is 0.014 between two samples).
+    pub xi_band: f64,
+    /// Allowed |Δl| beyond what motion explains [m].
+    pub l_band: f64,
+    /// Margin on the sensor model's steepest d ln ξ/dl [1].
+    pub slope_margin: f64,
+    /// Speed of the object surface the encoders do not see [m/s].
+    pub surface_speed: f64,
+    /// Largest plausible finger speed |ẋ_j| [m/s].
+    pub v_max: f64,
+    /// Encoder positions beyond the travel limits by more than this are implausible [m].
+    pub travel_margin: f64,
+    /// An O-ToF reading above `sensor.tof_min` + this is informative [m].
+    pub l_margin: f64,
+    /// Cross-check mismatch that makes a sensor stuck [m].
+    pub stuck_distance: f64,
+    /// Time the filtered mismatch must stay above it [ms].
+    pub stuck_time_ms: f64,
+    /// Time constant of the mismatch filter [ms].
+    pub filter_ms: f64,
+    /// A ξ or l held (implausible) for longer than this during a grasp is a
+    /// sensor fault [ms].
+    pub max_hold_ms: f64,
+}
+
+impl Default for PlausibilityConfig {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            xi_band: 0.1,
+            l_band: 0.005,
+            slope_margin: 2.0,
+            surface_speed: 0.1,
+            v_max: 2.0,
+            travel_margin: 0.05,
+            l_margin: 0.001,
+            stuck_distance: 0.002,
+            stuck_time_ms: 5.0,
+            filter_ms: 5.0,
+            max_hold_ms: 150.0,
+        }
+    }
 }
 
 impl Default for ControlConfig {
@@ -194,6 +259,7 @@ impl Default for ControlConfig {
             simultaneous_contact: SimultaneousContactConfig::default(),
             impact_reduction: ImpactReductionConfig::default(),
             deformation: DeformationConfig::default(),
+            plausibility: PlausibilityConfig::default(),
         }
     }
 }
@@ -632,6 +698,31 @@ impl Config {
         c.num("control.deformation.epsilon", d.epsilon, NonNegative);
         c.num("control.deformation.d_pd", d.d_pd, NonNegative);
         c.num("control.deformation.k_i_floor", d.k_i_floor, Positive);
+        c.num(
+            "control.deformation.gate_hysteresis",
+            d.gate_hysteresis,
+            NonNegative,
+        );
+        let q = &k.plausibility;
+        for (key, v) in [
+            ("xi_band", q.xi_band),
+            ("l_band", q.l_band),
+            ("surface_speed", q.surface_speed),
+            ("travel_margin", q.travel_margin),
+            ("l_margin", q.l_margin),
+            ("stuck_time_ms", q.stuck_time_ms),
+        ] {
+            c.num(&format!("control.plausibility.{key}"), v, NonNegative);
+        }
+        for (key, v) in [
+            ("slope_margin", q.slope_margin),
+            ("v_max", q.v_max),
+            ("stuck_distance", q.stuck_distance),
+            ("filter_ms", q.filter_ms),
+            ("max_hold_ms", q.max_hold_ms),
+        ] {
+            c.num(&format!("control.plausibility.{key}"), v, Positive);
+        }
         let n = &self.sensor;
         c.num("sensor.rli_a", n.rli_a, Positive);
         c.num("sensor.rli_c", n.rli_c, Negative);

@@ -1,10 +1,13 @@
 //! MVDC control math (paper §III): virtual dynamics 2 (simultaneous contact),
 //! virtual dynamics 1 (impact reduction), impedance force control (eq. 5) and
-//! layer A, stiffness adaptation for deformation suppression (eqs. 6, 10–12).
+//! layer A, stiffness adaptation for deformation suppression (eqs. 6, 10–12),
+//! behind a sample-plausibility stage ([`plausibility`]).
 //!
 //! Pure and allocation-free: no clocks, sockets or threads.
 
 pub mod mvdc;
+pub mod plausibility;
 pub mod vdyn;
 
 pub use mvdc::{GraspGains, Internals, Mvdc, Output, Params, Sample, StartError};
+pub use plausibility::{PlausibilityParams, SampleGate, StuckMonitor};

@@ -13,18 +13,26 @@
 //!   of finger j outwards, away from the object, which brakes the approach.
 //! - f_pd ≤ 0 while the fingertips sink in (ξ rising), so K_i decreases.
 //!
-//! # Order of one step (sample k, interval [t_{k−1}, t_k])
+//! # Layers of one step (sample k, interval [t_{k−1}, t_k])
+//! 0. [`SampleGate`]: an implausible ξ_j or l_j is held (docs/robustness.md).
 //! 1. ξ̇_j/ξ_j = (ln ξ_j,k − ln ξ_j,k−1)/(t_j,k − t_j,k−1) from each sensor's
 //!    own sample times (two sensor boards, two clocks).
-//! 2. Virtual forces f_s, f_pj, f_pd from sample k.
-//! 3. Virtual dynamics 2, 1 and A advance over [t_{k−1}, t_k] with those forces held.
-//! 4. u_j from eq. 5 with the updated x_v,j,1, K_i, D_i; clamped to the force limit.
+//! 2. Virtual dynamics 2 (eqs. 2, 3, f_s), virtual dynamics 1 (eq. 4, f_pj)
+//!    and virtual dynamics A (eqs. 6, 10) advance over [t_{k−1}, t_k] with
+//!    their forces from sample k held.
+//! 3. The impedance law (eqs. 5, 11) with the updated x_v,j,1, K_i, D_i;
+//!    clamped to the force limit.
 //!
 //! Eq. 6 integrates exactly: ∫f_pd dt = −D_pd·Σ_j Δln ξ_j, so the applied
 //! f_pd is that impulse spread over the integration interval. With regular
-//! sampling this is −D_pd·Σ ξ̇_j/ξ_j; when a sample is late or lost, the
-//! change of ln ξ is still counted once, in full. No filter is applied.
+//! sampling this is −D_pd·Σ ξ̇_j/ξ_j; when a sample is late, lost or held,
+//! the change of ln ξ is still counted once, in full: the ±`max_log_rate`
+//! clamp spreads a change over later samples instead of dropping it, and the
+//! K_i bounds clamp the output of virtual dynamics A, not its state, so an
+//! impulse cut off by a bound is paid back by the opposite one before K_i
+//! moves again. No filter is applied.
 
+use super::plausibility::{PlausibilityParams, SampleGate, HELD_ENCODER};
 use super::vdyn::{VParams, VState};
 use crate::config::Config;
 
@@ -82,6 +90,9 @@ pub enum StartError {
     /// A value in the sample is NaN or infinite.
     #[error("non-finite value in the sample")]
     NonFinite,
+    /// An encoder value is outside the travel range or its speed is impossible.
+    #[error("implausible encoder value in the sample")]
+    Implausible,
 }
 
 /// Fixed parameters of the controller, derived from [`Config`].
@@ -105,6 +116,8 @@ pub struct Params {
     pub epsilon: f64,
     /// Tolerance added to ε [m].
     pub epsilon_tolerance: f64,
+    /// Hysteresis of the latched contact gate [m].
+    pub gate_hysteresis: f64,
     /// K_i floor [N/m].
     pub k_i_floor: f64,
     /// |u_j| limit [N].
@@ -117,6 +130,8 @@ pub struct Params {
     pub max_sample_gap: f64,
     /// Default gains.
     pub gains: GraspGains,
+    /// Sample plausibility bounds.
+    pub plaus: PlausibilityParams,
 }
 
 impl Params {
@@ -146,6 +161,7 @@ impl Params {
             zeta: d.zeta,
             epsilon: d.epsilon,
             epsilon_tolerance: k.epsilon_tolerance,
+            gate_hysteresis: d.gate_hysteresis,
             k_i_floor: d.k_i_floor,
             force_limit: k.force_limit,
             xi_floor: k.xi_floor,
@@ -155,6 +171,7 @@ impl Params {
                 f_d: d.f_d,
                 d_pd: d.d_pd,
             },
+            plaus: PlausibilityParams::from_config(c),
         }
     }
 }
@@ -168,11 +185,11 @@ pub struct Internals {
     pub f_p: [f64; 2],
     /// f_pd: deformation virtual force [N] (eq. 6).
     pub f_pd: f64,
-    /// Whether l₁ + l₂ ≤ ε this step.
+    /// Whether the contact gate of eq. 6 is open (latched, see [`Params::gate_hysteresis`]).
     pub gate: bool,
     /// K_i [N/m].
     pub k_i: f64,
-    /// K̇_i [N/(m·s)].
+    /// K̇_i [N/(m·s)] (0 while a bound holds K_i).
     pub k_i_dot: f64,
     /// D_i [N·s/m] (eq. 11).
     pub d_i: f64,
@@ -190,6 +207,10 @@ pub struct Internals {
     pub u_raw: [f64; 2],
     /// Whether a clamp (force limit, K_i bounds or ξ̇/ξ bound) acted this step.
     pub clamped: bool,
+    /// What the sample gate held this step: bit j ξ_j, bit 2 + j l_j, bit 4
+    /// the whole sample (implausible encoder values) — see
+    /// [`super::plausibility`].
+    pub held: u8,
 }
 
 /// Result of one step.
@@ -208,20 +229,24 @@ struct Running {
     x_v2: VState,
     /// x_v,j,1 − x_v,2 and its rate.
     e1: [VState; 2],
-    /// K_i and K̇_i.
+    /// Virtual object A without the K_i bounds: K_i is this position clamped
+    /// to [floor, ceiling], so an impulse a bound cut off is paid back first.
     k: VState,
     k_i_init: f64,
     width: f64,
     last_t: f64,
     last_t_xi: [f64; 2],
+    /// ln ξ_j as far as it has been applied (the rate clamp may leave a rest).
     last_ln_xi: [f64; 2],
+    gate_open: bool,
     trigger_t: Option<f64>,
     impulse_pd: f64,
+    plaus: SampleGate,
 }
 
 /// The controller. Create once; [`Mvdc::start`] begins a grasp, [`Mvdc::step`]
 /// runs it, [`Mvdc::stop`] ends it.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct Mvdc {
     p: Params,
     run: Option<Running>,
@@ -242,6 +267,157 @@ fn finite_sample(s: &Sample) -> bool {
 fn tanh(x: f64) -> f64 {
     let e = (-2.0 * x.abs()).exp();
     ((1.0 - e) / (1.0 + e)).copysign(x)
+}
+
+/// ln ξ̇/ξ over one step: the rate per finger, and the change of ln ξ it applies.
+#[derive(Debug, Clone, Copy, Default)]
+struct LogRates {
+    rate: [f64; 2],
+    d_ln: [f64; 2],
+    clamped: bool,
+}
+
+impl Running {
+    /// ξ̇_j/ξ_j from each finger's own sample times (eq. 4 and 6 inputs). A
+    /// repeated, out-of-order or held sample has no rate and consumes
+    /// nothing: its change waits for the next. A rate beyond ±`max_log_rate`
+    /// applies only its clamped part; `last_ln_xi` keeps the rest for later.
+    fn log_rates(&mut self, p: &Params, ln_xi: [f64; 2], t_xi: [f64; 2]) -> LogRates {
+        let mut out = LogRates::default();
+        for j in 0..2 {
+            let dt_j = t_xi[j] - self.last_t_xi[j];
+            if dt_j > 1e-7 {
+                let q = (ln_xi[j] - self.last_ln_xi[j]) / dt_j;
+                out.rate[j] = q.clamp(-p.max_log_rate, p.max_log_rate);
+                out.clamped |= out.rate[j] != q;
+                out.d_ln[j] = out.rate[j] * dt_j;
+                self.last_t_xi[j] = t_xi[j];
+                self.last_ln_xi[j] += out.d_ln[j];
+            }
+        }
+        out
+    }
+
+    /// Layer 3, simultaneous contact: virtual dynamics 2 (eq. 2) around
+    /// x_d (eq. 3, ẋ_d = ẍ_d = 0) under f_s = K_s tanh((ξ₁ − ξ₂)/(ξ₁ + ξ₂)).
+    fn virtual_dynamics_2(&mut self, p: &Params, xi: [f64; 2], x_d: f64, dt: f64) -> f64 {
+        let f_s = p.k_s * tanh((xi[0] - xi[1]) / (xi[0] + xi[1]));
+        if dt > 0.0 {
+            let rel = VState {
+                pos: self.x_v2.pos - x_d,
+                vel: self.x_v2.vel,
+            };
+            let rel = p.vd2.step(rel, f_s, dt); // eq. 2
+            self.x_v2 = VState {
+                pos: x_d + rel.pos,
+                vel: rel.vel,
+            };
+        }
+        f_s
+    }
+
+    /// Layer 2, impact reduction: virtual dynamics 1 (eq. 4) of each finger
+    /// relative to x_v,2 under f_pj = D_pj ξ̇_j/ξ_j.
+    fn virtual_dynamics_1(&mut self, p: &Params, rate: [f64; 2], dt: f64) -> [f64; 2] {
+        let f_p = [p.d_p[0] * rate[0], p.d_p[1] * rate[1]];
+        if dt > 0.0 {
+            for j in 0..2 {
+                self.e1[j] = p.vd1.step(self.e1[j], f_p[j], dt); // eq. 4
+            }
+        }
+        f_p
+    }
+
+    /// The contact condition of eq. 6, latched: opens at l₁ + l₂ ≤ ε (plus
+    /// the O-ToF tolerance), closes only when both O-ToF validly read beyond
+    /// ε + hysteresis. An invalid reading (dropout) changes nothing once open.
+    fn contact_gate(&mut self, p: &Params, s: &Sample) -> (bool, f64) {
+        let valid = s.l_valid[0] && s.l_valid[1];
+        let l_sum = if valid {
+            s.l[0] + s.l[1]
+        } else {
+            f64::INFINITY // no object seen
+        };
+        let eps = p.epsilon + p.epsilon_tolerance;
+        if l_sum <= eps {
+            self.gate_open = true;
+        } else if valid && l_sum > eps + p.gate_hysteresis {
+            self.gate_open = false;
+        }
+        if self.gate_open && self.trigger_t.is_none() {
+            self.trigger_t = Some(s.t);
+        }
+        (self.gate_open, l_sum)
+    }
+
+    /// Layer A, deformation suppression: f_pd (eq. 6, as the impulse
+    /// −D_pd·Σ Δln ξ_j over the interval) drives virtual object A (eq. 10);
+    /// K_i is its position bounded to [floor, K_i,init]. Returns f_pd and
+    /// whether a bound holds K_i.
+    fn virtual_dynamics_a(&mut self, p: &Params, gate: bool, d_ln: [f64; 2], dt: f64) -> f64 {
+        let f_pd = if gate && dt > 0.0 {
+            -self.gains.d_pd * (d_ln[0] + d_ln[1]) / dt // eq. 6
+        } else {
+            0.0
+        };
+        if dt > 0.0 {
+            self.k = p.vda.step(self.k, f_pd, dt); // eq. 10
+            self.impulse_pd += f_pd * dt;
+        }
+        f_pd
+    }
+
+    /// The ceiling of K_i: K_i,init (never below the floor).
+    fn k_i_ceiling(&self, p: &Params) -> f64 {
+        self.k_i_init.max(p.k_i_floor)
+    }
+
+    /// K_i, K̇_i and whether a bound holds K_i.
+    fn k_i(&self, p: &Params) -> (f64, f64, bool) {
+        let k = self.k.pos.clamp(p.k_i_floor, self.k_i_ceiling(p));
+        if k == self.k.pos {
+            (k, self.k.vel, false)
+        } else {
+            (k, 0.0, true)
+        }
+    }
+
+    /// Layer 1, impedance control (eq. 5) towards virtual object 1 with
+    /// D_i = 2ζ_i√(m K_i) (eq. 11). Returns u_raw, u (clamped), x_v,j,1, D_i.
+    fn impedance(&self, p: &Params, k_i: f64, s: &Sample) -> ([f64; 2], [f64; 2], [f64; 2], f64) {
+        let d_i = 2.0 * p.zeta * (p.m * k_i).sqrt(); // eq. 11
+        let mut u = [0.0; 2];
+        let mut u_raw = [0.0; 2];
+        let mut x_v1 = [0.0; 2];
+        for j in 0..2 {
+            x_v1[j] = self.x_v2.pos + self.e1[j].pos;
+            let v_v1 = self.x_v2.vel + self.e1[j].vel;
+            u_raw[j] = -d_i * (s.v[j] - v_v1) - k_i * (s.x[j] - x_v1[j]); // eq. 5
+            u[j] = if u_raw[j].is_finite() {
+                u_raw[j].clamp(-p.force_limit, p.force_limit)
+            } else {
+                0.0
+            };
+        }
+        (u_raw, u, x_v1, d_i)
+    }
+
+    /// The internals of a step that commands zero force and changes nothing.
+    fn idle_internals(&self, p: &Params, held: u8) -> Internals {
+        let (k_i, _, _) = self.k_i(p);
+        Internals {
+            gate: self.gate_open,
+            k_i,
+            d_i: 2.0 * p.zeta * (p.m * k_i).sqrt(),
+            x_v2: self.x_v2.pos,
+            x_v1: [
+                self.x_v2.pos + self.e1[0].pos,
+                self.x_v2.pos + self.e1[1].pos,
+            ],
+            held,
+            ..Internals::default()
+        }
+    }
 }
 
 impl Mvdc {
@@ -272,6 +448,9 @@ impl Mvdc {
         if !finite_sample(s) {
             return Err(StartError::NonFinite);
         }
+        if self.p.plaus.enabled && !super::plausibility::encoder_plausible(&self.p.plaus, s) {
+            return Err(StartError::Implausible);
+        }
         for (j, valid) in s.l_valid.iter().enumerate() {
             if !valid {
                 return Err(StartError::NoObject {
@@ -285,6 +464,8 @@ impl Mvdc {
         }
         let k_i_init = 2.0 * gains.f_d / width; // eq. 12
         let x_d = 0.5 * (s.x[0] + s.x[1]); // eq. 3
+        let mut plaus = SampleGate::new();
+        plaus.reset(s);
         self.run = Some(Running {
             gains,
             x_v2: VState { pos: x_d, vel: 0.0 },
@@ -308,8 +489,10 @@ impl Mvdc {
             last_t: s.t,
             last_t_xi: s.t_xi,
             last_ln_xi: self.ln_xi(&s.xi),
+            gate_open: false,
             trigger_t: None,
             impulse_pd: 0.0,
+            plaus,
         });
         Ok(width)
     }
@@ -355,6 +538,12 @@ impl Mvdc {
         self.run.map_or(0.0, |r| r.impulse_pd)
     }
 
+    /// The unbounded state of virtual object A (K, K̇): K_i is K clamped to
+    /// its bounds. For tests of the bounds.
+    pub fn k_i_free(&self) -> Option<(f64, f64)> {
+        self.run.map(|r| (r.k.pos, r.k.vel))
+    }
+
     fn ln_xi(&self, xi: &[f64; 2]) -> [f64; 2] {
         [
             xi[0].max(self.p.xi_floor).ln(),
@@ -363,114 +552,55 @@ impl Mvdc {
     }
 
     /// One control step. Never panics; for any finite sample the output is
-    /// finite with |u_j| ≤ force limit. A non-finite sample or a stopped
-    /// controller yields zero force and leaves the state untouched.
+    /// finite with |u_j| ≤ force limit. A non-finite sample, one with
+    /// implausible encoder values, or a stopped controller yields zero force
+    /// and leaves the state untouched.
     pub fn step(&mut self, s: &Sample) -> Output {
         if !finite_sample(s) {
             return Output::default();
         }
-        let ln_xi = self.ln_xi(&s.xi);
         let p = &self.p;
         let Some(r) = self.run.as_mut() else {
             return Output::default();
         };
-        let mut clamped = false;
+        // 0. Plausibility: held values arrive with their old sample time.
+        let Some(verdict) = r.plaus.filter(&p.plaus, s) else {
+            return Output {
+                u: [0.0; 2],
+                internals: r.idle_internals(p, HELD_ENCODER),
+            };
+        };
+        let s = &verdict.sample;
+        let xi = [s.xi[0].max(p.xi_floor), s.xi[1].max(p.xi_floor)];
+        let ln_xi = [xi[0].ln(), xi[1].ln()];
 
-        // 1. ξ̇/ξ from each finger's sample times. A repeated or out-of-order
-        //    sample has no rate and consumes nothing: its change waits for the next.
+        // The interval the virtual dynamics advance over; a longer gap than
+        // `max_sample_gap` advances them by that much only (time dilation).
         let dt = s.t - r.last_t;
-        let dt_int = if dt > 1e-7 {
+        let dt = if dt > 1e-7 {
             dt.min(p.max_sample_gap)
         } else {
             0.0
         };
-        let mut rate = [0.0; 2];
-        let mut d_ln = [0.0; 2];
-        if dt_int > 0.0 {
-            for j in 0..2 {
-                let dt_j = s.t_xi[j] - r.last_t_xi[j];
-                if dt_j > 1e-7 {
-                    let q = (ln_xi[j] - r.last_ln_xi[j]) / dt_j;
-                    rate[j] = q.clamp(-p.max_log_rate, p.max_log_rate);
-                    clamped |= rate[j] != q;
-                    d_ln[j] = rate[j] * dt_j;
-                    r.last_t_xi[j] = s.t_xi[j];
-                    r.last_ln_xi[j] = ln_xi[j];
-                }
-            }
-        }
-
-        // 2. Virtual forces.
-        let xi = [s.xi[0].max(p.xi_floor), s.xi[1].max(p.xi_floor)];
-        let f_s = p.k_s * tanh((xi[0] - xi[1]) / (xi[0] + xi[1])); // eq. 2 (f_s)
-        let f_p = [p.d_p[0] * rate[0], p.d_p[1] * rate[1]]; // eq. 4 (f_pj)
-        let l_sum = if s.l_valid[0] && s.l_valid[1] {
-            s.l[0] + s.l[1]
+        // 1. ξ̇/ξ: only when the interval advances (else it waits, consumed later).
+        let rates = if dt > 0.0 {
+            r.log_rates(p, ln_xi, s.t_xi)
         } else {
-            f64::INFINITY // no object seen: no contact
+            LogRates::default()
         };
-        let gate = l_sum <= p.epsilon + p.epsilon_tolerance; // eq. 6 condition
-        let f_pd = if gate && dt_int > 0.0 {
-            -r.gains.d_pd * (d_ln[0] + d_ln[1]) / dt_int // eq. 6, as an impulse
-        } else {
-            0.0
-        };
-        if gate && r.trigger_t.is_none() {
-            r.trigger_t = Some(s.t);
-        }
+        // 2. The virtual dynamics of the three layers.
         let x_d = 0.5 * (s.x[0] + s.x[1]); // eq. 3
-
-        // 3. Virtual dynamics over the interval.
-        if dt_int > 0.0 {
-            let rel = VState {
-                pos: r.x_v2.pos - x_d,
-                vel: r.x_v2.vel, // ẋ_d = 0 (eq. 3)
-            };
-            let rel = p.vd2.step(rel, f_s, dt_int); // eq. 2
-            r.x_v2 = VState {
-                pos: x_d + rel.pos,
-                vel: rel.vel,
-            };
-            for j in 0..2 {
-                r.e1[j] = p.vd1.step(r.e1[j], f_p[j], dt_int); // eq. 4
-            }
-            r.k = p.vda.step(r.k, f_pd, dt_int); // eq. 10
-            r.impulse_pd += f_pd * dt_int;
-            if r.k.pos < p.k_i_floor {
-                r.k = VState {
-                    pos: p.k_i_floor,
-                    vel: r.k.vel.max(0.0),
-                };
-                clamped = true;
-            } else if r.k.pos > r.k_i_init.max(p.k_i_floor) {
-                r.k = VState {
-                    pos: r.k_i_init.max(p.k_i_floor),
-                    vel: r.k.vel.min(0.0),
-                };
-                clamped = true;
-            }
-        }
-        if dt_int > 0.0 {
+        let f_s = r.virtual_dynamics_2(p, xi, x_d, dt);
+        let f_p = r.virtual_dynamics_1(p, rates.rate, dt);
+        let (gate, l_sum) = r.contact_gate(p, s);
+        let f_pd = r.virtual_dynamics_a(p, gate, rates.d_ln, dt);
+        if dt > 0.0 {
             r.last_t = s.t;
         }
-
-        // 4. Impedance law.
-        let k_i = r.k.pos;
-        let d_i = 2.0 * p.zeta * (p.m * k_i).sqrt(); // eq. 11
-        let mut u = [0.0; 2];
-        let mut u_raw = [0.0; 2];
-        let mut x_v1 = [0.0; 2];
-        for j in 0..2 {
-            x_v1[j] = r.x_v2.pos + r.e1[j].pos;
-            let v_v1 = r.x_v2.vel + r.e1[j].vel;
-            u_raw[j] = -d_i * (s.v[j] - v_v1) - k_i * (s.x[j] - x_v1[j]); // eq. 5
-            u[j] = if u_raw[j].is_finite() {
-                u_raw[j].clamp(-p.force_limit, p.force_limit)
-            } else {
-                0.0
-            };
-            clamped |= u[j] != u_raw[j];
-        }
+        // 3. Impedance law with the bounded K_i.
+        let (k_i, k_i_dot, bounded) = r.k_i(p);
+        let (u_raw, u, x_v1, d_i) = r.impedance(p, k_i, s);
+        let clamped = rates.clamped || bounded || u != u_raw;
         Output {
             u,
             internals: Internals {
@@ -479,15 +609,16 @@ impl Mvdc {
                 f_pd,
                 gate,
                 k_i,
-                k_i_dot: r.k.vel,
+                k_i_dot,
                 d_i,
                 x_d,
                 x_v2: r.x_v2.pos,
                 x_v1,
-                xi_rate: rate,
+                xi_rate: rates.rate,
                 l_sum,
                 u_raw,
                 clamped,
+                held: verdict.held,
             },
         }
     }

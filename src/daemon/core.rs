@@ -18,7 +18,7 @@ use crate::can::codec::{
 };
 use crate::can::{BusState, Codec, DecodeError, DecodeStats, E2eMonitor, Finger, Frame, Message};
 use crate::config::{Config, SafeState, SafetyConfig};
-use crate::control::{GraspGains, Internals, Mvdc, Params, Sample, StartError};
+use crate::control::{GraspGains, Internals, Mvdc, Params, Sample, StartError, StuckMonitor};
 
 /// A client command.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -107,7 +107,7 @@ pub struct Counters {
     /// Frames reported lost by counter gaps.
     pub lost_frames: u64,
     /// Faults latched, per [`FaultCode::index`].
-    pub faults: [u64; 9],
+    pub faults: [u64; FaultCode::ALL.len()],
     /// Ticks on which a force command was clamped to the limit.
     pub force_clamped: u64,
     /// Commands accepted.
@@ -120,6 +120,12 @@ pub struct Counters {
     pub grasps: u64,
     /// Grasps given up because no contact came within `safety.approach_timeout_ms`.
     pub approach_timeouts: u64,
+    /// Sensor frames rejected because their SampleTime went backwards or
+    /// jumped (docs/can-protocol.md, "Sample time"); not used as samples.
+    pub stale_samples: u64,
+    /// Controller steps in which the sample gate held a ξ or l value (or
+    /// rejected the encoder values): `control::plausibility`.
+    pub held_samples: u64,
 }
 
 /// One tick's state, for telemetry. `Copy`, fixed size.
@@ -213,22 +219,65 @@ pub struct Snapshot {
 }
 
 /// Maps a sensor's wrapping 16-bit µs sample time into the loop's ns time base.
+///
+/// The 16-bit time wraps every 65.536 ms, so "backwards" and "far forward"
+/// alias; the receive time tells them apart. A frame whose sample time did
+/// not advance, or advanced more than the receive time did plus
+/// `CLOCK_SLACK_NS`, is stale (an old or replayed frame) and rejected: it
+/// is not a sample. Only evidence moves the time base: `RESYNC_FRAMES`
+/// rejected frames in a row that advance consistently among themselves (a
+/// rebooted sensor's new clock) re-anchor it. Slow drift re-anchors too.
 #[derive(Debug, Clone, Copy, Default)]
 struct SampleClock {
     anchored: bool,
     last_raw: u16,
+    last_rx_ns: u64,
     offset_ns: i128,
     unwrapped_us: u64,
+    /// Rejected frames in a row that agree with each other, and the last of them.
+    rejected: u32,
+    rejected_raw: u16,
+    rejected_rx_ns: u64,
 }
 
+/// How much more a sample time may advance than its receive time did [ns]:
+/// a latency that shrank from one frame to the next. A 16-bit time 60 ms in
+/// the past reads as 5.5 ms forward, so this must stay well below that.
+const CLOCK_SLACK_NS: u64 = 2_000_000;
+/// Mapped sample time and receive time further apart than this re-anchor
+/// the clock (drift between the sensor's and the host's clock) [ns].
+const CLOCK_DRIFT_NS: i128 = 5_000_000;
+/// Consistent rejected frames in a row that re-anchor the sample clock.
+const RESYNC_FRAMES: u32 = 3;
+
 impl SampleClock {
-    /// Returns the sample time [ns]; re-anchors on drift beyond 5 ms (true if so).
-    fn map(&mut self, raw: u16, rx_ns: u64) -> (u64, bool) {
+    /// Whether `raw` at `rx_ns` plausibly follows `(prev_raw, prev_rx)`.
+    fn follows(prev_raw: u16, prev_rx: u64, raw: u16, rx_ns: u64) -> bool {
+        let d_us = u64::from(raw.wrapping_sub(prev_raw));
+        d_us > 0 && d_us * 1000 <= rx_ns.saturating_sub(prev_rx) + CLOCK_SLACK_NS
+    }
+
+    /// The sample time [ns] and whether the clock re-anchored, or `None` for
+    /// a stale frame (rejected, see the type's documentation).
+    fn map(&mut self, raw: u16, rx_ns: u64) -> Option<(u64, bool)> {
         let mut resync = false;
+        if self.anchored && !Self::follows(self.last_raw, self.last_rx_ns, raw, rx_ns) {
+            let chained = self.rejected > 0
+                && Self::follows(self.rejected_raw, self.rejected_rx_ns, raw, rx_ns);
+            self.rejected = if chained { self.rejected + 1 } else { 1 };
+            self.rejected_raw = raw;
+            self.rejected_rx_ns = rx_ns;
+            if self.rejected < RESYNC_FRAMES {
+                return None;
+            }
+            self.anchored = false;
+            resync = true;
+        }
+        self.rejected = 0;
         if self.anchored {
             self.unwrapped_us += u64::from(raw.wrapping_sub(self.last_raw));
             let mapped = self.offset_ns + i128::from(self.unwrapped_us) * 1000;
-            if (mapped - i128::from(rx_ns)).abs() > 5_000_000 {
+            if (mapped - i128::from(rx_ns)).abs() > CLOCK_DRIFT_NS {
                 self.anchored = false;
                 resync = true;
             }
@@ -239,8 +288,9 @@ impl SampleClock {
             self.offset_ns = i128::from(rx_ns) - i128::from(self.unwrapped_us) * 1000;
         }
         self.last_raw = raw;
+        self.last_rx_ns = rx_ns;
         let t = self.offset_ns + i128::from(self.unwrapped_us) * 1000;
-        (t.max(0) as u64, resync)
+        Some((t.max(0) as u64, resync))
     }
 }
 
@@ -282,6 +332,7 @@ pub struct Core {
     sensors: [Option<SensorIn>; 2],
     feedback: [Option<FeedbackIn>; 2],
     clocks: [SampleClock; 2],
+    monitor: StuckMonitor,
     ready_since_ns: Option<u64>,
     gains: GraspGains,
     hold_target: [f64; 2],
@@ -319,6 +370,7 @@ impl Core {
             sensors: [None; 2],
             feedback: [None; 2],
             clocks: [SampleClock::default(); 2],
+            monitor: StuckMonitor::new(cfg),
             ready_since_ns: None,
             gains: GraspGains {
                 f_d: d.f_d,
@@ -397,13 +449,17 @@ impl Core {
                 match d.message {
                     Message::SensorSample(f, s) => {
                         let j = f.index();
-                        let (t_ns, resync) = self.clocks[j].map(s.sample_time_us, rx_ns);
-                        self.counters.clock_resyncs += u64::from(resync);
-                        self.sensors[j] = Some(SensorIn {
-                            msg: s,
-                            rx_ns,
-                            t_ns,
-                        });
+                        match self.clocks[j].map(s.sample_time_us, rx_ns) {
+                            Some((t_ns, resync)) => {
+                                self.counters.clock_resyncs += u64::from(resync);
+                                self.sensors[j] = Some(SensorIn {
+                                    msg: s,
+                                    rx_ns,
+                                    t_ns,
+                                });
+                            }
+                            None => self.counters.stale_samples += 1,
+                        }
                     }
                     Message::MotorFeedback(f, m) => {
                         self.feedback[f.index()] = Some(FeedbackIn { msg: m, rx_ns });
@@ -443,6 +499,17 @@ impl Core {
     /// Takes a bus state change reported by the transport.
     pub fn handle_bus_state(&mut self, state: BusState) {
         self.bus = state;
+    }
+
+    /// How far apart the newest sensor and feedback frames were received [s].
+    fn frame_skew_s(&self) -> f64 {
+        let mut skew = 0u64;
+        for j in 0..2 {
+            if let (Some(s), Some(f)) = (self.sensors[j], self.feedback[j]) {
+                skew = skew.max(s.rx_ns.abs_diff(f.rx_ns));
+            }
+        }
+        skew as f64 * 1e-9
     }
 
     fn positions(&self) -> Option<[f64; 2]> {
@@ -648,6 +715,9 @@ impl Core {
                 return fault(FaultCode::TravelLimit, Some(j));
             }
         }
+        if let Some(j) = self.monitor.implausible() {
+            return fault(FaultCode::SensorImplausible, Some(j));
+        }
         None
     }
 
@@ -715,6 +785,14 @@ impl Core {
             }
         }
         let sample = self.sample();
+        if let Some(s) = &sample {
+            // Stuck-sensor cross-checks over the grasp (found at the next detect()).
+            let grasping = matches!(
+                self.state,
+                DaemonState::Approaching | DaemonState::Contact | DaemonState::Holding
+            );
+            self.monitor.update(s, self.frame_skew_s(), grasping);
+        }
         let mut rec = Record {
             t_ns: now_ns,
             ..Record::default()
@@ -753,6 +831,7 @@ impl Core {
                     if out.u != raw {
                         self.counters.force_clamped += 1;
                     }
+                    self.counters.held_samples += u64::from(out.internals.held != 0);
                     cmd = (DriveMode::Force, true, out.u);
                     self.advance_grasp(now_ns, &s, &out.internals);
                 }
@@ -815,7 +894,8 @@ impl Core {
                 self.state = DaemonState::Contact;
             }
             DaemonState::Approaching
-                if self.safety.approach_timeout_ms > 0.0
+                if self.ctrl.trigger_time().is_none()
+                    && self.safety.approach_timeout_ms > 0.0
                     && now_ns.saturating_sub(g.start_ns) as f64
                         > self.safety.approach_timeout_ms * 1e6 =>
             {

@@ -26,11 +26,15 @@ pub enum FaultCode {
     SensorFault = 8,
     /// Emergency stop requested by a client.
     EStop = 9,
+    /// A sensor's readings contradict the other measurements (stuck or
+    /// drifting: `control::plausibility`), or a reading was implausible for
+    /// longer than `control.plausibility.max_hold_ms` during a grasp.
+    SensorImplausible = 10,
 }
 
 impl FaultCode {
     /// All codes, in order.
-    pub const ALL: [FaultCode; 9] = [
+    pub const ALL: [FaultCode; 10] = [
         FaultCode::SensorTimeout,
         FaultCode::FeedbackTimeout,
         FaultCode::BusOff,
@@ -40,6 +44,7 @@ impl FaultCode {
         FaultCode::DriveFault,
         FaultCode::SensorFault,
         FaultCode::EStop,
+        FaultCode::SensorImplausible,
     ];
 
     /// The code on the bus.
@@ -69,6 +74,7 @@ impl FaultCode {
             FaultCode::DriveFault => "drive_fault",
             FaultCode::SensorFault => "sensor_fault",
             FaultCode::EStop => "estop",
+            FaultCode::SensorImplausible => "sensor_implausible",
         }
     }
 }

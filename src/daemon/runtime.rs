@@ -377,15 +377,15 @@ pub struct StartOptions {
 
 /// Header of the telemetry CSV.
 pub const TELEMETRY_HEADER: &str =
-    "t_s,state,fault,x1,x2,v1,v2,xi1,xi2,l1,l2,u1,u2,k_i,d_i,f_s,f_p1,f_p2,f_pd,gate";
+    "t_s,state,fault,x1,x2,v1,v2,xi1,xi2,l1,l2,u1,u2,k_i,d_i,f_s,f_p1,f_p2,f_pd,gate,held";
 
 fn write_record(w: &mut impl Write, r: &Record) -> std::io::Result<()> {
     let c = &r.c;
     writeln!(
         w,
-        "{:.6},{},{},{:.7},{:.7},{:.6},{:.6},{:.6e},{:.6e},{:.6},{:.6},{:.5},{:.5},{:.4},{:.4},{:.5},{:.5},{:.5},{:.4},{}",
+        "{:.6},{},{},{:.7},{:.7},{:.6},{:.6},{:.6e},{:.6e},{:.6},{:.6},{:.5},{:.5},{:.4},{:.4},{:.5},{:.5},{:.5},{:.4},{},{}",
         r.t_ns as f64 * 1e-9, r.state, r.fault, r.x[0], r.x[1], r.v[0], r.v[1], r.xi[0], r.xi[1],
-        r.l[0], r.l[1], r.u[0], r.u[1], c.k_i, c.d_i, c.f_s, c.f_p[0], c.f_p[1], c.f_pd, u8::from(c.gate)
+        r.l[0], r.l[1], r.u[0], r.u[1], c.k_i, c.d_i, c.f_s, c.f_p[0], c.f_p[1], c.f_pd, u8::from(c.gate), c.held
     )
 }
 

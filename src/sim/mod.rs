@@ -11,10 +11,11 @@ pub mod inloop;
 pub mod node;
 pub mod output;
 pub mod realtime;
+pub mod robustness;
 pub mod vcan;
 
 use crate::config::Config;
-use crate::control::{GraspGains, Internals, Mvdc, Params, StartError};
+use crate::control::{GraspGains, Internals, Mvdc, Params, Sample, StartError};
 use crate::plant::Plant;
 
 /// One row of a grasp's time series.
@@ -69,7 +70,18 @@ pub struct Summary {
 
 /// Runs one grasp of `cfg.sim.duration` seconds; records every control
 /// step into `record` when given.
-pub fn run_grasp(cfg: &Config, mut record: Option<&mut Vec<Row>>) -> Result<Summary, StartError> {
+pub fn run_grasp(cfg: &Config, record: Option<&mut Vec<Row>>) -> Result<Summary, StartError> {
+    run_grasp_with(cfg, record, |_| {})
+}
+
+/// [`run_grasp`] with every sample passed through `tamper` before the
+/// controller sees it (sensor glitches for [`robustness`]); the rows record
+/// the tampered values.
+pub fn run_grasp_with(
+    cfg: &Config,
+    mut record: Option<&mut Vec<Row>>,
+    mut tamper: impl FnMut(&mut Sample),
+) -> Result<Summary, StartError> {
     let dt = cfg.control.period;
     let steps = (cfg.sim.duration / dt).round() as u64;
     let mut plant = Plant::new(cfg);
@@ -85,7 +97,8 @@ pub fn run_grasp(cfg: &Config, mut record: Option<&mut Vec<Row>>) -> Result<Summ
     let mut last = None;
     for k in 0..=steps {
         let t = k as f64 * dt;
-        let (s, _) = plant.sample(t);
+        let (mut s, _) = plant.sample(t);
+        tamper(&mut s);
         let out = ctrl.step(&s);
         let force = plant.contact_force();
         peak = peak.max(force);

@@ -135,7 +135,7 @@ pub struct CountersView {
 
 /// Per-code fault counts; serialized as `{name: count}` in [`FaultCode::ALL`] order.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct FaultCounts(pub [u64; 9]);
+pub struct FaultCounts(pub [u64; FaultCode::ALL.len()]);
 
 impl Serialize for FaultCounts {
     fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
