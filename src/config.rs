@@ -402,7 +402,11 @@ pub struct SafetyConfig {
     pub approach_timeout_ms: f64,
     /// Largest F_d a client may request [N].
     pub f_d_max: f64,
-    /// Largest D_pd a client may request [N·s].
+    /// Largest D_pd a client may request [N·s]. The default is where the
+    /// paper's setup (K_i floor 1 N/m) stops responding monotonically: above
+    /// ~1600 N·s a soft object drives K_i to the floor mid-grasp, the grip
+    /// lets go and re-closes, and the outcome is no longer ordered by D_pd
+    /// (docs/tuning.md, `tests/paper.rs`).
     pub d_pd_max: f64,
     /// Stiffness of the open/hold position loop used in idle and releasing [N/m].
     pub hold_kp: f64,
@@ -425,7 +429,7 @@ impl Default for SafetyConfig {
             settle_time_ms: 100.0,
             approach_timeout_ms: 10_000.0,
             f_d_max: 20.0,
-            d_pd_max: 5000.0,
+            d_pd_max: 1500.0,
             hold_kp: 200.0,
             hold_kd: 20.0,
             hold_force_limit: 10.0,
@@ -786,6 +790,13 @@ impl Config {
         }
         if d.f_d.is_finite() && f.f_d_max.is_finite() && d.f_d > f.f_d_max {
             c.fail("control.deformation.f_d", d.f_d, "at most safety.f_d_max");
+        }
+        if d.d_pd.is_finite() && f.d_pd_max.is_finite() && d.d_pd > f.d_pd_max {
+            c.fail(
+                "control.deformation.d_pd",
+                d.d_pd,
+                "at most safety.d_pd_max",
+            );
         }
         let a = &self.api;
         if a.socket.as_os_str().is_empty() {
