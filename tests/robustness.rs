@@ -77,3 +77,201 @@ fn print_table() {
         }
     }
 }
+
+// ---- zero false faults: the stuck-sensor monitor over the paper's sweeps ----
+
+use proxgrip::sim::{cases, run_grasp};
+
+fn no_false_fault(cfg: &Config, what: &str) {
+    let s = run_grasp(cfg, None).unwrap();
+    assert_eq!(
+        s.sensor_implausible, None,
+        "{what}, K={} D_pd={}: false sensor fault",
+        cfg.object.stiffness, cfg.control.deformation.d_pd
+    );
+}
+
+/// The noise variants of the targets: clean, 1 % ξ, 0.5 mm l (seeded).
+fn noise_variants(base: &Config) -> Vec<(Config, &'static str)> {
+    let mut xi = base.clone();
+    xi.sensor.rli_noise = 0.01;
+    xi.sensor.noise_seed = 7;
+    let mut l = base.clone();
+    l.sensor.tof_noise = 0.0005;
+    l.sensor.noise_seed = 11;
+    vec![
+        (base.clone(), "clean"),
+        (xi, "1 % ξ noise"),
+        (l, "0.5 mm l noise"),
+    ]
+}
+
+#[test]
+fn no_false_sensor_fault_over_case_1_and_a_case_2_subset() {
+    let sim = Config::from_file(std::path::Path::new("config/sim.toml")).unwrap();
+    for base in [Config::default(), sim] {
+        for (cfg, what) in noise_variants(&base) {
+            for run in cases::case1(&cfg, true).unwrap() {
+                assert_eq!(
+                    run.summary.sensor_implausible, None,
+                    "{what} Case 1 D_pd={}",
+                    run.summary.d_pd
+                );
+                if what == "clean" {
+                    assert_eq!(run.summary.held_steps, 0, "the gate touched a clean run");
+                }
+            }
+            for k in cases::case2_stiffness().into_iter().step_by(50) {
+                for d in cases::CASE2_D_PD {
+                    let mut c = cfg.clone();
+                    c.object.stiffness = k;
+                    c.control.deformation.d_pd = d;
+                    no_false_fault(&c, what);
+                }
+            }
+        }
+    }
+}
+
+#[test]
+#[ignore = "the whole Case 2 sweep three times (5712 grasps): run with --release"]
+fn no_false_sensor_fault_over_the_whole_case_2_sweep() {
+    for (cfg, what) in noise_variants(&Config::default()) {
+        for s in cases::case2(&cfg, true).unwrap() {
+            assert_eq!(
+                s.sensor_implausible, None,
+                "{what} K={} D_pd={}",
+                s.stiffness, s.d_pd
+            );
+        }
+    }
+}
+
+// ---- the daemon: stuck sensors end in sensor_implausible, before any travel limit ----
+
+use proxgrip::can::codec::DaemonState;
+use proxgrip::daemon::{Command, FaultCode};
+use proxgrip::sim::inloop::InLoop;
+use proxgrip::sim::node::SimFaults;
+
+fn ready(cfg: &Config) -> InLoop {
+    let mut l = InLoop::new(cfg);
+    let n = l.run_until(100, |l, _| l.core.ready());
+    assert!(n < 100, "daemon never became ready");
+    l.run_until(20, |_, _| false);
+    l
+}
+
+fn grasp() -> Command {
+    Command::Grasp {
+        f_d: None,
+        d_pd: None,
+    }
+}
+
+/// Which reading a stuck-sensor fault freezes.
+#[derive(Debug, Clone, Copy)]
+enum Stuck {
+    Both,
+    Xi,
+    Tof,
+}
+
+fn stuck(kind: Stuck, j: usize) -> SimFaults {
+    let mut on = [false; 2];
+    on[j] = true;
+    match kind {
+        Stuck::Both => SimFaults {
+            sensor_stuck: on,
+            ..SimFaults::default()
+        },
+        Stuck::Xi => SimFaults {
+            rli_stuck: on,
+            ..SimFaults::default()
+        },
+        Stuck::Tof => SimFaults {
+            tof_stuck: on,
+            ..SimFaults::default()
+        },
+    }
+}
+
+/// Ticks until a fault latches (at most `max`), and the fault.
+fn until_fault(l: &mut InLoop, max: u64) -> (u64, Option<proxgrip::daemon::Fault>) {
+    let n = l.run_until(max, |l, _| l.core.fault().is_some());
+    (n, l.core.fault())
+}
+
+#[test]
+fn stuck_sensor_during_the_approach_is_detected_within_100_ms() {
+    let sim = Config::from_file(std::path::Path::new("config/sim.toml")).unwrap();
+    for (cfg, name) in [(Config::default(), "paper"), (sim, "sim.toml")] {
+        for kind in [Stuck::Both, Stuck::Xi, Stuck::Tof] {
+            for j in 0..2 {
+                for at_ms in [300, 700] {
+                    let mut l = ready(&cfg);
+                    l.command(grasp()).unwrap();
+                    l.run_until(at_ms, |_, _| false);
+                    assert_eq!(l.core.state(), DaemonState::Approaching);
+                    l.gripper.set_faults(stuck(kind, j));
+                    let (n, f) = until_fault(&mut l, 1000);
+                    let f = f.unwrap_or_else(|| {
+                        panic!("{name} {kind:?} sensor {j} at {at_ms} ms: not detected")
+                    });
+                    assert_eq!(
+                        (f.code, f.finger),
+                        (FaultCode::SensorImplausible, Some(j as u8)),
+                        "{name} {kind:?} sensor {j} at {at_ms} ms after {n} ms"
+                    );
+                    eprintln!(
+                        "{name} {kind:?} sensor {j} stuck at {at_ms} ms: detected after {n} ms"
+                    );
+                    assert!(n <= 100, "{name} {kind:?} sensor {j} at {at_ms} ms: {n} ms");
+                    assert_eq!(l.core.counters().faults[FaultCode::TravelLimit.index()], 0);
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn stuck_sensor_while_holding_at_rest_is_no_fault_and_is_found_on_release() {
+    let mut l = ready(&Config::default());
+    l.command(grasp()).unwrap();
+    let n = l.run_until(6000, |l, _| l.core.state() == DaemonState::Holding);
+    assert!(n < 6000, "never holding");
+    l.gripper.set_faults(stuck(Stuck::Both, 0));
+    // A frozen value at rest is a still scene: no fault, and none needed.
+    let (_, f) = until_fault(&mut l, 1000);
+    assert_eq!(f, None);
+    l.command(Command::Release).unwrap();
+    let (n, f) = until_fault(&mut l, 1000);
+    let f = f.expect("found once the fingers open");
+    assert_eq!((f.code, f.finger), (FaultCode::SensorImplausible, Some(0)));
+    eprintln!("stuck while holding: detected {n} ms after the release");
+    assert!(n <= 100, "{n} ms after the release");
+}
+
+#[test]
+fn a_long_xi_dropout_during_a_grasp_is_a_sensor_fault_a_short_one_is_not() {
+    // ξ of finger 2 reads nothing ("no light", the floor value) from 20 ms
+    // after the gate opened: 100 ms is held and ridden through, longer than
+    // control.plausibility.max_hold_ms (150) is a sensor fault.
+    let cfg = Config::default();
+    let t_gate = run_grasp(&cfg, None).unwrap().trigger_s.unwrap();
+    for (ms, expect) in [(100.0, None), (400.0, Some(1))] {
+        let t0 = t_gate + 0.02;
+        let s = proxgrip::sim::run_grasp_with(&cfg, None, |s| {
+            if s.t >= t0 && s.t < t0 + ms * 1e-3 {
+                s.xi[1] = cfg.control.xi_floor;
+            }
+        })
+        .unwrap();
+        assert_eq!(s.sensor_implausible, expect, "{ms} ms dropout");
+        assert!(
+            s.held_steps >= (ms as u64).min(150),
+            "{} held",
+            s.held_steps
+        );
+    }
+}

@@ -10,4 +10,4 @@ pub mod plausibility;
 pub mod vdyn;
 
 pub use mvdc::{GraspGains, Internals, Mvdc, Output, Params, Sample, StartError};
-pub use plausibility::{PlausibilityParams, SampleGate, StuckMonitor};
+pub use plausibility::{Phase, PlausibilityParams, SampleGate, StuckMonitor};

@@ -271,6 +271,21 @@ const XI_L_WINDOW: f64 = 0.5;
 /// ξ_j and l_j disagree when one moved less than this fraction of the other.
 const XI_L_AGREE: f64 = 0.25;
 
+/// Which cross-checks apply: the grasp phase the supervisor is in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Phase {
+    /// No grasp: the monitor rests and forgets.
+    Off,
+    /// Fingers closing, no contact yet: every check, and W is learned.
+    Approach,
+    /// Contact or holding: no level check against W (the object deforms);
+    /// one-sided checks only, and dropouts count.
+    Contact,
+    /// Fingers opening after a grasp: one-sided checks (an object still
+    /// recovering its width never makes a sensor look stuck).
+    Release,
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 struct Anchor {
     t: f64,
@@ -301,7 +316,7 @@ pub struct StuckMonitor {
     filt: [Option<(f64, f64)>; 2],
     anchor: [Option<Anchor>; 2],
     xi_l_over: [Option<f64>; 2],
-    /// Recent change of each finger's readings (0 for a frozen sensor) [m].
+    /// Recent change of each finger's O-ToF reading (0 for a frozen one) [m].
     activity: [f64; 2],
     verdict: Option<usize>,
 }
@@ -352,10 +367,10 @@ impl StuckMonitor {
 
     /// Takes the sample of this tick. `skew` is how far apart in time the
     /// sensor and encoder values of `s` were received [s] (their mismatch
-    /// while moving is not a sensor's fault); `active` is whether a grasp runs
-    /// (outside one the monitor rests and forgets).
-    pub fn update(&mut self, s: &Sample, skew: f64, active: bool) {
-        if !active || !self.p.enabled {
+    /// while moving is not a sensor's fault); `phase` selects the checks
+    /// ([`Phase::Off`]: the monitor rests and forgets).
+    pub fn update(&mut self, s: &Sample, skew: f64, phase: Phase) {
+        if phase == Phase::Off || !self.p.enabled {
             if self.last_t.is_some() || self.verdict.is_some() {
                 *self = Self::with(self.p, self.model);
             }
@@ -379,7 +394,7 @@ impl StuckMonitor {
         };
         let p = self.p;
         for j in 0..2 {
-            if self.gate.held_for(j, s.t) > p.max_hold {
+            if phase != Phase::Release && self.gate.held_for(j, s.t) > p.max_hold {
                 self.verdict.get_or_insert(j); // a dropout too long to ride through
             }
         }
@@ -389,8 +404,8 @@ impl StuckMonitor {
         let at_min = |j: usize| !held(j) && s.l_valid[j] && s.l[j] <= p.tof_min + p.l_margin;
         if let Some(prev) = self.prev {
             for j in 0..2 {
-                let d = (s.l[j] - prev.l[j]).abs()
-                    + (s.xi[j].ln() - prev.xi[j].ln()).abs() / self.slope(s.l[j]);
+                // The level check is about l: a frozen O-ToF has no activity.
+                let d = (s.l[j] - prev.l[j]).abs();
                 if d.is_finite() {
                     self.activity[j] = ema(self.activity[j], d, dt, p.filter_time);
                 }
@@ -403,7 +418,7 @@ impl StuckMonitor {
         // Level cross-check: l₁ + l₂ + W = x₁ − x₂ for a rigid object between
         // the fingers (exact in the sim's object model, eq. 13 before contact).
         let mut over = None;
-        if informative(0) && informative(1) {
+        if phase == Phase::Approach && informative(0) && informative(1) {
             let w_now = gap - s.l[0] - s.l[1];
             let w = *self.width.get_or_insert(w_now);
             self.resid = ema(self.resid, w_now - w, dt, p.filter_time);

@@ -18,7 +18,9 @@ use crate::can::codec::{
 };
 use crate::can::{BusState, Codec, DecodeError, DecodeStats, E2eMonitor, Finger, Frame, Message};
 use crate::config::{Config, SafeState, SafetyConfig};
-use crate::control::{GraspGains, Internals, Mvdc, Params, Sample, StartError, StuckMonitor};
+use crate::control::{
+    GraspGains, Internals, Mvdc, Params, Phase, Sample, StartError, StuckMonitor,
+};
 
 /// A client command.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -787,11 +789,13 @@ impl Core {
         let sample = self.sample();
         if let Some(s) = &sample {
             // Stuck-sensor cross-checks over the grasp (found at the next detect()).
-            let grasping = matches!(
-                self.state,
-                DaemonState::Approaching | DaemonState::Contact | DaemonState::Holding
-            );
-            self.monitor.update(s, self.frame_skew_s(), grasping);
+            let phase = match self.state {
+                DaemonState::Approaching => Phase::Approach,
+                DaemonState::Contact | DaemonState::Holding => Phase::Contact,
+                DaemonState::Releasing if self.grasp.is_some() => Phase::Release,
+                _ => Phase::Off,
+            };
+            self.monitor.update(s, self.frame_skew_s(), phase);
         }
         let mut rec = Record {
             t_ns: now_ns,

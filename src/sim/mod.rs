@@ -15,7 +15,9 @@ pub mod robustness;
 pub mod vcan;
 
 use crate::config::Config;
-use crate::control::{GraspGains, Internals, Mvdc, Params, Sample, StartError};
+use crate::control::{
+    GraspGains, Internals, Mvdc, Params, Phase, Sample, StartError, StuckMonitor,
+};
 use crate::plant::Plant;
 
 /// One row of a grasp's time series.
@@ -66,6 +68,11 @@ pub struct Summary {
     pub impulse_pd: f64,
     /// Largest contact force during the grasp [N].
     pub peak_force_n: f64,
+    /// The finger the daemon's stuck-sensor monitor would have faulted
+    /// (`sensor_implausible`), run alongside: `None` on a healthy grasp.
+    pub sensor_implausible: Option<usize>,
+    /// Steps in which the sample gate held a value.
+    pub held_steps: u64,
 }
 
 /// Runs one grasp of `cfg.sim.duration` seconds; records every control
@@ -93,6 +100,8 @@ pub fn run_grasp_with(
     };
     let (s0, _) = plant.sample(0.0);
     let width = ctrl.start(&s0, gains)?;
+    let mut monitor = StuckMonitor::new(cfg);
+    let mut held_steps = 0;
     let mut peak = 0.0f64;
     let mut last = None;
     for k in 0..=steps {
@@ -100,6 +109,14 @@ pub fn run_grasp_with(
         let (mut s, _) = plant.sample(t);
         tamper(&mut s);
         let out = ctrl.step(&s);
+        held_steps += u64::from(out.internals.held != 0);
+        // The daemon's phases: approaching until the gate opens, then contact.
+        let phase = if ctrl.trigger_time().is_some() {
+            Phase::Contact
+        } else {
+            Phase::Approach
+        };
+        monitor.update(&s, 0.0, phase);
         let force = plant.contact_force();
         peak = peak.max(force);
         if let Some(rec) = record.as_deref_mut() {
@@ -132,5 +149,7 @@ pub fn run_grasp_with(
         trigger_s: ctrl.trigger_time(),
         impulse_pd: ctrl.impulse_pd(),
         peak_force_n: peak,
+        sensor_implausible: monitor.implausible(),
+        held_steps,
     })
 }

@@ -39,6 +39,10 @@ pub struct SimFaults {
     pub feedback_silent: [bool; 2],
     /// Sensor j repeats its last reading (fresh counter and time, stale value).
     pub sensor_stuck: [bool; 2],
+    /// Sensor j repeats its last O-RLI value ξ only (the O-ToF stays live).
+    pub rli_stuck: [bool; 2],
+    /// Sensor j repeats its last O-ToF value l only (the O-RLI stays live).
+    pub tof_stuck: [bool; 2],
     /// Sensor j raises its SensorFault flag.
     pub sensor_fault_flag: [bool; 2],
     /// Drive j reports a drive fault.
@@ -69,6 +73,8 @@ impl Default for SimFaults {
             sensor_silent: [false; 2],
             feedback_silent: [false; 2],
             sensor_stuck: [false; 2],
+            rli_stuck: [false; 2],
+            tof_stuck: [false; 2],
             sensor_fault_flag: [false; 2],
             drive_fault: [false; 2],
             motor_unresponsive: [false; 2],
@@ -396,8 +402,10 @@ impl SimGripper {
         self.last_ns = Some(now_ns);
         let mut r = self.plant.read_sensors();
         for j in 0..2 {
-            if self.faults.sensor_stuck[j] {
+            if self.faults.sensor_stuck[j] || self.faults.rli_stuck[j] {
                 r.xi[j] = self.last_reading.xi[j];
+            }
+            if self.faults.sensor_stuck[j] || self.faults.tof_stuck[j] {
                 r.tof[j] = self.last_reading.tof[j];
             }
         }
