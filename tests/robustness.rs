@@ -275,3 +275,148 @@ fn a_long_xi_dropout_during_a_grasp_is_a_sensor_fault_a_short_one_is_not() {
         );
     }
 }
+
+// ---- the sample clock: backwards or jumping SampleTime ----
+
+use proxgrip::can::codec::SensorSample;
+use proxgrip::can::{Finger, Message};
+use proxgrip::daemon::Core;
+use proxgrip::sim::node::SimGripper;
+
+/// A core and a simulated gripper in lockstep, frames passed by hand.
+struct Pair {
+    core: Core,
+    sim: SimGripper,
+    now: u64,
+    ticks: u64,
+}
+
+impl Pair {
+    fn new() -> Self {
+        let cfg = Config::default();
+        let mut p = Self {
+            core: Core::new(&cfg),
+            sim: SimGripper::new(&cfg),
+            now: 1_000_000_000,
+            ticks: 0,
+        };
+        for _ in 0..50 {
+            p.tick(None);
+        }
+        assert!(p.core.ready());
+        p
+    }
+
+    /// One period; `extra` goes to the core after the gripper's frames.
+    fn tick(&mut self, extra: Option<proxgrip::can::Frame>) -> proxgrip::daemon::Record {
+        self.now += 1_000_000;
+        for f in self.sim.tick(self.now).iter().flatten() {
+            self.core.handle_frame(self.now, f);
+        }
+        self.ticks += 1;
+        if let Some(f) = extra {
+            self.core.handle_frame(self.now, &f);
+        }
+        let (tx, rec) = self.core.tick(self.now);
+        for f in tx.iter() {
+            self.sim.handle_frame(self.now, f);
+        }
+        rec
+    }
+
+    /// A valid SensorSample of finger 1 with the next counter and `time_us`.
+    fn frame(&self, time_us: u16, rli: f64) -> proxgrip::can::Frame {
+        // The frame goes in after the sim's frame of the same tick (counter
+        // `ticks`), so it carries the next one: valid for the E2E check.
+        let counter = ((self.ticks + 1) & 0x0F) as u8;
+        let msg = Message::SensorSample(
+            Finger::ALL[0],
+            SensorSample {
+                rli,
+                tof: 0.05,
+                tof_below_min: false,
+                tof_out_of_range: false,
+                rli_saturated: false,
+                sensor_fault: false,
+                sample_time_us: time_us,
+            },
+        );
+        self.core.codec().encode(&msg, counter).unwrap()
+    }
+}
+
+#[test]
+fn a_sample_time_that_goes_backwards_is_rejected_and_counted() {
+    // A frame with a valid CRC and the expected counter but a SampleTime
+    // 60 ms in the past (5.5 ms "forward" through the 16-bit wrap): stale.
+    let mut p = Pair::new();
+    let c0 = *p.core.counters();
+    let now_us = (p.now / 1000) as u16;
+    let stale = p.frame(now_us.wrapping_sub(60_000), 0.5);
+    let rec = p.tick(Some(stale));
+    let c = p.core.counters();
+    assert_eq!(c.stale_samples, c0.stale_samples + 1);
+    assert_eq!(
+        c.clock_resyncs, c0.clock_resyncs,
+        "no resync on one stale frame"
+    );
+    assert_ne!(rec.xi[0], 0.5, "the stale value was used");
+    // Also a time that did not advance at all.
+    let now_us = (p.now / 1000) as u16;
+    p.tick(Some(p.frame(now_us, 0.5)));
+    assert_eq!(p.core.counters().stale_samples, c0.stale_samples + 2);
+    // The genuine stream goes on without a fault.
+    for _ in 0..100 {
+        p.tick(None);
+    }
+    assert_eq!(p.core.fault(), None);
+}
+
+#[test]
+fn a_rebooted_sensor_clock_resyncs_on_evidence_only() {
+    // The sensor's time base jumps by 30 ms and stays there (a reboot): the
+    // first frames on the new base are rejected, three consistent ones in a
+    // row re-anchor the clock, and the samples are used again.
+    let cfg = Config::default();
+    let mut core = Core::new(&cfg);
+    let mut sim = SimGripper::new(&cfg);
+    let codec = *core.codec();
+    let mut e2e = proxgrip::can::E2eMonitor::new();
+    let mut now = 1_000_000_000u64;
+    let mut rejected_at = Vec::new();
+    for k in 0..200u64 {
+        now += 1_000_000;
+        for f in sim.tick(now).iter().flatten() {
+            let f = match codec
+                .decode_checked(f, &mut e2e)
+                .map(|d| (d.message, d.counter))
+            {
+                Ok((Message::SensorSample(finger, mut s), counter))
+                    if k >= 100 && finger.index() == 0 =>
+                {
+                    s.sample_time_us = s.sample_time_us.wrapping_add(30_000);
+                    codec
+                        .encode(&Message::SensorSample(finger, s), counter)
+                        .unwrap()
+                }
+                _ => *f,
+            };
+            let before = core.counters().stale_samples;
+            core.handle_frame(now, &f);
+            if core.counters().stale_samples > before {
+                rejected_at.push(k);
+            }
+        }
+        let (tx, _) = core.tick(now);
+        for f in tx.iter() {
+            sim.handle_frame(now, f);
+        }
+    }
+    assert_eq!(
+        rejected_at,
+        vec![100, 101],
+        "two rejected, the third re-anchors"
+    );
+    assert_eq!(core.counters().clock_resyncs, 1);
+    assert_eq!(core.fault(), None);
+}
