@@ -48,8 +48,12 @@ fn glitches_keep_the_grip_under_1_percent_xi_noise() {
 fn print_table() {
     for (name, noise, enabled) in [
         ("clean sensors", 0.0, true),
-        ("1 % ξ noise (seed 7)", 0.01, true),
-        ("clean sensors, sample gate off", 0.0, false),
+        ("1 % multiplicative ξ noise (seed 7)", 0.01, true),
+        (
+            "clean sensors, sample gate off (`control.plausibility.enabled = false`)",
+            0.0,
+            false,
+        ),
     ] {
         let mut cfg = Config::default();
         cfg.sensor.rli_noise = noise;
@@ -57,23 +61,27 @@ fn print_table() {
         cfg.control.plausibility.enabled = enabled;
         let (clean, out) = robustness::table(&cfg).unwrap();
         println!(
-            "\n### {name}: clean K_i {:.2} N/m, force {:.3} N\n",
-            clean.summary.k_i_final, clean.summary.force_n
+            "\n**{name}**: clean run K_i {:.2} N/m, force {:.3} N, peak {:.3} N. \
+             Cells: final K_i / clean, lowest force / clean, peak force [N].\n",
+            clean.summary.k_i_final, clean.summary.force_n, clean.summary.peak_force_n
         );
-        println!(
-            "| glitch | after gate | fingers | K_i / clean | min force / clean | peak force [N] |"
-        );
-        println!("|---|---|---|---|---|---|");
-        for o in out {
-            println!(
-                "| {} | {} ms | {} | {:.4} | {:.3} | {:.3} |",
-                o.scenario.glitch.name(),
-                o.scenario.after_ms,
-                if o.scenario.fingers[1] { "both" } else { "1" },
-                o.k_i_ratio,
-                o.min_force_ratio,
-                o.peak_force
-            );
+        print!("| glitch | fingers |");
+        for ms in robustness::AFTER_MS {
+            print!(" +{ms} ms |");
+        }
+        println!("\n|---|---|---|---|---|---|");
+        for row in out.chunks(2 * robustness::AFTER_MS.len()) {
+            for f in 0..2 {
+                let g = row[f].scenario.glitch.name();
+                print!("| {g} | {} |", if f == 0 { "1" } else { "both" });
+                for o in row.iter().skip(f).step_by(2) {
+                    print!(
+                        " {:.3} / {:.3} / {:.2} |",
+                        o.k_i_ratio, o.min_force_ratio, o.peak_force
+                    );
+                }
+                println!();
+            }
         }
     }
 }
@@ -419,4 +427,30 @@ fn a_rebooted_sensor_clock_resyncs_on_evidence_only() {
     );
     assert_eq!(core.counters().clock_resyncs, 1);
     assert_eq!(core.fault(), None);
+}
+
+#[test]
+fn an_o_tof_lost_on_the_approach_does_not_give_up_a_held_object() {
+    // The O-ToF of finger 1 reads "out of range" from 0.5 s on: the gate of
+    // eq. 6 can never open (no adaptation: K_i stays K_i,init, the grasp holds
+    // at F_d), but the encoders reach the measured width W, which is contact:
+    // the approach timeout (3 s here) must not open the fingers on the object.
+    let mut cfg = Config::default();
+    cfg.safety.approach_timeout_ms = 3000.0;
+    let mut l = ready(&cfg);
+    l.command(grasp()).unwrap();
+    l.run_until(500, |_, _| false);
+    l.gripper.set_faults(SimFaults {
+        tof_dead: [true, false],
+        ..SimFaults::default()
+    });
+    l.run_until(6000, |_, _| false);
+    assert_eq!(l.core.fault(), None);
+    assert_eq!(l.core.state(), DaemonState::Holding);
+    assert_eq!(l.core.counters().approach_timeouts, 0);
+    let f = l.gripper.plant().contact_force();
+    assert!(
+        (f - 2.727).abs() < 0.05,
+        "held at the impedance force: {f} N"
+    );
 }

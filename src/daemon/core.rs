@@ -224,13 +224,16 @@ pub struct Snapshot {
 ///
 /// The 16-bit time wraps every 65.536 ms, so "backwards" and "far forward"
 /// alias; the receive time tells them apart. A frame whose sample time did
-/// not advance, or advanced more than the receive time did plus
-/// `CLOCK_SLACK_NS`, is stale (an old or replayed frame) and rejected: it
+/// not advance, or advanced more than the receive time did plus a slack
+/// (`slack_ns`), is stale (an old or replayed frame) and rejected: it
 /// is not a sample. Only evidence moves the time base: `RESYNC_FRAMES`
 /// rejected frames in a row that advance consistently among themselves (a
 /// rebooted sensor's new clock) re-anchor it. Slow drift re-anchors too.
 #[derive(Debug, Clone, Copy, Default)]
 struct SampleClock {
+    /// How much more a sample time may advance than its receive time did:
+    /// a latency that shrank from one frame to the next [ns].
+    slack_ns: u64,
     anchored: bool,
     last_raw: u16,
     last_rx_ns: u64,
@@ -242,10 +245,11 @@ struct SampleClock {
     rejected_rx_ns: u64,
 }
 
-/// How much more a sample time may advance than its receive time did [ns]:
-/// a latency that shrank from one frame to the next. A 16-bit time 60 ms in
-/// the past reads as 5.5 ms forward, so this must stay well below that.
-const CLOCK_SLACK_NS: u64 = 2_000_000;
+/// The least slack of [`SampleClock`] [ns]; the slack is a tenth of the
+/// sensor stream timeout above that (2 ms at the production 5 ms; 30 ms for
+/// a slow VM's 300 ms). A 16-bit time 60 ms in the past reads as 5.5 ms
+/// forward, which only a slack below ~5 ms can tell.
+const CLOCK_SLACK_MIN_NS: u64 = 2_000_000;
 /// Mapped sample time and receive time further apart than this re-anchor
 /// the clock (drift between the sensor's and the host's clock) [ns].
 const CLOCK_DRIFT_NS: i128 = 5_000_000;
@@ -253,19 +257,27 @@ const CLOCK_DRIFT_NS: i128 = 5_000_000;
 const RESYNC_FRAMES: u32 = 3;
 
 impl SampleClock {
+    /// A clock for a sensor stream with timeout `timeout_ns`.
+    fn new(timeout_ns: u64) -> Self {
+        Self {
+            slack_ns: (timeout_ns / 10).max(CLOCK_SLACK_MIN_NS),
+            ..Self::default()
+        }
+    }
+
     /// Whether `raw` at `rx_ns` plausibly follows `(prev_raw, prev_rx)`.
-    fn follows(prev_raw: u16, prev_rx: u64, raw: u16, rx_ns: u64) -> bool {
+    fn follows(&self, prev_raw: u16, prev_rx: u64, raw: u16, rx_ns: u64) -> bool {
         let d_us = u64::from(raw.wrapping_sub(prev_raw));
-        d_us > 0 && d_us * 1000 <= rx_ns.saturating_sub(prev_rx) + CLOCK_SLACK_NS
+        d_us > 0 && d_us * 1000 <= rx_ns.saturating_sub(prev_rx) + self.slack_ns
     }
 
     /// The sample time [ns] and whether the clock re-anchored, or `None` for
     /// a stale frame (rejected, see the type's documentation).
     fn map(&mut self, raw: u16, rx_ns: u64) -> Option<(u64, bool)> {
         let mut resync = false;
-        if self.anchored && !Self::follows(self.last_raw, self.last_rx_ns, raw, rx_ns) {
+        if self.anchored && !self.follows(self.last_raw, self.last_rx_ns, raw, rx_ns) {
             let chained = self.rejected > 0
-                && Self::follows(self.rejected_raw, self.rejected_rx_ns, raw, rx_ns);
+                && self.follows(self.rejected_raw, self.rejected_rx_ns, raw, rx_ns);
             self.rejected = if chained { self.rejected + 1 } else { 1 };
             self.rejected_raw = raw;
             self.rejected_rx_ns = rx_ns;
@@ -371,7 +383,7 @@ impl Core {
             bus: BusState::ErrorActive,
             sensors: [None; 2],
             feedback: [None; 2],
-            clocks: [SampleClock::default(); 2],
+            clocks: [SampleClock::new(ms(cfg.can.sensor_timeout_ms)); 2],
             monitor: StuckMonitor::new(cfg),
             ready_since_ns: None,
             gains: GraspGains {
@@ -893,7 +905,10 @@ impl Core {
         g.force =
             0.5 * ((c.k_i * (c.x_v1[0] - s.x[0])).abs() + (c.k_i * (c.x_v1[1] - s.x[1])).abs());
         match self.state {
-            DaemonState::Approaching if c.gate => {
+            // Contact: the gate of eq. 6, or the encoders closed to the width W
+            // the O-ToF measured at start (an O-ToF lost on the approach must
+            // not leave a held object to the approach timeout).
+            DaemonState::Approaching if c.gate || s.x[0] - s.x[1] <= g.width => {
                 g.contact_ns = Some(now_ns);
                 self.state = DaemonState::Contact;
             }

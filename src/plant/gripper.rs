@@ -100,6 +100,11 @@ impl Plant {
         self.object.distances(self.state().x)
     }
 
+    /// The sensor models.
+    pub fn sensor_model(&self) -> &SensorModel {
+        &self.sensors
+    }
+
     /// What the fingertip sensors report now.
     pub fn read_sensors(&mut self) -> SensorReading {
         let l = self.distances();

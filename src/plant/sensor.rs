@@ -45,6 +45,11 @@ impl SensorModel {
         }
     }
 
+    /// The O-ToF maximum range [m] (what an out-of-range reading reports).
+    pub fn tof_max(&self) -> f64 {
+        self.cfg.tof_max
+    }
+
     /// Noise-free O-RLI output at signed distance `l` and whether it is saturated.
     pub fn rli(&self, l: f64) -> (f64, bool) {
         let c = &self.cfg;

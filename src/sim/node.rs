@@ -43,6 +43,8 @@ pub struct SimFaults {
     pub rli_stuck: [bool; 2],
     /// Sensor j repeats its last O-ToF value l only (the O-RLI stays live).
     pub tof_stuck: [bool; 2],
+    /// Sensor j's O-ToF reads out of range (no target) whatever is there.
+    pub tof_dead: [bool; 2],
     /// Sensor j raises its SensorFault flag.
     pub sensor_fault_flag: [bool; 2],
     /// Drive j reports a drive fault.
@@ -75,6 +77,7 @@ impl Default for SimFaults {
             sensor_stuck: [false; 2],
             rli_stuck: [false; 2],
             tof_stuck: [false; 2],
+            tof_dead: [false; 2],
             sensor_fault_flag: [false; 2],
             drive_fault: [false; 2],
             motor_unresponsive: [false; 2],
@@ -407,6 +410,11 @@ impl SimGripper {
             }
             if self.faults.sensor_stuck[j] || self.faults.tof_stuck[j] {
                 r.tof[j] = self.last_reading.tof[j];
+            }
+            if self.faults.tof_dead[j] {
+                r.tof[j] = self.plant.sensor_model().tof_max();
+                r.tof_below_min[j] = false;
+                r.tof_out_of_range[j] = true;
             }
         }
         self.last_reading = r;
