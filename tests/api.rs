@@ -231,11 +231,18 @@ fn status_has_every_field() {
         "commands_rejected",
         "clock_resyncs",
         "grasps",
+        "approach_timeouts",
+        "commands_expired",
+        "rli_saturated",
+        "tof_below_min",
+        "stale_samples",
+        "held_samples",
     ] {
         assert!(c[k].is_u64(), "{k}");
     }
+    assert!(v["causes"].as_array().unwrap().is_empty());
     let faults = c["faults"].as_object().unwrap();
-    assert_eq!(faults.len(), 9);
+    assert_eq!(faults.len(), proxgrip::daemon::FaultCode::COUNT);
     assert_eq!(faults["estop"], 0);
 }
 

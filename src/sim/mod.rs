@@ -11,10 +11,13 @@ pub mod inloop;
 pub mod node;
 pub mod output;
 pub mod realtime;
+pub mod robustness;
 pub mod vcan;
 
 use crate::config::Config;
-use crate::control::{GraspGains, Internals, Mvdc, Params, StartError};
+use crate::control::{
+    GraspGains, Internals, Mvdc, Params, Phase, Sample, StartError, StuckMonitor,
+};
 use crate::plant::Plant;
 
 /// One row of a grasp's time series.
@@ -65,11 +68,27 @@ pub struct Summary {
     pub impulse_pd: f64,
     /// Largest contact force during the grasp [N].
     pub peak_force_n: f64,
+    /// The finger the daemon's stuck-sensor monitor would have faulted
+    /// (`sensor_implausible`), run alongside: `None` on a healthy grasp.
+    pub sensor_implausible: Option<usize>,
+    /// Steps in which the sample gate held a value.
+    pub held_steps: u64,
 }
 
 /// Runs one grasp of `cfg.sim.duration` seconds; records every control
 /// step into `record` when given.
-pub fn run_grasp(cfg: &Config, mut record: Option<&mut Vec<Row>>) -> Result<Summary, StartError> {
+pub fn run_grasp(cfg: &Config, record: Option<&mut Vec<Row>>) -> Result<Summary, StartError> {
+    run_grasp_with(cfg, record, |_| {})
+}
+
+/// [`run_grasp`] with every sample passed through `tamper` before the
+/// controller sees it (sensor glitches for [`robustness`]); the rows record
+/// the tampered values.
+pub fn run_grasp_with(
+    cfg: &Config,
+    mut record: Option<&mut Vec<Row>>,
+    mut tamper: impl FnMut(&mut Sample),
+) -> Result<Summary, StartError> {
     let dt = cfg.control.period;
     let steps = (cfg.sim.duration / dt).round() as u64;
     let mut plant = Plant::new(cfg);
@@ -81,12 +100,23 @@ pub fn run_grasp(cfg: &Config, mut record: Option<&mut Vec<Row>>) -> Result<Summ
     };
     let (s0, _) = plant.sample(0.0);
     let width = ctrl.start(&s0, gains)?;
+    let mut monitor = StuckMonitor::new(cfg);
+    let mut held_steps = 0;
     let mut peak = 0.0f64;
     let mut last = None;
     for k in 0..=steps {
         let t = k as f64 * dt;
-        let (s, _) = plant.sample(t);
+        let (mut s, _) = plant.sample(t);
+        tamper(&mut s);
         let out = ctrl.step(&s);
+        held_steps += u64::from(out.internals.held != 0);
+        // The daemon's phases: approaching until the gate opens, then contact.
+        let phase = if ctrl.trigger_time().is_some() {
+            Phase::Contact
+        } else {
+            Phase::Approach
+        };
+        monitor.update(&s, 0.0, phase);
         let force = plant.contact_force();
         peak = peak.max(force);
         if let Some(rec) = record.as_deref_mut() {
@@ -119,5 +149,7 @@ pub fn run_grasp(cfg: &Config, mut record: Option<&mut Vec<Row>>) -> Result<Summ
         trigger_s: ctrl.trigger_time(),
         impulse_pd: ctrl.impulse_pd(),
         peak_force_n: peak,
+        sensor_implausible: monitor.implausible(),
+        held_steps,
     })
 }
