@@ -10,6 +10,7 @@
 //! - [`config`]: TOML configuration with strict validation.
 //! - [`can`]: frame codec (from `docs/can/proxgrip.dbc`) and transports.
 //! - [`rt`]: SCHED_FIFO loop, deadlines, latency statistics.
+//! - [`drive`]: drive backends (CiA 402, MIT mode) as sans-IO state machines.
 //! - [`daemon`]: the sans-IO daemon core, safety supervisor and control API.
 #![warn(missing_docs)]
 // Loops over the finger index j mirror the paper's subscripts.
@@ -19,6 +20,7 @@ pub mod can;
 pub mod config;
 pub mod control;
 pub mod daemon;
+pub mod drive;
 pub mod plant;
 pub mod rt;
 pub mod sim;

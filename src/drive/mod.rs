@@ -1,0 +1,372 @@
+//! Drive backends: the protocol layer between the daemon core and a finger motor.
+//!
+//! The core asks one thing per finger and cycle — "force F, enabled /
+//! disabled / quick-stop" ([`DriveRequest`]) — and reads back position,
+//! velocity, state and faults ([`DriveFeedback`]). Each wire protocol is a
+//! sans-IO state machine of its own behind [`DriveBackend`]:
+//! (time, received frames) → (frames to send, new state). No clock, no
+//! socket, no allocation per cycle: received frames are offered through
+//! [`DriveBackend::on_frame`], one [`DriveBackend::poll`] per cycle fills a
+//! fixed-capacity [`TxFrames`], and events worth a log line are queued in a
+//! fixed ring ([`EventQueue`]) for a non-RT thread to drain.
+//!
+//! - [`transmission`]: force ↔ torque ↔ drive units, position ↔ counts.
+//! - [`cia402`]: CANopen CiA 402 drives in cyclic synchronous torque mode
+//!   (SDO client, NMT, heartbeat, EMCY, start-up sequence, power state
+//!   machine) and a simulated CiA 402 drive ([`cia402::sim`]).
+//! - [`mit`]: "MIT mode" quasi-direct-drive actuators (CubeMars AK and
+//!   compatibles) and a simulated actuator ([`mit::sim`]).
+//!
+//! # How today's proxgrip frames fit
+//!
+//! The proxgrip drive protocol (`MotorCommandN` / `MotorFeedbackN` in
+//! [`crate::can::codec`]) is the degenerate case of this interface; its
+//! codec stays where it is and a `proxgrip` backend maps:
+//!
+//! | here                                   | proxgrip frame                                   |
+//! |----------------------------------------|--------------------------------------------------|
+//! | `DriveCommand::Force(F)`               | `MotorCommand { force: F, enable: true, mode: Force }` |
+//! | `DriveCommand::Disabled`               | `MotorCommand { force: 0, enable: false, mode: Disabled }` |
+//! | `DriveCommand::QuickStop`              | `MotorCommand { force: 0, enable: false, mode: Disabled }` (the firmware has no ramp; zero torque *is* its quick stop) |
+//! | `DriveCommand::HoldOpen` (not here)     | `mode: HoldOpen` stays a core-level command of the proxgrip protocol |
+//! | `DriveFeedback::position/velocity`     | `MotorFeedback::position/velocity` (already in m, m/s: identity transmission) |
+//! | `DriveState::Enabled / Ready`          | `DriveStatus::enabled` set / clear               |
+//! | `DriveState::Fault(WatchdogTripped)`   | `DriveStatus::watchdog_tripped`                  |
+//! | `DriveState::Fault(Overcurrent)`       | `DriveStatus::overcurrent`                       |
+//! | `DriveState::Fault(DriveReported)`     | `DriveStatus::fault`                             |
+//! | `FaultCause::FeedbackTimeout`          | no `MotorFeedbackN` within the stream timeout    |
+//!
+//! See `docs/drives.md`.
+
+pub mod cia402;
+pub mod mit;
+pub mod transmission;
+
+pub use transmission::{DriveTransmission, TransmissionError, VelocityUnit};
+
+use crate::can::Frame;
+
+/// What the core wants from one finger's drive this cycle.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum DriveCommand {
+    /// Power stage off (or held at "ready"); zero torque.
+    Disabled,
+    /// Power stage on, fingertip force setpoint u_j [N] (positive closes).
+    Force(f64),
+    /// Stop now (e-stop): the drive's quick stop, then power stage off.
+    QuickStop,
+}
+
+/// One cycle's request: the command plus a fault-reset edge request.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DriveRequest {
+    /// The command.
+    pub command: DriveCommand,
+    /// Acknowledge a drive fault (the daemon's `clear`); acted on once per
+    /// rising edge of this flag.
+    pub fault_reset: bool,
+}
+
+impl DriveRequest {
+    /// Disabled, no reset.
+    pub const DISABLED: Self = Self {
+        command: DriveCommand::Disabled,
+        fault_reset: false,
+    };
+
+    /// Force `f` [N], no reset.
+    pub fn force(f: f64) -> Self {
+        Self {
+            command: DriveCommand::Force(f),
+            fault_reset: false,
+        }
+    }
+}
+
+/// Why a drive is not (yet) ready; none of these is a fault: the backend
+/// keeps trying, and the core reports "drive not ready".
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum NotReady {
+    /// Start-up configuration running (step index into the sequence).
+    Configuring {
+        /// Object index being configured (0 for NMT steps).
+        index: u16,
+    },
+    /// Waiting for the drive to answer at all (boot-up, first reply).
+    NoResponse,
+    /// Configured, but the power stage does not reach Operation Enabled
+    /// (STO low, DC bus off, a transition timed out); retrying.
+    PowerStage,
+}
+
+impl NotReady {
+    /// Text for `StatusText` and logs.
+    pub fn text(&self) -> &'static str {
+        match self {
+            NotReady::Configuring { .. } => "drive not ready: configuring",
+            NotReady::NoResponse => "drive not ready: no response",
+            NotReady::PowerStage => {
+                "drive not ready: power stage does not enable (STO low or DC bus off?)"
+            }
+        }
+    }
+}
+
+/// What went wrong, as the core's drive fault reports it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum FaultCause {
+    /// The drive reports a fault (CiA 402 statusword fault bit; `code` is 0x603F).
+    DriveReported,
+    /// An emergency message (CiA 301 EMCY; `code` is its error code).
+    Emergency,
+    /// The drive's heartbeat stopped or left Operational.
+    HeartbeatLost,
+    /// No feedback frame within the feedback timeout.
+    FeedbackTimeout,
+    /// The drive's own command watchdog tripped (proxgrip `WatchdogTripped`).
+    WatchdogTripped,
+    /// Overcurrent reported by the drive.
+    Overcurrent,
+    /// Start-up configuration failed (see the backend's start-up error).
+    Configuration,
+    /// MIT reply error byte non-zero (`code` is the byte).
+    ErrorByte,
+    /// Temperature above the configured limit (`code` is °C).
+    OverTemperature,
+    /// A setpoint could not be encoded (outside the wire range); zero was sent.
+    Unencodable,
+}
+
+/// A drive fault: cause and a protocol-specific code.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct DriveFault {
+    /// What happened.
+    pub cause: FaultCause,
+    /// Error code: 0x603F / EMCY code for CiA 402, error byte for MIT, 0 if none.
+    pub code: u32,
+}
+
+impl DriveFault {
+    /// A fault with no code.
+    pub const fn new(cause: FaultCause) -> Self {
+        Self { cause, code: 0 }
+    }
+
+    /// Short text for `StatusText` and logs (the code's meaning where known).
+    pub fn text(&self) -> &'static str {
+        match self.cause {
+            FaultCause::DriveReported | FaultCause::Emergency => {
+                cia402::emcy::error_code_text(self.code as u16)
+            }
+            FaultCause::HeartbeatLost => "drive heartbeat lost",
+            FaultCause::FeedbackTimeout => "no drive feedback within the timeout",
+            FaultCause::WatchdogTripped => "drive command watchdog tripped",
+            FaultCause::Overcurrent => "drive overcurrent",
+            FaultCause::Configuration => "drive start-up configuration failed",
+            FaultCause::ErrorByte => "actuator reports an error",
+            FaultCause::OverTemperature => "actuator over temperature",
+            FaultCause::Unencodable => "setpoint outside the wire range",
+        }
+    }
+}
+
+/// The drive's state as the core sees it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum DriveState {
+    /// Not usable yet; the backend keeps trying. Not a fault.
+    NotReady(NotReady),
+    /// Configured and answering, power stage off (zero torque).
+    Ready,
+    /// Power stage on; torque follows the setpoint.
+    Enabled,
+    /// Quick stop active (torque ramped to zero by the drive).
+    QuickStopActive,
+    /// Faulted; a `fault_reset` request tries to clear it.
+    Fault(DriveFault),
+}
+
+/// One cycle's feedback from a drive, in fingertip units.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DriveFeedback {
+    /// Fingertip position x_j [m].
+    pub position: f64,
+    /// Fingertip velocity ẋ_j [m/s].
+    pub velocity: f64,
+    /// Fingertip force from the drive's actual torque [N], if it reports one.
+    pub force: Option<f64>,
+    /// Receive time [ns] of the newest feedback frame; 0 if none yet.
+    pub stamp_ns: u64,
+    /// State.
+    pub state: DriveState,
+}
+
+/// Capacity of [`TxFrames`]: the most any backend sends in one cycle.
+pub const TX_CAP: usize = 8;
+
+/// Frames a backend wants sent this cycle: fixed capacity, no allocation.
+#[derive(Debug, Clone, Copy)]
+pub struct TxFrames {
+    frames: [Option<Frame>; TX_CAP],
+    len: usize,
+    overflow: u64,
+}
+
+impl Default for TxFrames {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl TxFrames {
+    /// Empty.
+    pub const fn new() -> Self {
+        Self {
+            frames: [None; TX_CAP],
+            len: 0,
+            overflow: 0,
+        }
+    }
+
+    /// Queue a frame; `false` (and counted) if full.
+    pub fn push(&mut self, f: Frame) -> bool {
+        if self.len == TX_CAP {
+            self.overflow += 1;
+            return false;
+        }
+        self.frames[self.len] = Some(f);
+        self.len += 1;
+        true
+    }
+
+    /// Frames queued, in order.
+    pub fn iter(&self) -> impl Iterator<Item = &Frame> {
+        self.frames[..self.len].iter().flatten()
+    }
+
+    /// Number queued.
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    /// Nothing queued.
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    /// Drop the queued frames (keeps the overflow count).
+    pub fn clear(&mut self) {
+        self.len = 0;
+    }
+
+    /// Frames refused because the buffer was full, since creation.
+    pub fn overflow(&self) -> u64 {
+        self.overflow
+    }
+}
+
+/// Capacity of [`EventQueue`].
+pub const EVENT_CAP: usize = 32;
+
+/// Events worth one log line each, queued on the RT path and drained by a
+/// non-RT thread (fixed ring; the oldest are dropped and counted when full).
+#[derive(Debug, Clone, Copy)]
+pub struct EventQueue<E: Copy> {
+    ring: [Option<E>; EVENT_CAP],
+    head: usize,
+    len: usize,
+    dropped: u64,
+}
+
+impl<E: Copy> Default for EventQueue<E> {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl<E: Copy> EventQueue<E> {
+    /// Empty.
+    pub const fn new() -> Self {
+        Self {
+            ring: [None; EVENT_CAP],
+            head: 0,
+            len: 0,
+            dropped: 0,
+        }
+    }
+
+    /// Queue an event (drops the oldest when full).
+    pub fn push(&mut self, e: E) {
+        if self.len == EVENT_CAP {
+            self.head = (self.head + 1) % EVENT_CAP;
+            self.len -= 1;
+            self.dropped += 1;
+        }
+        self.ring[(self.head + self.len) % EVENT_CAP] = Some(e);
+        self.len += 1;
+    }
+
+    /// The oldest event, if any.
+    pub fn pop(&mut self) -> Option<E> {
+        if self.len == 0 {
+            return None;
+        }
+        let e = self.ring[self.head].take();
+        self.head = (self.head + 1) % EVENT_CAP;
+        self.len -= 1;
+        e
+    }
+
+    /// Events dropped because nobody drained the queue in time.
+    pub fn dropped(&self) -> u64 {
+        self.dropped
+    }
+}
+
+/// One finger's drive, whatever its protocol: a sans-IO state machine.
+///
+/// Per cycle the caller offers every received frame to
+/// [`on_frame`](Self::on_frame) (stamped with its receive time), then calls
+/// [`poll`](Self::poll) once with the cycle time and the request, sends the
+/// frames it queued and reads [`feedback`](Self::feedback). Nothing here
+/// blocks, allocates or reads a clock.
+pub trait DriveBackend {
+    /// Offer a received frame; `true` if it belonged to this drive.
+    fn on_frame(&mut self, now_ns: u64, frame: &Frame) -> bool;
+    /// Advance one cycle at `now_ns` and queue the frames to send.
+    fn poll(&mut self, now_ns: u64, request: &DriveRequest, tx: &mut TxFrames);
+    /// The latest feedback.
+    fn feedback(&self) -> DriveFeedback;
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn tx_frames_are_bounded_and_counted() {
+        let mut tx = TxFrames::new();
+        let f = Frame::new_standard(1, &[]).unwrap();
+        for _ in 0..TX_CAP {
+            assert!(tx.push(f));
+        }
+        assert!(!tx.push(f));
+        assert_eq!((tx.len(), tx.overflow()), (TX_CAP, 1));
+        tx.clear();
+        assert!(tx.is_empty() && tx.iter().next().is_none());
+    }
+
+    #[test]
+    fn event_queue_drops_the_oldest() {
+        let mut q = EventQueue::<u32>::new();
+        for i in 0..(EVENT_CAP as u32 + 3) {
+            q.push(i);
+        }
+        assert_eq!(q.dropped(), 3);
+        assert_eq!(q.pop(), Some(3));
+        let mut n = 1;
+        while q.pop().is_some() {
+            n += 1;
+        }
+        assert_eq!(n, EVENT_CAP);
+    }
+}
