@@ -1,2 +1,633 @@
 //! CANopen CiA 402 drives in cyclic synchronous torque mode (CST, mode 10).
+//!
+//! - [`sdo`]: SDO frames, abort codes, the sans-IO client;
+//! - [`nmt`]: NMT commands, heartbeat frames and consumer; [`emcy`]: EMCY;
+//! - [`pdo`]: PDO mappings; [`power`]: the CiA 402 power state machine;
+//! - [`startup`]: the start-up configuration step machine;
+//! - [`Cia402Drive`]: the [`DriveBackend`] tying them together;
+//! - [`sim`]: a simulated CiA 402 drive (object dictionary, SDO server,
+//!   NMT, heartbeat, EMCY, RPDO watchdog, state machine, pitfalls).
+//!
+//! SYNC (COB-ID 0x080) is not produced here: the daemon's cycle produces
+//! it (the synchronous-cycle work in `can/`). The backend's RPDO is sent
+//! every cycle and the drive applies it at the next SYNC (transmission type
+//! 1); the TPDOs come back after each SYNC.
+
 pub mod emcy;
+pub mod nmt;
+pub mod pdo;
+pub mod power;
+pub mod sdo;
+pub mod sim;
+pub mod startup;
+
+use super::transmission::{permille_to_torque, torque_to_permille, DriveTransmission};
+use super::{
+    DriveBackend, DriveCommand, DriveFault, DriveFeedback, DriveRequest, DriveState, EventQueue,
+    FaultCause, NotReady, TxFrames,
+};
+use crate::can::Frame;
+use embedded_can::Frame as _;
+use nmt::{HeartbeatConsumer, HeartbeatStatus, NmtState};
+use pdo::Mapping;
+use power::{PowerMachine, PowerState, PowerTarget};
+use sdo::{SdoClient, SdoDone, SdoError};
+use serde::Deserialize;
+use startup::{Progress, Startup, StartupError, StartupEvent, StartupResult};
+
+/// `[drive.cia402]`: bus parameters shared by both fingers' drives.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Cia402Config {
+    /// Node IDs of the left and right finger drives (1..=127, distinct).
+    pub node_ids: [u8; 2],
+    /// Node ID the master uses for its own heartbeat (fallback watchdog), 1..=127.
+    pub master_node_id: u8,
+    /// SYNC / control cycle [µs], written to 0x1006.
+    pub cycle_us: u32,
+    /// SDO answer timeout [ms].
+    pub sdo_timeout_ms: u32,
+    /// Time to wait for the boot-up message after reset communication [ms].
+    pub boot_timeout_ms: u32,
+    /// Drive heartbeat producer time 0x1017 [ms]; 0 = do not ask for one.
+    pub heartbeat_ms: u16,
+    /// Master's heartbeat consumer timeout [ms] (> heartbeat_ms).
+    pub heartbeat_timeout_ms: u32,
+    /// No TPDO within this time in operational → fault [ms].
+    pub feedback_timeout_ms: u32,
+    /// The drive's own RPDO timeout 0x1400:05 (and the consumer time of the
+    /// fallback 0x1016:01) [ms]: it stops the torque if the master dies.
+    pub rpdo_timeout_ms: u16,
+    /// Timeout of one power-state transition [ms].
+    pub transition_timeout_ms: u32,
+    /// Plausible rated torque 0x6076, minimum [N·m].
+    pub rated_torque_min_nm: f64,
+    /// Plausible rated torque 0x6076, maximum [N·m].
+    pub rated_torque_max_nm: f64,
+    /// Torque limit [‰ of rated], written to 0x6072 and enforced here.
+    pub max_torque_permille: u16,
+    /// Retry a failed start-up after this long [ms]; 0 = only on fault reset.
+    pub retry_ms: u32,
+}
+
+/// Why a `[drive.cia402]` section was refused.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+pub enum Cia402ConfigError {
+    /// A node ID outside 1..=127 or used twice.
+    #[error("drive.cia402.{key} = {value}: node IDs must be 1..=127 and distinct")]
+    NodeId {
+        /// Key.
+        key: &'static str,
+        /// Value.
+        value: u8,
+    },
+    /// A time that must be positive is 0.
+    #[error("drive.cia402.{0} = 0: must be > 0")]
+    Zero(&'static str),
+    /// Heartbeat timeout not above the producer time.
+    #[error("drive.cia402.heartbeat_timeout_ms = {timeout}: must exceed heartbeat_ms = {period}")]
+    HeartbeatTimeout {
+        /// Timeout.
+        timeout: u32,
+        /// Producer time.
+        period: u16,
+    },
+    /// Rated-torque range empty or not finite.
+    #[error("drive.cia402.rated_torque_min_nm/max_nm = {min}/{max}: need 0 < min <= max, finite")]
+    RatedRange {
+        /// Min.
+        min: f64,
+        /// Max.
+        max: f64,
+    },
+    /// Torque limit above i16.
+    #[error("drive.cia402.max_torque_permille = {0}: must be 1..=32767")]
+    MaxTorque(u16),
+    /// The drive's RPDO timeout is not longer than a cycle.
+    #[error("drive.cia402.rpdo_timeout_ms = {rpdo} ms: must exceed the cycle ({cycle_us} µs)")]
+    RpdoTimeout {
+        /// Timeout.
+        rpdo: u16,
+        /// Cycle.
+        cycle_us: u32,
+    },
+}
+
+impl Cia402Config {
+    /// Check every key.
+    pub fn validate(&self) -> Result<(), Cia402ConfigError> {
+        for (key, v) in [
+            ("node_ids", self.node_ids[0]),
+            ("node_ids", self.node_ids[1]),
+            ("master_node_id", self.master_node_id),
+        ] {
+            if !(1..=127).contains(&v) {
+                return Err(Cia402ConfigError::NodeId { key, value: v });
+            }
+        }
+        if self.node_ids[0] == self.node_ids[1] {
+            return Err(Cia402ConfigError::NodeId {
+                key: "node_ids",
+                value: self.node_ids[1],
+            });
+        }
+        if self.node_ids.contains(&self.master_node_id) {
+            return Err(Cia402ConfigError::NodeId {
+                key: "master_node_id",
+                value: self.master_node_id,
+            });
+        }
+        for (key, v) in [
+            ("cycle_us", self.cycle_us),
+            ("sdo_timeout_ms", self.sdo_timeout_ms),
+            ("boot_timeout_ms", self.boot_timeout_ms),
+            ("feedback_timeout_ms", self.feedback_timeout_ms),
+            ("rpdo_timeout_ms", u32::from(self.rpdo_timeout_ms)),
+            ("transition_timeout_ms", self.transition_timeout_ms),
+        ] {
+            if v == 0 {
+                return Err(Cia402ConfigError::Zero(key));
+            }
+        }
+        if self.heartbeat_ms > 0 && self.heartbeat_timeout_ms <= u32::from(self.heartbeat_ms) {
+            return Err(Cia402ConfigError::HeartbeatTimeout {
+                timeout: self.heartbeat_timeout_ms,
+                period: self.heartbeat_ms,
+            });
+        }
+        let (min, max) = (self.rated_torque_min_nm, self.rated_torque_max_nm);
+        if !(min.is_finite() && max.is_finite() && min > 0.0 && min <= max) {
+            return Err(Cia402ConfigError::RatedRange { min, max });
+        }
+        if self.max_torque_permille == 0 || self.max_torque_permille > i16::MAX as u16 {
+            return Err(Cia402ConfigError::MaxTorque(self.max_torque_permille));
+        }
+        if u64::from(self.rpdo_timeout_ms) * 1000 <= u64::from(self.cycle_us) {
+            return Err(Cia402ConfigError::RpdoTimeout {
+                rpdo: self.rpdo_timeout_ms,
+                cycle_us: self.cycle_us,
+            });
+        }
+        Ok(())
+    }
+}
+
+/// Events of the CiA 402 backend: one log line each, outside the RT path.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Cia402Event {
+    /// A start-up step.
+    Startup(StartupEvent),
+    /// Start-up failed.
+    StartupFailed(StartupError),
+    /// Operational with these mappings and rated torque.
+    Operational(StartupResult),
+    /// Fault latched.
+    Fault(DriveFault),
+    /// An EMCY (also the "error reset" code 0).
+    Emergency(emcy::Emcy),
+    /// The power stage does not enable within the transition timeout.
+    PowerStageStuck(PowerState),
+    /// 0x603F read after a drive fault.
+    ErrorCode(u16),
+    /// A frame on one of this drive's COB-IDs that could not be used.
+    BadFrame {
+        /// COB-ID.
+        cob: u16,
+    },
+}
+
+// Not boxed: a restart (fault reset, retry) runs on the RT thread and must not allocate.
+#[allow(clippy::large_enum_variant)]
+#[derive(Debug, Clone)]
+enum Phase {
+    Startup(Startup),
+    Failed { err: StartupError, since_ns: u64 },
+    Operational(StartupResult),
+}
+
+/// One CiA 402 drive in CST as a [`DriveBackend`].
+#[derive(Debug, Clone)]
+pub struct Cia402Drive {
+    node: u8,
+    cfg: Cia402Config,
+    trans: DriveTransmission,
+    sdo: SdoClient,
+    phase: Phase,
+    hb: HeartbeatConsumer,
+    power: PowerMachine,
+    statusword: Option<u16>,
+    position: i32,
+    velocity: i32,
+    torque_pm: Option<i16>,
+    last_tpdo_ns: Option<u64>,
+    operational_since: u64,
+    fault: Option<DriveFault>,
+    stuck: bool,
+    reset_prev: bool,
+    error_code_pending: bool,
+    last_master_hb: u64,
+    /// A fault reset edge went out; the drive's fault clears when it leaves Fault.
+    reset_done: bool,
+    /// A frame the SDO client wants sent (segment request, abort), sent next poll.
+    pending_tx: Option<Frame>,
+    /// Queued events.
+    pub events: EventQueue<Cia402Event>,
+    /// Frames on our COB-IDs that failed to parse.
+    pub bad_frames: u64,
+}
+
+impl Cia402Drive {
+    /// A backend for drive `node`; config and transmission validated by the caller.
+    pub fn new(node: u8, cfg: Cia402Config, trans: DriveTransmission) -> Self {
+        Self {
+            node,
+            cfg,
+            trans,
+            sdo: SdoClient::new(node, u64::from(cfg.sdo_timeout_ms) * 1_000_000),
+            phase: Phase::Startup(Startup::new(node, cfg)),
+            hb: HeartbeatConsumer::new(node, 0),
+            power: PowerMachine::new(u64::from(cfg.transition_timeout_ms) * 1_000_000),
+            statusword: None,
+            position: 0,
+            velocity: 0,
+            torque_pm: None,
+            last_tpdo_ns: None,
+            operational_since: 0,
+            fault: None,
+            stuck: false,
+            reset_prev: false,
+            error_code_pending: false,
+            last_master_hb: 0,
+            reset_done: false,
+            pending_tx: None,
+            events: EventQueue::new(),
+            bad_frames: 0,
+        }
+    }
+
+    /// The drive's node ID.
+    pub fn node(&self) -> u8 {
+        self.node
+    }
+
+    /// The start-up error, if the start-up failed.
+    pub fn startup_error(&self) -> Option<StartupError> {
+        match &self.phase {
+            Phase::Failed { err, .. } => Some(*err),
+            _ => None,
+        }
+    }
+
+    /// The mappings and rated torque in effect, once operational.
+    pub fn operational(&self) -> Option<&StartupResult> {
+        match &self.phase {
+            Phase::Operational(r) => Some(r),
+            _ => None,
+        }
+    }
+
+    /// The last statusword, if one arrived.
+    pub fn statusword(&self) -> Option<u16> {
+        self.statusword
+    }
+
+    fn latch(&mut self, f: DriveFault) {
+        if self.fault.is_none() {
+            self.fault = Some(f);
+            self.events.push(Cia402Event::Fault(f));
+        }
+    }
+
+    fn restart(&mut self) {
+        self.phase = Phase::Startup(Startup::new(self.node, self.cfg));
+        self.sdo.cancel();
+        self.hb.reset(0);
+        self.statusword = None;
+        self.last_tpdo_ns = None;
+        self.torque_pm = None;
+        self.stuck = false;
+    }
+
+    fn on_tpdo(&mut self, now_ns: u64, map: &Mapping, data: &[u8]) {
+        if data.len() < map.bytes() {
+            self.bad_frames += 1;
+            return;
+        }
+        if let Some(v) = map.read_u64(data, 0x6041) {
+            self.statusword = Some(v as u16);
+        }
+        if let Some(v) = map.read_i64(data, 0x6064) {
+            self.position = v as i32;
+        }
+        if let Some(v) = map.read_i64(data, 0x606C) {
+            self.velocity = v as i32;
+        }
+        if let Some(v) = map.read_i64(data, 0x6077) {
+            self.torque_pm = Some(v as i16);
+        }
+        self.last_tpdo_ns = Some(now_ns);
+    }
+}
+
+fn push_opt(tx: &mut TxFrames, f: Option<Frame>) {
+    if let Some(f) = f {
+        tx.push(f);
+    }
+}
+
+impl DriveBackend for Cia402Drive {
+    fn on_frame(&mut self, now_ns: u64, frame: &Frame) -> bool {
+        if frame.is_extended() {
+            return false;
+        }
+        let id = frame.raw_id() as u16;
+        let node = u16::from(self.node);
+        let stamp = if frame.timestamp_ns() == 0 {
+            now_ns
+        } else {
+            frame.timestamp_ns()
+        };
+        if id == sdo::tx_cob(self.node) {
+            let mut out = None;
+            if let Some(r) = self.sdo.on_frame(now_ns, frame, &mut out) {
+                self.on_sdo_result(r);
+            }
+            // A segment request or abort the client wants sent goes out with
+            // the next poll; keep it simple: store nothing, the client's
+            // timeout covers a lost frame. Segmented uploads are driven here.
+            if let Some(f) = out {
+                self.pending_tx = Some(f);
+            }
+            return true;
+        }
+        if id == nmt::heartbeat_cob(self.node) {
+            let f = frame.with_timestamp(stamp);
+            match self.hb.on_frame(&f) {
+                Some(NmtState::BootUp) => {
+                    if let Phase::Startup(s) = &mut self.phase {
+                        let ev = &mut self.events;
+                        s.on_boot_up(&mut |e| ev.push(Cia402Event::Startup(e)));
+                    } else if matches!(self.phase, Phase::Operational(_)) {
+                        // The drive rebooted under us.
+                        self.latch(DriveFault::new(FaultCause::HeartbeatLost));
+                    }
+                }
+                Some(_) => {}
+                None => self.bad_frames += 1,
+            }
+            return true;
+        }
+        if id == emcy::cob_id(self.node) {
+            match emcy::Emcy::decode(frame) {
+                Ok(e) => {
+                    self.events.push(Cia402Event::Emergency(e));
+                    if e.code != 0 {
+                        self.latch(DriveFault {
+                            cause: FaultCause::Emergency,
+                            code: u32::from(e.code),
+                        });
+                    }
+                }
+                Err(_) => self.bad_frames += 1,
+            }
+            return true;
+        }
+        if id == 0x180 + node || id == 0x280 + node {
+            if let Phase::Operational(r) = &self.phase {
+                let map = if id == 0x180 + node { r.tpdo1 } else { r.tpdo2 };
+                self.on_tpdo(stamp, &map, frame.data());
+            }
+            return true;
+        }
+        false
+    }
+
+    fn poll(&mut self, now_ns: u64, req: &DriveRequest, tx: &mut TxFrames) {
+        if let Some(f) = self.pending_tx.take() {
+            tx.push(f);
+        }
+        let reset_edge = req.fault_reset && !self.reset_prev;
+        self.reset_prev = req.fault_reset;
+        let mut sdo_out = None;
+        if let Some(r) = self.sdo.poll(now_ns, &mut sdo_out) {
+            self.on_sdo_result(r);
+        }
+        push_opt(tx, sdo_out);
+        match &mut self.phase {
+            Phase::Startup(s) => {
+                let mut out = [None, None];
+                let ev = &mut self.events;
+                s.poll(now_ns, &mut self.sdo, &mut out, &mut |e| {
+                    ev.push(Cia402Event::Startup(e))
+                });
+                for f in out {
+                    push_opt(tx, f);
+                }
+                match s.progress() {
+                    Progress::Done(r) => {
+                        self.events.push(Cia402Event::Operational(r));
+                        let hb_timeout = if r.heartbeat {
+                            u64::from(self.cfg.heartbeat_timeout_ms) * 1_000_000
+                        } else {
+                            0
+                        };
+                        self.hb.start(hb_timeout, now_ns);
+                        self.operational_since = now_ns;
+                        self.phase = Phase::Operational(r);
+                    }
+                    Progress::Failed(err) => {
+                        self.events.push(Cia402Event::StartupFailed(err));
+                        self.phase = Phase::Failed {
+                            err,
+                            since_ns: now_ns,
+                        };
+                    }
+                    Progress::Running(_) => {}
+                }
+                return;
+            }
+            Phase::Failed { since_ns, .. } => {
+                let retry = u64::from(self.cfg.retry_ms) * 1_000_000;
+                if reset_edge || (retry > 0 && now_ns.saturating_sub(*since_ns) >= retry) {
+                    self.fault = None;
+                    self.restart();
+                }
+                return;
+            }
+            Phase::Operational(_) => {}
+        }
+        let Phase::Operational(r) = &self.phase else {
+            return;
+        };
+        let r = *r;
+        // Supervision.
+        match self.hb.status(now_ns) {
+            HeartbeatStatus::Lost => self.latch(DriveFault::new(FaultCause::HeartbeatLost)),
+            HeartbeatStatus::Alive(s) if s != NmtState::Operational => {
+                self.latch(DriveFault::new(FaultCause::HeartbeatLost))
+            }
+            _ => {}
+        }
+        let fb_timeout = u64::from(self.cfg.feedback_timeout_ms) * 1_000_000;
+        let newest = self.last_tpdo_ns.unwrap_or(self.operational_since);
+        if now_ns.saturating_sub(newest) > fb_timeout {
+            self.latch(DriveFault::new(FaultCause::FeedbackTimeout));
+        }
+        let pstate = self
+            .statusword
+            .map(PowerState::from_statusword)
+            .unwrap_or(PowerState::NotReadyToSwitchOn);
+        if matches!(pstate, PowerState::Fault | PowerState::FaultReactionActive)
+            && self.fault.is_none()
+        {
+            self.latch(DriveFault::new(FaultCause::DriveReported));
+            self.error_code_pending = true;
+        }
+        if self.error_code_pending && !self.sdo.busy() {
+            if let Ok(f) = self.sdo.upload(now_ns, 0x603F, 0) {
+                push_opt(tx, f);
+                self.error_code_pending = false;
+            }
+        }
+        if reset_edge {
+            match self.fault.map(|f| f.cause) {
+                // Communication lost: the drive may have rebooted; configure again.
+                Some(
+                    FaultCause::HeartbeatLost
+                    | FaultCause::FeedbackTimeout
+                    | FaultCause::Configuration,
+                ) => {
+                    self.fault = None;
+                    self.restart();
+                    return;
+                }
+                Some(_) => self.power.request_fault_reset(),
+                None => {}
+            }
+        }
+        // A drive-side fault clears once the drive left its fault state.
+        if let Some(f) = self.fault {
+            if matches!(
+                f.cause,
+                FaultCause::DriveReported | FaultCause::Emergency | FaultCause::Unencodable
+            ) && !matches!(pstate, PowerState::Fault | PowerState::FaultReactionActive)
+                && !self.power.resetting()
+                && self.reset_done
+            {
+                self.fault = None;
+                self.reset_done = false;
+            }
+        }
+        let target = match (self.fault, req.command) {
+            (Some(_), _) => PowerTarget::Disabled,
+            (None, DriveCommand::Force(_)) => PowerTarget::Enabled,
+            (None, DriveCommand::Disabled) => PowerTarget::Disabled,
+            (None, DriveCommand::QuickStop) => PowerTarget::QuickStop,
+        };
+        let was_resetting = self.power.resetting();
+        let step = self.power.step(now_ns, pstate, target);
+        if was_resetting && !self.power.resetting() {
+            self.reset_done = true;
+        }
+        if step.stuck && !self.stuck {
+            self.events.push(Cia402Event::PowerStageStuck(pstate));
+        }
+        self.stuck = step.stuck;
+        let mut torque_pm = 0i16;
+        if let (None, DriveCommand::Force(f), PowerState::OperationEnabled) =
+            (self.fault, req.command, pstate)
+        {
+            match torque_to_permille(
+                self.trans.force_to_torque(f),
+                r.rated_torque_nm,
+                self.cfg.max_torque_permille,
+            ) {
+                Ok(pm) => torque_pm = pm,
+                Err(_) => self.latch(DriveFault::new(FaultCause::Unencodable)),
+            }
+        }
+        let mut buf = [0u8; 8];
+        r.rpdo.write(&mut buf, 0x6040, i64::from(step.controlword));
+        r.rpdo.write(&mut buf, 0x6071, i64::from(torque_pm));
+        push_opt(
+            tx,
+            Frame::new_standard(startup::Pdo::Rpdo1.cob(self.node), &buf[..r.rpdo.bytes()]),
+        );
+        if r.needs_master_heartbeat {
+            let period = u64::from(self.cfg.rpdo_timeout_ms) * 1_000_000 / 3;
+            if now_ns.saturating_sub(self.last_master_hb) >= period {
+                self.last_master_hb = now_ns;
+                push_opt(
+                    tx,
+                    nmt::heartbeat(self.cfg.master_node_id, NmtState::Operational),
+                );
+            }
+        }
+    }
+
+    fn feedback(&self) -> DriveFeedback {
+        let state = match (&self.phase, self.fault) {
+            (_, Some(f)) => DriveState::Fault(f),
+            (Phase::Failed { .. }, None) => {
+                DriveState::Fault(DriveFault::new(FaultCause::Configuration))
+            }
+            (Phase::Startup(s), None) => {
+                let (index, _) = s.step().object();
+                if s.step() == startup::Step::ResetCommunication {
+                    DriveState::NotReady(NotReady::NoResponse)
+                } else {
+                    DriveState::NotReady(NotReady::Configuring { index })
+                }
+            }
+            (Phase::Operational(_), None) => {
+                match self.statusword.map(PowerState::from_statusword) {
+                    None => DriveState::NotReady(NotReady::NoResponse),
+                    Some(PowerState::OperationEnabled) => DriveState::Enabled,
+                    Some(PowerState::QuickStopActive) => DriveState::QuickStopActive,
+                    Some(_) if self.stuck => DriveState::NotReady(NotReady::PowerStage),
+                    Some(
+                        PowerState::ReadyToSwitchOn
+                        | PowerState::SwitchedOn
+                        | PowerState::SwitchOnDisabled,
+                    ) => DriveState::Ready,
+                    Some(_) => DriveState::NotReady(NotReady::PowerStage),
+                }
+            }
+        };
+        let rated = self.operational().map(|r| r.rated_torque_nm).unwrap_or(0.0);
+        DriveFeedback {
+            position: self.trans.counts_to_position(self.position),
+            velocity: self.trans.drive_velocity_to_velocity(self.velocity),
+            force: self
+                .torque_pm
+                .filter(|_| rated > 0.0)
+                .map(|pm| self.trans.torque_to_force(permille_to_torque(pm, rated))),
+            stamp_ns: self.last_tpdo_ns.unwrap_or(0),
+            state,
+        }
+    }
+}
+
+impl Cia402Drive {
+    fn on_sdo_result(&mut self, r: Result<SdoDone, SdoError>) {
+        match &mut self.phase {
+            Phase::Startup(s) => {
+                let ev = &mut self.events;
+                s.on_sdo(r, &mut |e| ev.push(Cia402Event::Startup(e)));
+            }
+            Phase::Operational(_) => {
+                // The only operational transfer: 0x603F after a drive fault.
+                if let Ok(SdoDone::Uploaded { index: 0x603F, .. }) = r {
+                    let code = r.ok().and_then(|d| d.value_u32()).unwrap_or(0) as u16;
+                    self.events.push(Cia402Event::ErrorCode(code));
+                    if let Some(f) = &mut self.fault {
+                        if f.cause == FaultCause::DriveReported {
+                            f.code = u32::from(code);
+                        }
+                    }
+                }
+            }
+            Phase::Failed { .. } => {}
+        }
+    }
+}

@@ -1,0 +1,334 @@
+//! The CiA 402 power state machine (CiA 402-2 §8.1.3 / IEC 61800-7-201):
+//! statusword decoding, controlword commands, and the master's side, which
+//! commands one transition per cycle and supervises each with a timeout.
+
+/// Controlword commands (bits 0–3 and 7; halt bit 8 always clear).
+pub mod cw {
+    /// Shutdown: → Ready to switch on (transitions 2, 6, 8).
+    pub const SHUTDOWN: u16 = 0x0006;
+    /// Switch on: → Switched on (transition 3); also "disable operation" (5).
+    pub const SWITCH_ON: u16 = 0x0007;
+    /// Enable operation: → Operation enabled (transition 4; 3+4 from RTSO).
+    pub const ENABLE_OPERATION: u16 = 0x000F;
+    /// Disable voltage: → Switch on disabled (7, 9, 10, 12).
+    pub const DISABLE_VOLTAGE: u16 = 0x0000;
+    /// Quick stop: → Quick stop active (11).
+    pub const QUICK_STOP: u16 = 0x0002;
+    /// Fault reset (rising edge of bit 7): Fault → Switch on disabled (15).
+    pub const FAULT_RESET: u16 = 0x0080;
+    /// Halt (bit 8).
+    pub const HALT: u16 = 0x0100;
+}
+
+/// Statusword bits used here.
+pub mod sw {
+    /// Ready to switch on.
+    pub const READY_TO_SWITCH_ON: u16 = 1 << 0;
+    /// Switched on.
+    pub const SWITCHED_ON: u16 = 1 << 1;
+    /// Operation enabled.
+    pub const OPERATION_ENABLED: u16 = 1 << 2;
+    /// Fault.
+    pub const FAULT: u16 = 1 << 3;
+    /// Voltage enabled (DC bus present).
+    pub const VOLTAGE_ENABLED: u16 = 1 << 4;
+    /// Quick stop (active low).
+    pub const QUICK_STOP: u16 = 1 << 5;
+    /// Switch on disabled.
+    pub const SWITCH_ON_DISABLED: u16 = 1 << 6;
+    /// Warning.
+    pub const WARNING: u16 = 1 << 7;
+    /// Remote (controlword processed).
+    pub const REMOTE: u16 = 1 << 9;
+}
+
+/// A CiA 402 power state.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum PowerState {
+    /// Not ready to switch on (drive initialising).
+    NotReadyToSwitchOn,
+    /// Switch on disabled.
+    SwitchOnDisabled,
+    /// Ready to switch on.
+    ReadyToSwitchOn,
+    /// Switched on.
+    SwitchedOn,
+    /// Operation enabled.
+    OperationEnabled,
+    /// Quick stop active.
+    QuickStopActive,
+    /// Fault reaction active.
+    FaultReactionActive,
+    /// Fault.
+    Fault,
+    /// A bit pattern the profile does not define.
+    Unknown,
+}
+
+impl PowerState {
+    /// Decode the statusword (CiA 402 Table 30).
+    pub fn from_statusword(s: u16) -> Self {
+        match (s & 0x4F, s & 0x6F) {
+            (0x00, _) => PowerState::NotReadyToSwitchOn,
+            (0x40, _) => PowerState::SwitchOnDisabled,
+            (0x0F, _) => PowerState::FaultReactionActive,
+            (0x08, _) => PowerState::Fault,
+            (_, 0x21) => PowerState::ReadyToSwitchOn,
+            (_, 0x23) => PowerState::SwitchedOn,
+            (_, 0x27) => PowerState::OperationEnabled,
+            (_, 0x07) => PowerState::QuickStopActive,
+            _ => PowerState::Unknown,
+        }
+    }
+
+    /// A statusword for this state (the simulated drive's side), with the
+    /// voltage-enabled bit as given.
+    pub fn statusword(self, voltage: bool) -> u16 {
+        let base = match self {
+            PowerState::NotReadyToSwitchOn => 0x0000,
+            PowerState::SwitchOnDisabled => 0x0040,
+            PowerState::ReadyToSwitchOn => 0x0021,
+            PowerState::SwitchedOn => 0x0023,
+            PowerState::OperationEnabled => 0x0027,
+            PowerState::QuickStopActive => 0x0007,
+            PowerState::FaultReactionActive => 0x000F,
+            PowerState::Fault => 0x0008,
+            PowerState::Unknown => 0x0000,
+        };
+        // Quick stop bit (5) is set in every state but quick stop active
+        // and the ones whose pattern fixes it.
+        let qs = match self {
+            PowerState::ReadyToSwitchOn
+            | PowerState::SwitchedOn
+            | PowerState::OperationEnabled
+            | PowerState::QuickStopActive => 0,
+            _ => sw::QUICK_STOP,
+        };
+        base | qs | sw::REMOTE | if voltage { sw::VOLTAGE_ENABLED } else { 0 }
+    }
+}
+
+/// What the master wants the power stage to be.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PowerTarget {
+    /// Operation enabled.
+    Enabled,
+    /// Ready to switch on (power stage off, drive ready).
+    Disabled,
+    /// Quick stop, then power off.
+    QuickStop,
+}
+
+/// One cycle's output of the power machine.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PowerStep {
+    /// Controlword to send.
+    pub controlword: u16,
+    /// The commanded transition has not happened within its timeout (STO
+    /// low, DC bus off, …); still being retried.
+    pub stuck: bool,
+}
+
+/// The master's side of the power state machine: one transition per cycle,
+/// each with a timeout after which it reports `stuck` and keeps trying.
+#[derive(Debug, Clone, Copy)]
+pub struct PowerMachine {
+    timeout_ns: u64,
+    /// (state the transition starts from, controlword, since)
+    pending: Option<(PowerState, u16, u64)>,
+    stuck: bool,
+    /// Fault reset: 0 idle, 1 bit 7 low sent, 2 bit 7 high sent.
+    reset_phase: u8,
+}
+
+impl PowerMachine {
+    /// A machine whose transitions time out after `timeout_ns`.
+    pub fn new(timeout_ns: u64) -> Self {
+        Self {
+            timeout_ns,
+            pending: None,
+            stuck: false,
+            reset_phase: 0,
+        }
+    }
+
+    /// Start a fault reset (sent as a 0 → 1 edge of bit 7 over two cycles).
+    pub fn request_fault_reset(&mut self) {
+        if self.reset_phase == 0 {
+            self.reset_phase = 1;
+        }
+    }
+
+    /// A fault reset is in progress.
+    pub fn resetting(&self) -> bool {
+        self.reset_phase != 0
+    }
+
+    /// One cycle: the drive's current state and the target → controlword.
+    pub fn step(&mut self, now_ns: u64, state: PowerState, target: PowerTarget) -> PowerStep {
+        use PowerState as S;
+        if state == S::Fault && self.reset_phase != 0 {
+            let cw = if self.reset_phase == 1 {
+                self.reset_phase = 2;
+                cw::DISABLE_VOLTAGE
+            } else {
+                self.reset_phase = 0;
+                cw::FAULT_RESET
+            };
+            return PowerStep {
+                controlword: cw,
+                stuck: false,
+            };
+        }
+        if state != S::Fault {
+            self.reset_phase = 0;
+        }
+        let cw = match (target, state) {
+            (_, S::Fault | S::FaultReactionActive | S::NotReadyToSwitchOn | S::Unknown) => {
+                cw::DISABLE_VOLTAGE
+            }
+            (PowerTarget::Enabled, S::SwitchOnDisabled) => cw::SHUTDOWN,
+            (PowerTarget::Enabled, S::ReadyToSwitchOn) => cw::SWITCH_ON,
+            (PowerTarget::Enabled, S::SwitchedOn | S::OperationEnabled) => cw::ENABLE_OPERATION,
+            (PowerTarget::Enabled | PowerTarget::Disabled, S::QuickStopActive) => {
+                cw::DISABLE_VOLTAGE
+            }
+            (PowerTarget::Disabled, _) => cw::SHUTDOWN,
+            (PowerTarget::QuickStop, S::OperationEnabled | S::QuickStopActive) => cw::QUICK_STOP,
+            (PowerTarget::QuickStop, _) => cw::DISABLE_VOLTAGE,
+        };
+        // Is this a transition (the state should change) or a hold?
+        let holds = matches!(
+            (target, state),
+            (PowerTarget::Enabled, S::OperationEnabled)
+                | (PowerTarget::Disabled, S::ReadyToSwitchOn)
+                | (
+                    PowerTarget::QuickStop,
+                    S::QuickStopActive | S::SwitchOnDisabled
+                )
+                | (
+                    _,
+                    S::Fault | S::FaultReactionActive | S::NotReadyToSwitchOn | S::Unknown
+                )
+        );
+        if holds {
+            self.pending = None;
+            self.stuck = false;
+        } else {
+            match self.pending {
+                Some((from, c, since)) if from == state && c == cw => {
+                    if now_ns.saturating_sub(since) > self.timeout_ns {
+                        // Report it and start the next timeout window: keep trying.
+                        self.stuck = true;
+                        self.pending = Some((state, cw, now_ns));
+                    }
+                }
+                _ => {
+                    // A new transition (the last one happened): not stuck any more.
+                    if self.pending.is_some_and(|(from, _, _)| from != state) {
+                        self.stuck = false;
+                    }
+                    self.pending = Some((state, cw, now_ns));
+                }
+            }
+        }
+        PowerStep {
+            controlword: cw,
+            stuck: self.stuck,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn statusword_patterns_round_trip() {
+        use PowerState::*;
+        for s in [
+            NotReadyToSwitchOn,
+            SwitchOnDisabled,
+            ReadyToSwitchOn,
+            SwitchedOn,
+            OperationEnabled,
+            QuickStopActive,
+            FaultReactionActive,
+            Fault,
+        ] {
+            for v in [false, true] {
+                assert_eq!(PowerState::from_statusword(s.statusword(v)), s, "{s:?}");
+            }
+        }
+        // EPOS4 "operation enabled" with warning and target reached bits.
+        assert_eq!(PowerState::from_statusword(0x04B7), OperationEnabled);
+        assert_eq!(PowerState::from_statusword(0x0001), Unknown);
+    }
+
+    #[test]
+    fn enable_walks_one_transition_per_cycle() {
+        let mut m = PowerMachine::new(10);
+        use PowerState::*;
+        assert_eq!(
+            m.step(0, SwitchOnDisabled, PowerTarget::Enabled)
+                .controlword,
+            cw::SHUTDOWN
+        );
+        assert_eq!(
+            m.step(1, ReadyToSwitchOn, PowerTarget::Enabled).controlword,
+            cw::SWITCH_ON
+        );
+        assert_eq!(
+            m.step(2, SwitchedOn, PowerTarget::Enabled).controlword,
+            cw::ENABLE_OPERATION
+        );
+        let s = m.step(3, OperationEnabled, PowerTarget::Enabled);
+        assert_eq!((s.controlword, s.stuck), (cw::ENABLE_OPERATION, false));
+        assert_eq!(
+            m.step(4, OperationEnabled, PowerTarget::QuickStop)
+                .controlword,
+            cw::QUICK_STOP
+        );
+        assert_eq!(
+            m.step(5, OperationEnabled, PowerTarget::Disabled)
+                .controlword,
+            cw::SHUTDOWN
+        );
+    }
+
+    #[test]
+    fn a_stuck_transition_is_reported_and_retried() {
+        let mut m = PowerMachine::new(10);
+        use PowerState::*;
+        m.step(0, ReadyToSwitchOn, PowerTarget::Enabled);
+        assert!(!m.step(10, ReadyToSwitchOn, PowerTarget::Enabled).stuck);
+        let s = m.step(11, ReadyToSwitchOn, PowerTarget::Enabled);
+        assert_eq!((s.controlword, s.stuck), (cw::SWITCH_ON, true));
+        // STO released: the transition happens, stuck clears.
+        assert!(!m.step(12, SwitchedOn, PowerTarget::Enabled).stuck);
+    }
+
+    #[test]
+    fn fault_reset_is_an_edge() {
+        let mut m = PowerMachine::new(10);
+        use PowerState::*;
+        assert_eq!(
+            m.step(0, Fault, PowerTarget::Enabled).controlword,
+            cw::DISABLE_VOLTAGE
+        );
+        m.request_fault_reset();
+        assert_eq!(
+            m.step(1, Fault, PowerTarget::Enabled).controlword,
+            cw::DISABLE_VOLTAGE
+        );
+        assert_eq!(
+            m.step(2, Fault, PowerTarget::Enabled).controlword,
+            cw::FAULT_RESET
+        );
+        assert!(!m.resetting());
+        assert_eq!(
+            m.step(3, Fault, PowerTarget::Enabled).controlword,
+            cw::DISABLE_VOLTAGE
+        );
+    }
+}

@@ -1,0 +1,707 @@
+//! The start-up configuration of one CiA 402 drive as a sans-IO step machine.
+//!
+//! Sequence (each step names the object it configures, for the log):
+//!
+//! 1. NMT reset communication, wait for the boot-up message; NMT enter
+//!    pre-operational.
+//! 2. 0x1000 device type: the low 16 bits must be 402.
+//! 3. 0x6040 = 0 (power off, halt clear: the mode is changed only then),
+//!    0x6060 = 10 (cyclic synchronous torque), 0x6061 read back = 10.
+//! 4. RPDO1 (0x1400/0x1600): 0x6040 controlword + 0x6071 target torque;
+//!    TPDO1 (0x1800/0x1A00): 0x6041 statusword + 0x6064 position actual +
+//!    0x6077 torque actual; TPDO2 (0x1801/0x1A01): 0x606C velocity actual.
+//!    (The four feedback objects are 96 bits: they do not fit one 8-byte
+//!    PDO.) Each: COB-ID invalid, mapping count 0, entries, count,
+//!    transmission type 1 (synchronous, every SYNC), COB-ID valid.
+//!    A drive with a fixed mapping aborts the mapping write: the master then
+//!    reads the drive's own mapping and uses it if it holds the objects
+//!    needed (0x6040, 0x6071; 0x6041, 0x6064, 0x606C), else it stops with an
+//!    error naming what is missing.
+//! 5. RPDO1 event timer 0x1400:05 = the RPDO timeout, so the drive itself
+//!    stops the torque when the master stops sending. If the drive refuses
+//!    it, the fallback is its heartbeat consumer 0x1016:01 on the master's
+//!    heartbeat (the backend then produces one); if both are refused the
+//!    start-up fails: safety depends on it.
+//! 6. 0x6007 abort connection option = 2 (disable voltage) — optional.
+//! 7. 0x1006 communication cycle period — optional (refusal logged).
+//! 8. 0x1017 producer heartbeat time — optional: on refusal the master
+//!    guards the drive by the TPDO timeout alone (logged).
+//! 9. 0x6072 max torque = the configured limit — optional.
+//! 10. 0x6076 rated torque (mN·m), refused outside the configured
+//!     plausible range; then NMT start → operational.
+
+use super::nmt::NmtCommand;
+use super::pdo::{MapEntry, Mapping, MappingError};
+use super::sdo::{AbortCode, SdoClient, SdoDone, SdoError};
+use super::Cia402Config;
+use crate::can::Frame;
+
+/// Objects the RPDO must carry.
+pub const RPDO_NEEDED: [u16; 2] = [0x6040, 0x6071];
+/// Objects the TPDOs must carry together (0x6077 is optional).
+pub const TPDO_NEEDED: [u16; 3] = [0x6041, 0x6064, 0x606C];
+
+/// The PDOs configured, in order.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Pdo {
+    /// RPDO1.
+    Rpdo1 = 0,
+    /// TPDO1.
+    Tpdo1 = 1,
+    /// TPDO2.
+    Tpdo2 = 2,
+}
+
+impl Pdo {
+    const ALL: [Pdo; 3] = [Pdo::Rpdo1, Pdo::Tpdo1, Pdo::Tpdo2];
+
+    /// Communication parameter index.
+    pub fn comm_index(self) -> u16 {
+        [0x1400, 0x1800, 0x1801][self as usize]
+    }
+
+    /// Mapping parameter index.
+    pub fn map_index(self) -> u16 {
+        [0x1600, 0x1A00, 0x1A01][self as usize]
+    }
+
+    /// COB-ID for `node` (CiA 301 pre-defined connection set).
+    pub fn cob(self, node: u8) -> u16 {
+        [0x200, 0x180, 0x280][self as usize] + u16::from(node)
+    }
+
+    /// The mapping the master asks for.
+    pub fn wanted(self) -> &'static [MapEntry] {
+        const R: [MapEntry; 2] = [MapEntry::new(0x6040, 0, 16), MapEntry::new(0x6071, 0, 16)];
+        const T1: [MapEntry; 3] = [
+            MapEntry::new(0x6041, 0, 16),
+            MapEntry::new(0x6064, 0, 32),
+            MapEntry::new(0x6077, 0, 16),
+        ];
+        const T2: [MapEntry; 1] = [MapEntry::new(0x606C, 0, 32)];
+        match self {
+            Pdo::Rpdo1 => &R,
+            Pdo::Tpdo1 => &T1,
+            Pdo::Tpdo2 => &T2,
+        }
+    }
+}
+
+/// One step of the sequence.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Step {
+    /// NMT reset communication; wait for boot-up.
+    ResetCommunication,
+    /// NMT enter pre-operational.
+    PreOperational,
+    /// Read 0x1000.
+    DeviceType,
+    /// 0x6040 = 0.
+    ControlwordOff,
+    /// 0x6060 = 10.
+    ModeWrite,
+    /// Read 0x6061.
+    ModeCheck,
+    /// PDO COB-ID invalid.
+    PdoDisable(Pdo),
+    /// Mapping count 0.
+    PdoClear(Pdo),
+    /// Mapping entry i.
+    PdoEntry(Pdo, u8),
+    /// Mapping count n.
+    PdoCount(Pdo),
+    /// Read the drive's mapping count (fixed mapping).
+    PdoReadCount(Pdo),
+    /// Read the drive's mapping entry i (fixed mapping).
+    PdoReadEntry(Pdo, u8),
+    /// Transmission type 1.
+    PdoTxType(Pdo),
+    /// RPDO event timer (deadline monitoring).
+    RpdoTimer,
+    /// PDO COB-ID valid.
+    PdoEnable(Pdo),
+    /// 0x1016:01 consumer heartbeat on the master (fallback).
+    ConsumerHeartbeat,
+    /// 0x6007 = 2.
+    AbortOption,
+    /// 0x1006.
+    CommCycle,
+    /// 0x1017.
+    HeartbeatProducer,
+    /// 0x6072.
+    MaxTorque,
+    /// Read 0x6076.
+    RatedTorque,
+    /// NMT start.
+    Start,
+}
+
+impl Step {
+    /// Short name, for the log.
+    pub fn name(self) -> &'static str {
+        match self {
+            Step::ResetCommunication => "NMT reset communication",
+            Step::PreOperational => "NMT enter pre-operational",
+            Step::DeviceType => "device type",
+            Step::ControlwordOff => "controlword off (halt clear)",
+            Step::ModeWrite => "modes of operation = CST",
+            Step::ModeCheck => "modes of operation display",
+            Step::PdoDisable(_) => "PDO COB-ID invalid",
+            Step::PdoClear(_) => "PDO mapping count 0",
+            Step::PdoEntry(..) => "PDO mapping entry",
+            Step::PdoCount(_) => "PDO mapping count",
+            Step::PdoReadCount(_) => "read fixed PDO mapping count",
+            Step::PdoReadEntry(..) => "read fixed PDO mapping entry",
+            Step::PdoTxType(_) => "PDO transmission type synchronous",
+            Step::RpdoTimer => "RPDO timeout (event timer)",
+            Step::PdoEnable(_) => "PDO COB-ID valid",
+            Step::ConsumerHeartbeat => "consumer heartbeat on the master",
+            Step::AbortOption => "abort connection option = disable voltage",
+            Step::CommCycle => "communication cycle period",
+            Step::HeartbeatProducer => "producer heartbeat time",
+            Step::MaxTorque => "max torque",
+            Step::RatedTorque => "rated torque",
+            Step::Start => "NMT start (operational)",
+        }
+    }
+
+    /// Object index and sub-index this step configures (0, 0 for NMT).
+    pub fn object(self) -> (u16, u8) {
+        match self {
+            Step::ResetCommunication | Step::PreOperational | Step::Start => (0, 0),
+            Step::DeviceType => (0x1000, 0),
+            Step::ControlwordOff => (0x6040, 0),
+            Step::ModeWrite => (0x6060, 0),
+            Step::ModeCheck => (0x6061, 0),
+            Step::PdoDisable(p) | Step::PdoEnable(p) => (p.comm_index(), 1),
+            Step::PdoTxType(p) => (p.comm_index(), 2),
+            Step::RpdoTimer => (0x1400, 5),
+            Step::PdoClear(p) | Step::PdoCount(p) | Step::PdoReadCount(p) => (p.map_index(), 0),
+            Step::PdoEntry(p, i) | Step::PdoReadEntry(p, i) => (p.map_index(), i + 1),
+            Step::ConsumerHeartbeat => (0x1016, 1),
+            Step::AbortOption => (0x6007, 0),
+            Step::CommCycle => (0x1006, 0),
+            Step::HeartbeatProducer => (0x1017, 0),
+            Step::MaxTorque => (0x6072, 0),
+            Step::RatedTorque => (0x6076, 0),
+        }
+    }
+}
+
+/// Objects missing from a fixed mapping (up to four, `None`-padded).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Missing(pub [Option<u16>; 4]);
+
+impl core::fmt::Display for Missing {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        let mut first = true;
+        for i in self.0.iter().flatten() {
+            if !first {
+                f.write_str(", ")?;
+            }
+            first = false;
+            write!(f, "{i:#06x} ({})", object_name(*i))?;
+        }
+        Ok(())
+    }
+}
+
+/// Name of an object this crate uses.
+pub fn object_name(index: u16) -> &'static str {
+    match index {
+        0x6040 => "controlword",
+        0x6041 => "statusword",
+        0x6064 => "position actual value",
+        0x606C => "velocity actual value",
+        0x6071 => "target torque",
+        0x6077 => "torque actual value",
+        _ => "object",
+    }
+}
+
+/// Why the start-up failed.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+pub enum StartupError {
+    /// An SDO transfer failed in a step that has no fallback.
+    #[error("{step}: {err}")]
+    Sdo {
+        /// The step.
+        step: &'static str,
+        /// The transfer error.
+        err: SdoError,
+    },
+    /// No boot-up message after reset communication.
+    #[error("no boot-up message from node {node} within the timeout (wrong node ID, no power, bit rate?)")]
+    NoBootUp {
+        /// Node.
+        node: u8,
+    },
+    /// Not a CiA 402 device.
+    #[error("device type {0:#010x}: not a CiA 402 drive (low 16 bits must be 402)")]
+    WrongProfile(u32),
+    /// 0x6061 does not show CST after 0x6060 = 10.
+    #[error("modes of operation display 0x6061 = {0} after writing 10 (CST not supported?)")]
+    ModeNotAccepted(i8),
+    /// A fixed mapping lacks needed objects.
+    #[error("{pdo:#06x}: the drive's fixed PDO mapping lacks {missing}")]
+    MappingMissing {
+        /// Mapping object (0x1600 or 0x1A00/0x1A01).
+        pdo: u16,
+        /// What is missing.
+        missing: Missing,
+    },
+    /// The drive's mapping cannot be used.
+    #[error("{pdo:#06x}: {err}")]
+    Mapping {
+        /// Mapping object.
+        pdo: u16,
+        /// Why.
+        err: MappingError,
+    },
+    /// 0x6076 outside the plausible range.
+    #[error("rated torque 0x6076 = {mnm} mN·m outside the plausible {min_nm}..={max_nm} N·m")]
+    RatedTorque {
+        /// Value read [mN·m].
+        mnm: u32,
+        /// Configured minimum [N·m].
+        min_nm: f64,
+        /// Configured maximum [N·m].
+        max_nm: f64,
+    },
+    /// Neither the RPDO timeout nor the consumer heartbeat was accepted: the
+    /// drive would keep its torque if the master died.
+    #[error("the drive accepts neither an RPDO timeout (0x1400:05) nor a consumer heartbeat (0x1016:01): it would not stop by itself if proxgripd died")]
+    NoDriveWatchdog,
+}
+
+/// An event of the start-up, for one log line outside the RT path.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum StartupEvent {
+    /// A step succeeded (value written or read).
+    Done {
+        /// Step.
+        step: Step,
+        /// Value written/read (0 for NMT).
+        value: u32,
+    },
+    /// An optional object was refused; the fallback taken.
+    Refused {
+        /// Step.
+        step: Step,
+        /// The drive's abort code.
+        code: AbortCode,
+        /// What the master does instead.
+        fallback: &'static str,
+    },
+    /// The drive's mapping is fixed; its own is used.
+    FixedMapping {
+        /// Mapping index.
+        pdo: u16,
+    },
+}
+
+/// What the start-up found out, for the operational phase.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StartupResult {
+    /// RPDO1 mapping in effect.
+    pub rpdo: Mapping,
+    /// TPDO1 mapping in effect.
+    pub tpdo1: Mapping,
+    /// TPDO2 mapping in effect (may be empty with a fixed mapping).
+    pub tpdo2: Mapping,
+    /// Rated torque [N·m].
+    pub rated_torque_nm: f64,
+    /// The drive produces heartbeats (0x1017 accepted).
+    pub heartbeat: bool,
+    /// The drive watches the master's heartbeat (fallback): the master must produce one.
+    pub needs_master_heartbeat: bool,
+}
+
+/// Progress of the sequence.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Progress {
+    /// Working on a step.
+    Running(Step),
+    /// Finished.
+    Done(StartupResult),
+    /// Failed.
+    Failed(StartupError),
+}
+
+/// The start-up step machine of one drive.
+#[derive(Debug, Clone)]
+pub struct Startup {
+    node: u8,
+    cfg: Cia402Config,
+    step: Step,
+    /// The step's request went out (waiting for the answer).
+    issued: bool,
+    issued_at: u64,
+    maps: [Mapping; 3],
+    fixed: [bool; 3],
+    read_count: u8,
+    rpdo_timer_ok: bool,
+    consumer_ok: bool,
+    heartbeat_ok: bool,
+    rated_nm: f64,
+    progress: Progress,
+}
+
+impl Startup {
+    /// A fresh sequence for `node`.
+    pub fn new(node: u8, cfg: Cia402Config) -> Self {
+        Self {
+            node,
+            cfg,
+            step: Step::ResetCommunication,
+            issued: false,
+            issued_at: 0,
+            maps: [Mapping::default(); 3],
+            fixed: [false; 3],
+            read_count: 0,
+            rpdo_timer_ok: false,
+            consumer_ok: false,
+            heartbeat_ok: false,
+            rated_nm: 0.0,
+            progress: Progress::Running(Step::ResetCommunication),
+        }
+    }
+
+    /// Where it stands.
+    pub fn progress(&self) -> Progress {
+        self.progress
+    }
+
+    /// The step being worked on.
+    pub fn step(&self) -> Step {
+        self.step
+    }
+
+    /// The boot-up heartbeat arrived (only meaningful while resetting).
+    pub fn on_boot_up(&mut self, events: &mut impl FnMut(StartupEvent)) {
+        if self.step == Step::ResetCommunication && self.issued {
+            events(StartupEvent::Done {
+                step: self.step,
+                value: 0,
+            });
+            self.advance(Step::PreOperational);
+        }
+    }
+
+    fn advance(&mut self, s: Step) {
+        self.step = s;
+        self.issued = false;
+        self.progress = Progress::Running(s);
+    }
+
+    fn fail(&mut self, e: StartupError) {
+        self.progress = Progress::Failed(e);
+    }
+
+    /// Issue the current step's request if not yet done; NMT-only steps
+    /// complete here. `tx` gets at most two frames.
+    pub fn poll(
+        &mut self,
+        now_ns: u64,
+        sdo: &mut SdoClient,
+        tx: &mut [Option<Frame>; 2],
+        events: &mut impl FnMut(StartupEvent),
+    ) {
+        if !matches!(self.progress, Progress::Running(_)) {
+            return;
+        }
+        if self.issued {
+            if self.step == Step::ResetCommunication
+                && now_ns.saturating_sub(self.issued_at)
+                    > u64::from(self.cfg.boot_timeout_ms) * 1_000_000
+            {
+                self.fail(StartupError::NoBootUp { node: self.node });
+            }
+            return;
+        }
+        self.issued = true;
+        self.issued_at = now_ns;
+        let (index, sub) = self.step.object();
+        let dl = |v: u32, n: usize, sdo: &mut SdoClient| -> Option<Frame> {
+            sdo.download(now_ns, index, sub, &v.to_le_bytes()[..n])
+                .ok()
+                .flatten()
+        };
+        let ul = |sdo: &mut SdoClient| sdo.upload(now_ns, index, sub).ok().flatten();
+        let node = self.node;
+        let c = &self.cfg;
+        tx[0] = match self.step {
+            Step::ResetCommunication => {
+                sdo.cancel();
+                NmtCommand::ResetCommunication.frame(node)
+            }
+            Step::PreOperational => {
+                tx[0] = NmtCommand::EnterPreOperational.frame(node);
+                events(StartupEvent::Done {
+                    step: self.step,
+                    value: 0,
+                });
+                self.advance(Step::DeviceType);
+                // Issue the first SDO in the same cycle.
+                let f = ul_at(sdo, now_ns, Step::DeviceType);
+                self.issued = true;
+                self.issued_at = now_ns;
+                tx[1] = f;
+                return;
+            }
+            Step::Start => {
+                events(StartupEvent::Done {
+                    step: self.step,
+                    value: 0,
+                });
+                self.progress = Progress::Done(StartupResult {
+                    rpdo: self.maps[0],
+                    tpdo1: self.maps[1],
+                    tpdo2: self.maps[2],
+                    rated_torque_nm: self.rated_nm,
+                    heartbeat: self.heartbeat_ok,
+                    needs_master_heartbeat: !self.rpdo_timer_ok && self.consumer_ok,
+                });
+                NmtCommand::Start.frame(node)
+            }
+            Step::DeviceType | Step::ModeCheck | Step::RatedTorque => ul(sdo),
+            Step::PdoReadCount(_) | Step::PdoReadEntry(..) => ul(sdo),
+            Step::ControlwordOff => dl(0, 2, sdo),
+            Step::ModeWrite => dl(10, 1, sdo),
+            Step::PdoDisable(p) => dl(0x8000_0000 | u32::from(p.cob(node)), 4, sdo),
+            Step::PdoEnable(p) => dl(u32::from(p.cob(node)), 4, sdo),
+            Step::PdoClear(_) => dl(0, 1, sdo),
+            Step::PdoEntry(p, i) => dl(p.wanted()[usize::from(i)].raw(), 4, sdo),
+            Step::PdoCount(p) => dl(p.wanted().len() as u32, 1, sdo),
+            Step::PdoTxType(_) => dl(1, 1, sdo),
+            Step::RpdoTimer => dl(u32::from(c.rpdo_timeout_ms), 2, sdo),
+            Step::ConsumerHeartbeat => dl(
+                u32::from(c.master_node_id) << 16 | u32::from(c.rpdo_timeout_ms),
+                4,
+                sdo,
+            ),
+            Step::AbortOption => dl(2, 2, sdo),
+            Step::CommCycle => dl(c.cycle_us, 4, sdo),
+            Step::HeartbeatProducer => dl(u32::from(c.heartbeat_ms), 2, sdo),
+            Step::MaxTorque => dl(u32::from(c.max_torque_permille), 2, sdo),
+        };
+    }
+
+    /// An SDO transfer of the current step finished.
+    pub fn on_sdo(&mut self, r: Result<SdoDone, SdoError>, events: &mut impl FnMut(StartupEvent)) {
+        if !matches!(self.progress, Progress::Running(_)) || !self.issued {
+            return;
+        }
+        let step = self.step;
+        let value = match &r {
+            Ok(d) => d.value_u32().unwrap_or(0),
+            Err(_) => 0,
+        };
+        let abort = match r {
+            Err(SdoError::Abort { code, .. }) => Some(code),
+            _ => None,
+        };
+        let sdo_fail = |err| StartupError::Sdo {
+            step: step.name(),
+            err,
+        };
+        // Optional objects: a refusal is logged and the sequence goes on.
+        let optional: Option<(&'static str, Step)> = match step {
+            Step::RpdoTimer => Some((
+                "drive heartbeat consumer 0x1016:01 on the master",
+                Step::PdoEnable(Pdo::Rpdo1),
+            )),
+            Step::AbortOption => Some((
+                "drive default reaction to a communication error",
+                Step::CommCycle,
+            )),
+            Step::CommCycle => Some((
+                "none needed: the master produces SYNC",
+                Step::HeartbeatProducer,
+            )),
+            Step::HeartbeatProducer => Some(("guarding by the TPDO timeout only", Step::MaxTorque)),
+            Step::MaxTorque => Some(("the master's own torque limit only", Step::RatedTorque)),
+            _ => None,
+        };
+        if let (Some((fallback, next)), Some(code)) = (optional, abort) {
+            events(StartupEvent::Refused {
+                step,
+                code,
+                fallback,
+            });
+            return self.advance(next);
+        }
+        match step {
+            Step::ConsumerHeartbeat if abort.is_some() => {
+                events(StartupEvent::Refused {
+                    step,
+                    code: abort.unwrap_or(AbortCode::GENERAL),
+                    fallback: "none",
+                });
+                return self.fail(StartupError::NoDriveWatchdog);
+            }
+            Step::PdoClear(p) if abort.is_some() => {
+                // Fixed mapping: read what the drive has.
+                events(StartupEvent::FixedMapping { pdo: p.map_index() });
+                self.fixed[p as usize] = true;
+                self.maps[p as usize] = Mapping::default();
+                return self.advance(Step::PdoReadCount(p));
+            }
+            _ => {}
+        }
+        let done = match r {
+            Ok(d) => d,
+            Err(e) => return self.fail(sdo_fail(e)),
+        };
+        events(StartupEvent::Done { step, value });
+        let next = match step {
+            Step::DeviceType => {
+                if value & 0xFFFF != 402 {
+                    return self.fail(StartupError::WrongProfile(value));
+                }
+                Step::ControlwordOff
+            }
+            Step::ControlwordOff => Step::ModeWrite,
+            Step::ModeWrite => Step::ModeCheck,
+            Step::ModeCheck => {
+                let shown = done.bytes().first().copied().unwrap_or(0) as i8;
+                if shown != 10 {
+                    return self.fail(StartupError::ModeNotAccepted(shown));
+                }
+                Step::PdoDisable(Pdo::Rpdo1)
+            }
+            Step::PdoDisable(p) => Step::PdoClear(p),
+            Step::PdoClear(p) => Step::PdoEntry(p, 0),
+            Step::PdoEntry(p, i) => {
+                if usize::from(i) + 1 < p.wanted().len() {
+                    Step::PdoEntry(p, i + 1)
+                } else {
+                    Step::PdoCount(p)
+                }
+            }
+            Step::PdoCount(p) => {
+                match Mapping::new(p.wanted()) {
+                    Ok(m) => self.maps[p as usize] = m,
+                    Err(err) => {
+                        return self.fail(StartupError::Mapping {
+                            pdo: p.map_index(),
+                            err,
+                        })
+                    }
+                }
+                Step::PdoTxType(p)
+            }
+            Step::PdoReadCount(p) => {
+                self.read_count = (value as u8).min(super::pdo::MAX_ENTRIES as u8);
+                if self.read_count == 0 {
+                    return self.finish_fixed(p);
+                }
+                Step::PdoReadEntry(p, 0)
+            }
+            Step::PdoReadEntry(p, i) => {
+                if let Err(err) = self.maps[p as usize].push(MapEntry::from_raw(value)) {
+                    return self.fail(StartupError::Mapping {
+                        pdo: p.map_index(),
+                        err,
+                    });
+                }
+                if i + 1 < self.read_count {
+                    Step::PdoReadEntry(p, i + 1)
+                } else {
+                    return self.finish_fixed(p);
+                }
+            }
+            Step::PdoTxType(Pdo::Rpdo1) => Step::RpdoTimer,
+            Step::PdoTxType(p) => Step::PdoEnable(p),
+            Step::RpdoTimer => {
+                self.rpdo_timer_ok = true;
+                Step::PdoEnable(Pdo::Rpdo1)
+            }
+            Step::PdoEnable(p) => match Pdo::ALL.get(p as usize + 1) {
+                Some(n) => Step::PdoDisable(*n),
+                None => {
+                    if let Err(e) = self.check_mappings() {
+                        return self.fail(e);
+                    }
+                    if self.rpdo_timer_ok {
+                        Step::AbortOption
+                    } else {
+                        Step::ConsumerHeartbeat
+                    }
+                }
+            },
+            Step::ConsumerHeartbeat => {
+                self.consumer_ok = true;
+                Step::AbortOption
+            }
+            Step::AbortOption => Step::CommCycle,
+            Step::CommCycle => Step::HeartbeatProducer,
+            Step::HeartbeatProducer => {
+                self.heartbeat_ok = self.cfg.heartbeat_ms > 0;
+                Step::MaxTorque
+            }
+            Step::MaxTorque => Step::RatedTorque,
+            Step::RatedTorque => {
+                let nm = f64::from(value) / 1000.0;
+                if !(nm >= self.cfg.rated_torque_min_nm && nm <= self.cfg.rated_torque_max_nm) {
+                    return self.fail(StartupError::RatedTorque {
+                        mnm: value,
+                        min_nm: self.cfg.rated_torque_min_nm,
+                        max_nm: self.cfg.rated_torque_max_nm,
+                    });
+                }
+                self.rated_nm = nm;
+                Step::Start
+            }
+            Step::ResetCommunication | Step::PreOperational | Step::Start => return,
+        };
+        self.advance(next);
+    }
+
+    /// A fixed mapping was read completely: use it (checked once all PDOs are set up).
+    fn finish_fixed(&mut self, p: Pdo) {
+        self.advance(Step::PdoTxType(p));
+    }
+
+    /// The mappings in effect hold what the master needs; else the error naming what is missing.
+    fn check_mappings(&self) -> Result<(), StartupError> {
+        let check = |maps: &[Mapping], needed: &[u16]| {
+            let mut missing = [None; 4];
+            let mut n = 0;
+            for idx in needed {
+                if !maps.iter().any(|m| m.contains(*idx)) {
+                    missing[n] = Some(*idx);
+                    n += 1;
+                }
+            }
+            (n > 0).then_some(Missing(missing))
+        };
+        if let Some(missing) = check(&self.maps[..1], &RPDO_NEEDED) {
+            return Err(StartupError::MappingMissing {
+                pdo: 0x1600,
+                missing,
+            });
+        }
+        if let Some(missing) = check(&self.maps[1..], &TPDO_NEEDED) {
+            return Err(StartupError::MappingMissing {
+                pdo: 0x1A00,
+                missing,
+            });
+        }
+        Ok(())
+    }
+
+    /// How long the current step has been waiting [ns].
+    pub fn waiting_ns(&self, now_ns: u64) -> u64 {
+        if self.issued {
+            now_ns.saturating_sub(self.issued_at)
+        } else {
+            0
+        }
+    }
+}
+
+fn ul_at(sdo: &mut SdoClient, now_ns: u64, step: Step) -> Option<Frame> {
+    let (i, s) = step.object();
+    sdo.upload(now_ns, i, s).ok().flatten()
+}

@@ -1,0 +1,688 @@
+//! The CiA 402 master (`proxgrip::drive::cia402::Cia402Drive`) against the
+//! simulated drive (`cia402::sim::SimDrive`) in virtual time: bring-up,
+//! power state machine, faults and every pitfall the drive can simulate.
+
+use embedded_can::Frame as _;
+use proxgrip::can::Frame;
+use proxgrip::drive::cia402::power::PowerState;
+use proxgrip::drive::cia402::sdo::{AbortCode, SdoError};
+use proxgrip::drive::cia402::sim::{FixedMapping, SimDrive, SimPitfalls};
+use proxgrip::drive::cia402::startup::{StartupError, StartupEvent, Step};
+use proxgrip::drive::cia402::{Cia402Config, Cia402Drive, Cia402Event};
+use proxgrip::drive::{
+    DriveBackend, DriveCommand, DriveRequest, DriveState, DriveTransmission, FaultCause, NotReady,
+    TxFrames, VelocityUnit,
+};
+
+const MS: u64 = 1_000_000;
+const NODE: u8 = 5;
+const RATED_MNM: u32 = 128; // 0.128 N·m, a 40 W EC motor
+
+fn cfg() -> Cia402Config {
+    Cia402Config {
+        node_ids: [NODE, 6],
+        master_node_id: 0x7E,
+        cycle_us: 1000,
+        sdo_timeout_ms: 20,
+        boot_timeout_ms: 200,
+        heartbeat_ms: 10,
+        heartbeat_timeout_ms: 35,
+        feedback_timeout_ms: 10,
+        rpdo_timeout_ms: 20,
+        transition_timeout_ms: 20,
+        rated_torque_min_nm: 0.01,
+        rated_torque_max_nm: 10.0,
+        max_torque_permille: 2000,
+        retry_ms: 500,
+    }
+}
+
+fn trans() -> DriveTransmission {
+    DriveTransmission {
+        pinion_radius_m: Some(0.01),
+        screw_lead_m: None,
+        gear_ratio: 20.0,
+        efficiency: 0.8,
+        direction: 1,
+        open_position_m: 0.0,
+        counts_per_rev: 4096,
+        velocity_unit: VelocityUnit::Rpm,
+    }
+}
+
+struct Rig {
+    master: Cia402Drive,
+    sim: SimDrive,
+    now: u64,
+    /// Drop frames from the drive for which this returns true.
+    drop_from_drive: fn(&Frame) -> bool,
+    /// The master is dead (sends nothing, SYNC stops too).
+    master_dead: bool,
+    sent: Vec<(u64, Frame)>,
+    events: Vec<Cia402Event>,
+}
+
+impl Rig {
+    fn new(p: SimPitfalls) -> Self {
+        let c = cfg();
+        c.validate().unwrap();
+        trans().validate().unwrap();
+        let mut sim = SimDrive::new(NODE, RATED_MNM);
+        sim.pitfalls = p;
+        let mut boot = TxFrames::new();
+        sim.power_on(0, &mut boot);
+        Self {
+            master: Cia402Drive::new(NODE, c, trans()),
+            sim,
+            now: 0,
+            drop_from_drive: |_| false,
+            master_dead: false,
+            sent: Vec::new(),
+            events: Vec::new(),
+        }
+    }
+
+    fn cycle(&mut self, req: DriveRequest) {
+        self.now += MS;
+        let mut to_master = TxFrames::new();
+        if !self.master_dead {
+            let mut tx = TxFrames::new();
+            self.master.poll(self.now, &req, &mut tx);
+            assert_eq!(tx.overflow(), 0);
+            for f in tx.iter() {
+                self.sent.push((self.now, *f));
+                self.sim.on_frame(self.now, f, &mut to_master);
+            }
+            // The daemon's SYNC producer (CiA 301 COB-ID 0x080), after the RPDO.
+            let sync = Frame::new_standard(0x080, &[]).unwrap();
+            self.sim.on_frame(self.now, &sync, &mut to_master);
+        }
+        self.sim.poll(self.now, &mut to_master);
+        let at = self.now + 300_000;
+        for f in to_master.iter() {
+            if (self.drop_from_drive)(f) || self.master_dead {
+                continue;
+            }
+            self.master.on_frame(at, &f.with_timestamp(at));
+        }
+        while let Some(e) = self.master.events.pop() {
+            self.events.push(e);
+        }
+    }
+
+    fn run(&mut self, n: usize, req: DriveRequest) {
+        for _ in 0..n {
+            self.cycle(req);
+        }
+    }
+
+    fn run_until(
+        &mut self,
+        max: usize,
+        req: DriveRequest,
+        f: impl Fn(&DriveState) -> bool,
+    ) -> usize {
+        for i in 0..max {
+            self.cycle(req);
+            if f(&self.master.feedback().state) {
+                return i + 1;
+            }
+        }
+        panic!(
+            "state not reached in {max} cycles: {:?}, startup error {:?}, events {:#?}",
+            self.master.feedback(),
+            self.master.startup_error(),
+            self.events
+        );
+    }
+
+    fn state(&self) -> DriveState {
+        self.master.feedback().state
+    }
+
+    fn refused(&self) -> Vec<(u16, u8, AbortCode)> {
+        self.events
+            .iter()
+            .filter_map(|e| match e {
+                Cia402Event::Startup(StartupEvent::Refused { step, code, .. }) => {
+                    let (i, s) = step.object();
+                    Some((i, s, *code))
+                }
+                _ => None,
+            })
+            .collect()
+    }
+
+    /// Controlwords the master sent in RPDOs (default mapping: bytes 0..2).
+    fn controlwords(&self) -> Vec<u16> {
+        self.sent
+            .iter()
+            .filter(|(_, f)| f.raw_id() == 0x200 + u32::from(NODE))
+            .map(|(_, f)| u16::from_le_bytes([f.data8()[0], f.data8()[1]]))
+            .collect()
+    }
+}
+
+fn enabled(s: &DriveState) -> bool {
+    *s == DriveState::Enabled
+}
+
+#[test]
+fn bring_up_configures_every_object_and_reaches_operation_enabled() {
+    let mut rig = Rig::new(SimPitfalls::default());
+    assert!(matches!(rig.state(), DriveState::NotReady(_)));
+    let n = rig.run_until(300, DriveRequest::force(1.0), enabled);
+    assert!(n < 150, "{n} cycles");
+    // What the master configured, read back from the drive's dictionary.
+    assert_eq!(rig.sim.get(0x6060, 0), 10);
+    assert_eq!(rig.sim.get(0x1600, 0), 2);
+    assert_eq!(rig.sim.get(0x1A00, 0), 3);
+    assert_eq!(rig.sim.get(0x1A00, 3), 0x6077_0010);
+    assert_eq!(rig.sim.get(0x1A01, 1), 0x606C_0020);
+    assert_eq!(rig.sim.get(0x1400, 2), 1);
+    assert_eq!(rig.sim.get(0x1800, 2), 1);
+    assert_eq!(rig.sim.get(0x1400, 5), 20);
+    assert_eq!(rig.sim.get(0x1006, 0), 1000);
+    assert_eq!(rig.sim.get(0x1017, 0), 10);
+    assert_eq!(rig.sim.get(0x6072, 0), 2000);
+    assert_eq!(rig.sim.get(0x6007, 0), 2);
+    let op = rig.master.operational().unwrap();
+    assert!((op.rated_torque_nm - 0.128).abs() < 1e-12);
+    assert!(op.heartbeat && !op.needs_master_heartbeat);
+    // Every step was reported with its object; these are all in the log.
+    let objects: Vec<(u16, u8)> = rig
+        .events
+        .iter()
+        .filter_map(|e| match e {
+            Cia402Event::Startup(StartupEvent::Done { step, .. }) => Some(step.object()),
+            _ => None,
+        })
+        .collect();
+    for o in [
+        (0x1000, 0),
+        (0x6040, 0),
+        (0x6060, 0),
+        (0x6061, 0),
+        (0x1600, 1),
+        (0x1600, 2),
+        (0x1A00, 3),
+        (0x1A01, 1),
+        (0x1400, 5),
+        (0x1006, 0),
+        (0x1017, 0),
+        (0x6076, 0),
+    ] {
+        assert!(objects.contains(&o), "{o:x?} not reported: {objects:x?}");
+    }
+    assert!(rig.refused().is_empty(), "{:?}", rig.refused());
+}
+
+#[test]
+fn power_states_advance_one_transition_per_cycle() {
+    let mut rig = Rig::new(SimPitfalls::default());
+    rig.run_until(300, DriveRequest::force(1.0), enabled);
+    let cws = rig.controlwords();
+    let mut distinct: Vec<u16> = cws.clone();
+    distinct.dedup();
+    // shutdown → switch on → enable operation, each once before the next.
+    assert_eq!(&distinct[..3], &[0x0006, 0x0007, 0x000F], "{cws:x?}");
+    assert_eq!(rig.sim.power_state(), PowerState::OperationEnabled);
+}
+
+#[test]
+fn force_becomes_target_torque_in_permille_and_feedback_is_in_metres() {
+    let mut rig = Rig::new(SimPitfalls::default());
+    rig.run_until(300, DriveRequest::force(1.0), enabled);
+    rig.run(3, DriveRequest::force(2.0));
+    // 2 N · (10 mm / 20) / 0.8 = 1.25 mN·m = 9.77 ‰ of 128 mN·m → 10 ‰.
+    assert_eq!(rig.sim.get(0x6071, 0) as u16 as i16, 10);
+    assert!((rig.sim.torque() - 0.00128).abs() < 1e-9);
+    let x0 = rig.master.feedback().position;
+    rig.run(50, DriveRequest::force(2.0));
+    let fb = rig.master.feedback();
+    assert!(fb.position > x0 && fb.velocity > 0.0, "{fb:?}");
+    // Torque actual 10 ‰ → 1.28 mN·m · 0.8 / 0.5 mm = 2.05 N.
+    assert!((fb.force.unwrap() - 2.048).abs() < 1e-9, "{fb:?}");
+    // Disabled: shutdown to Ready to switch on, zero torque.
+    rig.run(3, DriveRequest::DISABLED);
+    assert_eq!(rig.state(), DriveState::Ready);
+    assert_eq!(rig.sim.torque(), 0.0);
+}
+
+#[test]
+fn a_force_beyond_the_torque_limit_faults_instead_of_clamping() {
+    let mut rig = Rig::new(SimPitfalls::default());
+    rig.run_until(300, DriveRequest::force(1.0), enabled);
+    // 2000 ‰ of 128 mN·m = 256 mN·m ≈ 410 N at the fingertip.
+    rig.run(2, DriveRequest::force(500.0));
+    let DriveState::Fault(f) = rig.state() else {
+        panic!("{:?}", rig.state())
+    };
+    assert_eq!(f.cause, FaultCause::Unencodable);
+    rig.run(3, DriveRequest::force(500.0));
+    assert_eq!(rig.sim.torque(), 0.0);
+}
+
+#[test]
+fn quick_stop_reaches_quick_stop_active_with_zero_torque() {
+    let mut rig = Rig::new(SimPitfalls::default());
+    rig.run_until(300, DriveRequest::force(1.0), enabled);
+    rig.run(
+        3,
+        DriveRequest {
+            command: DriveCommand::QuickStop,
+            fault_reset: false,
+        },
+    );
+    assert_eq!(rig.sim.power_state(), PowerState::QuickStopActive);
+    assert_eq!(rig.state(), DriveState::QuickStopActive);
+    assert_eq!(rig.sim.torque(), 0.0);
+    // And back: disable voltage, then the enable sequence again.
+    rig.run_until(20, DriveRequest::force(1.0), enabled);
+}
+
+#[test]
+fn fixed_usable_mapping_is_read_back_and_used() {
+    let mut rig = Rig::new(SimPitfalls {
+        fixed_mapping: Some(FixedMapping::Usable),
+        ..Default::default()
+    });
+    rig.run_until(300, DriveRequest::force(1.0), enabled);
+    let fixed: Vec<u16> = rig
+        .events
+        .iter()
+        .filter_map(|e| match e {
+            Cia402Event::Startup(StartupEvent::FixedMapping { pdo }) => Some(*pdo),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(fixed, [0x1600, 0x1A00, 0x1A01]);
+    // The drive's RPDO has torque first, controlword second: the master must follow it.
+    rig.run(3, DriveRequest::force(2.0));
+    assert_eq!(rig.sim.get(0x6071, 0) as u16 as i16, 10);
+    assert_eq!(rig.sim.power_state(), PowerState::OperationEnabled);
+    rig.run(30, DriveRequest::force(2.0));
+    let fb = rig.master.feedback();
+    assert!(
+        fb.position > 0.0 && fb.velocity > 0.0 && fb.force.is_some(),
+        "{fb:?}"
+    );
+}
+
+#[test]
+fn fixed_mapping_without_velocity_is_refused_naming_the_object() {
+    let mut rig = Rig::new(SimPitfalls {
+        fixed_mapping: Some(FixedMapping::LacksVelocity),
+        ..Default::default()
+    });
+    rig.run(200, DriveRequest::force(1.0));
+    let err = rig.master.startup_error().expect("start-up must fail");
+    assert!(
+        matches!(err, StartupError::MappingMissing { .. }),
+        "{err:?}"
+    );
+    let text = err.to_string();
+    assert!(text.contains("0x606c (velocity actual value)"), "{text}");
+    let DriveState::Fault(f) = rig.state() else {
+        panic!()
+    };
+    assert_eq!(f.cause, FaultCause::Configuration);
+}
+
+#[test]
+fn refused_heartbeat_producer_is_logged_and_guarded_by_tpdo_timeout() {
+    let mut rig = Rig::new(SimPitfalls {
+        refuse_heartbeat_producer: true,
+        ..Default::default()
+    });
+    rig.run_until(300, DriveRequest::force(1.0), enabled);
+    assert_eq!(rig.refused(), [(0x1017, 0, AbortCode::NO_OBJECT)]);
+    assert!(!rig.master.operational().unwrap().heartbeat);
+    // Guarding falls to the TPDO timeout: drop all TPDOs.
+    rig.drop_from_drive = |f| f.raw_id() == 0x185 || f.raw_id() == 0x285;
+    rig.run(12, DriveRequest::force(1.0));
+    let DriveState::Fault(f) = rig.state() else {
+        panic!("{:?}", rig.state())
+    };
+    assert_eq!(f.cause, FaultCause::FeedbackTimeout);
+}
+
+#[test]
+fn refused_rpdo_timer_falls_back_to_the_drives_heartbeat_consumer() {
+    let mut rig = Rig::new(SimPitfalls {
+        refuse_rpdo_timer: true,
+        ..Default::default()
+    });
+    rig.run_until(300, DriveRequest::force(1.0), enabled);
+    assert_eq!(rig.refused(), [(0x1400, 5, AbortCode::NO_SUBINDEX)]);
+    assert_eq!(rig.sim.get(0x1016, 1), 0x7E << 16 | 20);
+    assert!(rig.master.operational().unwrap().needs_master_heartbeat);
+    rig.run(30, DriveRequest::force(2.0));
+    let hbs = rig.sent.iter().filter(|(_, f)| f.raw_id() == 0x77E).count();
+    assert!(hbs >= 4, "master heartbeats: {hbs}");
+    assert!(rig.sim.torque() > 0.0);
+    // proxgripd dies: the drive's consumer times out and disables voltage (0x6007 = 2).
+    rig.master_dead = true;
+    rig.run(40, DriveRequest::force(2.0));
+    assert_eq!(rig.sim.torque(), 0.0);
+    assert_eq!(rig.sim.power_state(), PowerState::SwitchOnDisabled);
+}
+
+#[test]
+fn no_drive_watchdog_at_all_refuses_to_start() {
+    let mut rig = Rig::new(SimPitfalls {
+        refuse_rpdo_timer: true,
+        refuse_consumer_heartbeat: true,
+        ..Default::default()
+    });
+    rig.run(200, DriveRequest::force(1.0));
+    assert_eq!(
+        rig.master.startup_error(),
+        Some(StartupError::NoDriveWatchdog)
+    );
+}
+
+#[test]
+fn master_death_lets_the_drives_rpdo_timeout_zero_the_torque() {
+    let mut rig = Rig::new(SimPitfalls::default());
+    rig.run_until(300, DriveRequest::force(1.0), enabled);
+    rig.run(5, DriveRequest::force(2.0));
+    assert!(rig.sim.torque() > 0.0);
+    rig.master_dead = true;
+    rig.run(19, DriveRequest::force(2.0));
+    assert!(rig.sim.torque() > 0.0, "within the 20 ms RPDO timeout");
+    rig.run(3, DriveRequest::force(2.0));
+    assert_eq!(rig.sim.torque(), 0.0);
+    assert_eq!(rig.sim.power_state(), PowerState::Fault);
+    assert_eq!(rig.sim.get(0x603F, 0), 0x8250);
+    assert_eq!(rig.sim.rpdo_timeouts, 1);
+}
+
+fn not_ready_power(s: &DriveState) -> bool {
+    *s == DriveState::NotReady(NotReady::PowerStage)
+}
+
+#[test]
+fn sto_low_and_dc_bus_off_report_not_ready_and_keep_trying() {
+    for p in [
+        SimPitfalls {
+            sto_low: true,
+            ..Default::default()
+        },
+        SimPitfalls {
+            dc_bus_off: true,
+            ..Default::default()
+        },
+    ] {
+        let mut rig = Rig::new(p);
+        rig.run_until(400, DriveRequest::force(1.0), not_ready_power);
+        rig.run(200, DriveRequest::force(1.0));
+        assert!(not_ready_power(&rig.state()), "{:?}", rig.state());
+        assert!(rig.master.startup_error().is_none());
+        assert_eq!(rig.sim.torque(), 0.0);
+        // STO released / DC bus on: the master was still trying.
+        rig.sim.pitfalls = SimPitfalls::default();
+        rig.run_until(10, DriveRequest::force(1.0), enabled);
+    }
+}
+
+#[test]
+fn a_silent_sdo_server_fails_the_start_up_and_it_is_retried() {
+    let mut rig = Rig::new(SimPitfalls {
+        sdo_silent: true,
+        ..Default::default()
+    });
+    rig.run(100, DriveRequest::force(1.0));
+    assert_eq!(
+        rig.master.startup_error(),
+        Some(StartupError::Sdo {
+            step: Step::DeviceType.name(),
+            err: SdoError::Timeout {
+                index: 0x1000,
+                sub: 0
+            }
+        })
+    );
+    let resets = |rig: &Rig| {
+        rig.sent
+            .iter()
+            .filter(|(_, f)| f.raw_id() == 0 && f.data() == [0x82, NODE])
+            .count()
+    };
+    assert_eq!(resets(&rig), 1);
+    rig.sim.pitfalls.sdo_silent = false;
+    rig.run_until(800, DriveRequest::force(1.0), enabled);
+    assert_eq!(resets(&rig), 2, "retried after retry_ms");
+}
+
+#[test]
+fn implausible_rated_torque_and_missing_cst_refuse_to_start() {
+    for (mnm, p, check) in [
+        (0u32, SimPitfalls::default(), "rated"),
+        (50_000, SimPitfalls::default(), "rated"),
+        (
+            RATED_MNM,
+            SimPitfalls {
+                no_cst: true,
+                ..Default::default()
+            },
+            "cst",
+        ),
+    ] {
+        let mut sim = SimDrive::new(NODE, mnm);
+        sim.pitfalls = p;
+        let mut rig = Rig::new(p);
+        let mut boot = TxFrames::new();
+        sim.power_on(0, &mut boot);
+        rig.sim = sim;
+        rig.run(200, DriveRequest::force(1.0));
+        let err = rig.master.startup_error().expect("must refuse");
+        match check {
+            "rated" => assert!(
+                matches!(err, StartupError::RatedTorque { mnm: m, .. } if m == mnm),
+                "{err:?}"
+            ),
+            _ => assert_eq!(
+                err,
+                StartupError::Sdo {
+                    step: Step::ModeWrite.name(),
+                    err: SdoError::Abort {
+                        index: 0x6060,
+                        sub: 0,
+                        code: AbortCode::INVALID_VALUE
+                    }
+                }
+            ),
+        }
+        assert!(err.to_string().len() > 20);
+    }
+}
+
+#[test]
+fn emcy_faults_with_its_code_and_fault_reset_recovers() {
+    let mut rig = Rig::new(SimPitfalls {
+        persistent_fault: true,
+        ..Default::default()
+    });
+    rig.run_until(300, DriveRequest::force(1.0), enabled);
+    let mut tx = TxFrames::new();
+    rig.sim.inject_fault(0x2310, &mut tx);
+    let at = rig.now + 100_000;
+    for f in tx.iter() {
+        rig.master.on_frame(at, &f.with_timestamp(at));
+    }
+    rig.run(2, DriveRequest::force(1.0));
+    let DriveState::Fault(f) = rig.state() else {
+        panic!("{:?}", rig.state())
+    };
+    assert_eq!((f.cause, f.code), (FaultCause::Emergency, 0x2310));
+    assert_eq!(f.text(), "continuous overcurrent");
+    assert_eq!(rig.sim.torque(), 0.0);
+    // Reset while the cause persists: still faulted.
+    rig.run(
+        1,
+        DriveRequest {
+            command: DriveCommand::Force(1.0),
+            fault_reset: true,
+        },
+    );
+    rig.run(10, DriveRequest::force(1.0));
+    assert!(
+        matches!(rig.state(), DriveState::Fault(_)),
+        "{:?}",
+        rig.state()
+    );
+    // Cause gone: the next reset recovers, and the master enables again.
+    rig.sim.clear_fault_cause();
+    rig.run(
+        1,
+        DriveRequest {
+            command: DriveCommand::Force(1.0),
+            fault_reset: true,
+        },
+    );
+    rig.run_until(20, DriveRequest::force(1.0), enabled);
+}
+
+#[test]
+fn a_statusword_fault_without_emcy_reads_0x603f() {
+    let mut rig = Rig::new(SimPitfalls::default());
+    rig.run_until(300, DriveRequest::force(1.0), enabled);
+    rig.drop_from_drive = |f| f.raw_id() == 0x85;
+    let mut tx = TxFrames::new();
+    rig.sim.inject_fault(0x4310, &mut tx);
+    rig.run(5, DriveRequest::force(1.0));
+    let DriveState::Fault(f) = rig.state() else {
+        panic!("{:?}", rig.state())
+    };
+    assert_eq!((f.cause, f.code), (FaultCause::DriveReported, 0x4310));
+    assert_eq!(f.text(), "excess temperature drive");
+}
+
+#[test]
+fn heartbeat_loss_is_a_fault_and_clear_reconfigures() {
+    let mut rig = Rig::new(SimPitfalls::default());
+    rig.run_until(300, DriveRequest::force(1.0), enabled);
+    rig.run(50, DriveRequest::force(1.0));
+    assert_eq!(rig.state(), DriveState::Enabled);
+    rig.drop_from_drive = |f| f.raw_id() == 0x705;
+    // The last heartbeat came < 10 ms before the drop: 35 ms timeout.
+    rig.run(25, DriveRequest::force(1.0));
+    assert_eq!(
+        rig.state(),
+        DriveState::Enabled,
+        "within 35 ms of the last heartbeat"
+    );
+    rig.run(12, DriveRequest::force(1.0));
+    let DriveState::Fault(f) = rig.state() else {
+        panic!("{:?}", rig.state())
+    };
+    assert_eq!(f.cause, FaultCause::HeartbeatLost);
+    assert_eq!(
+        rig.sim.torque(),
+        0.0,
+        "master shuts the drive down on its own fault"
+    );
+    rig.drop_from_drive = |_| false;
+    rig.run(
+        1,
+        DriveRequest {
+            command: DriveCommand::Force(1.0),
+            fault_reset: true,
+        },
+    );
+    rig.run_until(300, DriveRequest::force(1.0), enabled);
+}
+
+#[test]
+fn a_drive_reboot_in_operation_is_noticed() {
+    let mut rig = Rig::new(SimPitfalls::default());
+    rig.run_until(300, DriveRequest::force(1.0), enabled);
+    let mut tx = TxFrames::new();
+    rig.sim.power_on(rig.now, &mut tx);
+    let at = rig.now + 100_000;
+    for f in tx.iter() {
+        rig.master.on_frame(at, &f.with_timestamp(at));
+    }
+    rig.run(1, DriveRequest::force(1.0));
+    let DriveState::Fault(f) = rig.state() else {
+        panic!("{:?}", rig.state())
+    };
+    assert_eq!(f.cause, FaultCause::HeartbeatLost);
+}
+
+#[test]
+fn segmented_upload_of_the_device_name_against_the_simulated_drive() {
+    use proxgrip::drive::cia402::sdo::SdoClient;
+    let mut sim = SimDrive::new(NODE, RATED_MNM);
+    let mut tx = TxFrames::new();
+    sim.power_on(0, &mut tx);
+    let mut c = SdoClient::new(NODE, 10 * MS);
+    let mut req = c.upload(0, 0x1008, 0).unwrap();
+    for _ in 0..10 {
+        let mut resp = TxFrames::new();
+        sim.on_frame(0, &req.take().unwrap(), &mut resp);
+        let f = *resp.iter().next().unwrap();
+        let mut out = None;
+        if let Some(r) = c.on_frame(0, &f, &mut out) {
+            assert_eq!(r.unwrap().bytes(), b"proxgrip-sim-402");
+            return;
+        }
+        req = out;
+    }
+    panic!("upload did not finish");
+}
+
+#[test]
+fn the_sdo_server_refuses_what_cia301_says() {
+    use proxgrip::drive::cia402::sdo::SdoClient;
+    let mut sim = SimDrive::new(NODE, RATED_MNM);
+    let mut tx = TxFrames::new();
+    sim.power_on(0, &mut tx);
+    let mut c = SdoClient::new(NODE, 10 * MS);
+    let mut ask = |c: &mut SdoClient, f: Option<Frame>| {
+        let mut resp = TxFrames::new();
+        sim.on_frame(0, &f.unwrap(), &mut resp);
+        let mut out = None;
+        let f = *resp.iter().next().unwrap();
+        c.on_frame(0, &f, &mut out).unwrap()
+    };
+    let abort = |index, sub, code| Err(SdoError::Abort { index, sub, code });
+    let f = c.download(0, 0x6041, 0, &[1, 0]).unwrap();
+    assert_eq!(ask(&mut c, f), abort(0x6041, 0, AbortCode::READ_ONLY));
+    let f = c.download(0, 0x2000, 0, &[1]).unwrap();
+    assert_eq!(ask(&mut c, f), abort(0x2000, 0, AbortCode::NO_OBJECT));
+    let f = c.upload(0, 0x1400, 9).unwrap();
+    assert_eq!(ask(&mut c, f), abort(0x1400, 9, AbortCode::NO_SUBINDEX));
+    let f = c.download(0, 0x6060, 0, &[10, 0]).unwrap();
+    assert_eq!(ask(&mut c, f), abort(0x6060, 0, AbortCode::LENGTH));
+    // Mapping changes only with the PDO invalid.
+    let f = c.download(0, 0x1600, 0, &[0]).unwrap();
+    assert_eq!(ask(&mut c, f), abort(0x1600, 0, AbortCode::DEVICE_STATE));
+    let f = c
+        .download(0, 0x1400, 1, &0x8000_0205u32.to_le_bytes())
+        .unwrap();
+    assert!(ask(&mut c, f).is_ok());
+    let f = c
+        .download(0, 0x1600, 1, &0x6041_0010u32.to_le_bytes())
+        .unwrap();
+    assert_eq!(
+        ask(&mut c, f),
+        abort(0x1600, 1, AbortCode::DEVICE_STATE),
+        "count not 0"
+    );
+    let f = c.download(0, 0x1600, 0, &[0]).unwrap();
+    assert!(ask(&mut c, f).is_ok());
+    let f = c
+        .download(0, 0x1600, 1, &0x6041_0010u32.to_le_bytes())
+        .unwrap();
+    assert_eq!(
+        ask(&mut c, f),
+        abort(0x1600, 1, AbortCode::NOT_MAPPABLE),
+        "statusword in an RPDO"
+    );
+    let f = c
+        .download(0, 0x1600, 1, &0x6072_0010u32.to_le_bytes())
+        .unwrap();
+    assert_eq!(ask(&mut c, f), abort(0x1600, 1, AbortCode::NOT_MAPPABLE));
+}
