@@ -237,3 +237,25 @@ fn the_actuators_can_timeout_drops_motor_mode() {
     assert_eq!(rig.sim.torque(), 0.0);
     assert_eq!(rig.sim.timeouts, 1);
 }
+
+#[test]
+fn unstamped_replies_count_as_received_now() {
+    // Failed before the fix: a reply with timestamp 0 was taken as received
+    // at t = 1 ns, and the backend timed out 10 ms after enabling.
+    let mut rig = Rig::new();
+    for _ in 0..50 {
+        rig.now += MS;
+        rig.sim.advance(rig.now);
+        let mut tx = TxFrames::new();
+        rig.drive.poll(rig.now, &DriveRequest::force(5.0), &mut tx);
+        let mut replies = TxFrames::new();
+        for f in tx.iter() {
+            rig.sim.on_frame(rig.now, f, &mut replies);
+        }
+        for r in replies.iter() {
+            assert_eq!(r.timestamp_ns(), 0);
+            rig.drive.on_frame(rig.now, r);
+        }
+    }
+    assert_eq!(rig.drive.feedback().state, DriveState::Enabled);
+}

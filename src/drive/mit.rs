@@ -713,7 +713,12 @@ impl DriveBackend for MitDrive {
         match self.codec.decode_reply(frame) {
             Ok(r) => {
                 self.last = Some(r);
-                self.last_reply_ns = Some(frame.timestamp_ns().max(1).min(now_ns.max(1)));
+                // Unstamped frames (0) count as received now.
+                let stamp = match frame.timestamp_ns() {
+                    0 => now_ns,
+                    t => t,
+                };
+                self.last_reply_ns = Some(stamp);
                 if let Some(e) = r.error.filter(|e| *e != 0) {
                     self.latch(DriveFault {
                         cause: FaultCause::ErrorByte,
