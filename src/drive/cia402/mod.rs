@@ -631,3 +631,83 @@ impl Cia402Drive {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const TOML: &str = "node_ids = [5, 6]\nmaster_node_id = 126\ncycle_us = 1000\n\
+        sdo_timeout_ms = 50\nboot_timeout_ms = 2000\nheartbeat_ms = 10\n\
+        heartbeat_timeout_ms = 35\nfeedback_timeout_ms = 10\nrpdo_timeout_ms = 20\n\
+        transition_timeout_ms = 50\nrated_torque_min_nm = 0.05\nrated_torque_max_nm = 2.0\n\
+        max_torque_permille = 1500\nretry_ms = 1000\n";
+
+    #[test]
+    fn config_is_strict_and_validated() {
+        let c: Cia402Config = toml::from_str(TOML).unwrap();
+        c.validate().unwrap();
+        assert!(toml::from_str::<Cia402Config>(&format!("{TOML}sync_us = 3\n")).is_err());
+        for (c2, key) in [
+            (
+                Cia402Config {
+                    node_ids: [5, 5],
+                    ..c
+                },
+                "node_ids",
+            ),
+            (
+                Cia402Config {
+                    node_ids: [0, 6],
+                    ..c
+                },
+                "node_ids",
+            ),
+            (
+                Cia402Config {
+                    master_node_id: 6,
+                    ..c
+                },
+                "master_node_id",
+            ),
+            (
+                Cia402Config {
+                    sdo_timeout_ms: 0,
+                    ..c
+                },
+                "sdo_timeout_ms",
+            ),
+            (
+                Cia402Config {
+                    heartbeat_timeout_ms: 10,
+                    ..c
+                },
+                "heartbeat_timeout_ms",
+            ),
+            (
+                Cia402Config {
+                    rated_torque_min_nm: 3.0,
+                    ..c
+                },
+                "rated_torque",
+            ),
+            (
+                Cia402Config {
+                    max_torque_permille: 40000,
+                    ..c
+                },
+                "max_torque_permille",
+            ),
+            (
+                Cia402Config {
+                    rpdo_timeout_ms: 1,
+                    cycle_us: 2000,
+                    ..c
+                },
+                "rpdo_timeout_ms",
+            ),
+        ] {
+            let e = c2.validate().unwrap_err().to_string();
+            assert!(e.contains(key), "{e} should name {key}");
+        }
+    }
+}
