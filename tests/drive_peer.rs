@@ -88,9 +88,22 @@ fn python_canopen_master_drives_the_simulated_drive() {
 #[ignore = "needs vcan0 and the Python canopen package: tests/hil/run cargo test --test drive_peer -- --ignored"]
 fn the_master_brings_up_a_python_canopen_402_slave() {
     let iface = iface();
-    let mut child = peer(&["drive", &iface, &eds(), "12"]);
-    // Let the Python node connect first.
-    std::thread::sleep(Duration::from_secs(2));
+    let dir = tempfile::tempdir().unwrap();
+    let ready = dir.path().join("ready");
+    let mut child = peer(&["drive", &iface, &eds(), "15", ready.to_str().unwrap()]);
+    // Python starts slowly in the guest: wait until the slave has subscribed.
+    let t = std::time::Instant::now();
+    while !ready.exists() {
+        assert!(
+            t.elapsed() < Duration::from_secs(90),
+            "Python slave never became ready"
+        );
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "Python slave exited early"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
     let n = u16::from(NODE);
     let mut bus = SocketCanTransport::open(
         &iface,
@@ -129,7 +142,7 @@ fn the_master_brings_up_a_python_canopen_402_slave() {
     let t0 = now_ns();
     let mut enabled_at = None;
     let mut log = Vec::new();
-    while now_ns() - t0 < 9_000_000_000 {
+    while now_ns() - t0 < 13_000_000_000 {
         let now = now_ns();
         while let Ok(Some(f)) = bus.try_recv() {
             m.on_frame(now, &f);

@@ -155,6 +155,9 @@ impl DriveFault {
     /// Short text for `StatusText` and logs (the code's meaning where known).
     pub fn text(&self) -> &'static str {
         match self.cause {
+            FaultCause::DriveReported if self.code == 0 => {
+                "drive reports a fault (error code 0x603F not read yet)"
+            }
             FaultCause::DriveReported | FaultCause::Emergency => {
                 cia402::emcy::error_code_text(self.code as u16)
             }

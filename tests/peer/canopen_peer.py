@@ -127,7 +127,7 @@ def master(iface, eds):
     net.disconnect()
 
 
-def drive(iface, eds, seconds):
+def drive(iface, eds, seconds, ready_file):
     net = canopen.Network()
     net.connect(interface="socketcan", channel=iface)
     node = canopen.LocalNode(NODE, eds)
@@ -230,6 +230,11 @@ def drive(iface, eds, seconds):
     net.subscribe(0x000, on_nmt)
     net.subscribe(0x200 + NODE, on_rpdo)
     net.subscribe(0x080, on_sync)
+    if ready_file:
+        # Python starts slowly in the guest: the master waits for this.
+        with open(ready_file, "w") as f:
+            f.write("ready\n")
+    print("slave ready", flush=True)
     # The heartbeat producer: canopen's NmtSlave starts it on a 0x1017 write;
     # keep its state byte in step with ours.
     end = time.time() + seconds
@@ -250,4 +255,4 @@ if __name__ == "__main__":
     if mode == "master":
         master(iface, eds)
     else:
-        drive(iface, eds, float(sys.argv[4]) if len(sys.argv) > 4 else 8.0)
+        drive(iface, eds, float(sys.argv[4]), sys.argv[5] if len(sys.argv) > 5 else None)
