@@ -686,3 +686,39 @@ fn the_sdo_server_refuses_what_cia301_says() {
         .unwrap();
     assert_eq!(ask(&mut c, f), abort(0x1600, 1, AbortCode::NOT_MAPPABLE));
 }
+
+mod garbage {
+    use super::*;
+    use proptest::prelude::*;
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 64, ..ProptestConfig::default() })]
+        /// Random frames on every COB-ID of the node, at every phase of the
+        /// bring-up: nothing panics, and the master still reaches an
+        /// answerable state (fault or not, never a stuck panic).
+        #[test]
+        fn garbage_on_our_cob_ids_never_panics(
+            frames in proptest::collection::vec(
+                (prop_oneof![Just(0x000u16), Just(0x080), Just(0x085), Just(0x185), Just(0x285),
+                             Just(0x205), Just(0x585), Just(0x605), Just(0x705), 0u16..0x800],
+                 proptest::collection::vec(any::<u8>(), 0..=8),
+                 0usize..200),
+                1..40),
+        ) {
+            let mut rig = Rig::new(SimPitfalls::default());
+            let mut k = 0;
+            for (id, data, at) in frames {
+                while k < at {
+                    rig.cycle(DriveRequest::force(1.0));
+                    k += 1;
+                }
+                let f = Frame::new_standard(id, &data).unwrap().with_timestamp(rig.now);
+                rig.master.on_frame(rig.now, &f);
+                let mut tx = TxFrames::new();
+                rig.sim.on_frame(rig.now, &f, &mut tx);
+            }
+            rig.run(5, DriveRequest::force(1.0));
+            let _ = rig.master.feedback();
+        }
+    }
+}
