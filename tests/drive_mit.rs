@@ -27,6 +27,7 @@ fn trans() -> DriveTransmission {
 
 fn cfg() -> MitConfig {
     MitConfig {
+        node_ids: [1, 2],
         model: Some(MitModel::Ak80_9),
         p_max: None,
         v_max: None,

@@ -116,6 +116,7 @@ fn cia402_master_cycles_allocate_nothing() {
 #[test]
 fn mit_backend_cycles_allocate_nothing() {
     let cfg = MitConfig {
+        node_ids: [1, 2],
         model: Some(MitModel::Ak80_9),
         p_max: None,
         v_max: None,

@@ -103,6 +103,9 @@ pub enum MitModel {
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct MitConfig {
+    /// CAN IDs of the left and right finger actuators (1..=255, distinct,
+    /// neither equal to `reply_id`).
+    pub node_ids: [u8; 2],
     /// A preset model, or `None` and all five ranges given.
     #[serde(default)]
     pub model: Option<MitModel>,
@@ -145,8 +148,9 @@ pub enum MitConfigError {
         /// Value.
         value: f64,
     },
-    /// An ID outside 11 bits.
-    #[error("drive.mit.{key} = {value:#x}: not an 11-bit CAN ID")]
+    /// An ID outside 11 bits, a zero or repeated actuator ID, or an
+    /// actuator ID equal to the reply ID.
+    #[error("drive.mit.{key}: ID {value:#x} not usable (11 bits; actuator IDs 1..=255, distinct, not the reply ID)")]
     Id {
         /// Key.
         key: &'static str,
@@ -185,6 +189,21 @@ impl MitConfig {
     /// Check the whole section.
     pub fn validate(&self) -> Result<(), MitConfigError> {
         self.ranges()?;
+        let [a, b] = self.node_ids;
+        for v in [a, b] {
+            if v == 0 || u16::from(v) == self.reply_id {
+                return Err(MitConfigError::Id {
+                    key: "node_ids",
+                    value: u16::from(v),
+                });
+            }
+        }
+        if a == b {
+            return Err(MitConfigError::Id {
+                key: "node_ids",
+                value: u16::from(b),
+            });
+        }
         if self.reply_id > 0x7FF {
             return Err(MitConfigError::Id {
                 key: "reply_id",
@@ -989,11 +1008,21 @@ mod tests {
     #[test]
     fn config_presets_and_custom() {
         let base: MitConfig = toml::from_str(
-            "model = \"ak60-6\"\nfeedback_timeout_ms = 20\nmax_temperature_c = 80\n",
+            "node_ids = [1, 2]\nmodel = \"ak60-6\"\nfeedback_timeout_ms = 20\nmax_temperature_c = 80\n",
         )
         .unwrap();
         assert_eq!(base.ranges(), Ok(MitRanges::AK60_6));
         base.validate().unwrap();
+        for ids in [[1, 1], [0, 2], [1, 0]] {
+            let bad = MitConfig {
+                node_ids: ids,
+                ..base
+            };
+            assert!(
+                bad.validate().unwrap_err().to_string().contains("node_ids"),
+                "{ids:?}"
+            );
+        }
         let mixed = MitConfig {
             t_max: Some(3.0),
             ..base
@@ -1013,11 +1042,11 @@ mod tests {
             Err(MitConfigError::Range { key: "kd_max", .. })
         ));
         assert!(toml::from_str::<MitConfig>(
-            "model = \"ak80-9\"\nfeedback_timeout_ms = 20\nmax_temperature_c = 80\ntmax = 1\n"
+            "node_ids = [1, 2]\nmodel = \"ak80-9\"\nfeedback_timeout_ms = 20\nmax_temperature_c = 80\ntmax = 1\n"
         )
         .is_err());
         assert!(toml::from_str::<MitConfig>(
-            "model = \"ak70-10\"\nfeedback_timeout_ms = 20\nmax_temperature_c = 80\n"
+            "node_ids = [1, 2]\nmodel = \"ak70-10\"\nfeedback_timeout_ms = 20\nmax_temperature_c = 80\n"
         )
         .is_err());
     }
