@@ -480,6 +480,8 @@ pub struct Config {
     pub telemetry: TelemetryConfig,
     /// Real-time loop thread.
     pub rt: crate::rt::RtConfig,
+    /// Control cycle: free-running or SYNC-driven.
+    pub cycle: crate::daemon::cycle::CycleConfig,
 }
 
 /// A rule a value must satisfy.
@@ -809,6 +811,13 @@ impl Config {
                 self.rt.period_ns,
                 "equal to control.period (the loop runs at the controller's period)",
             );
+        }
+        if let Err(e) = self.cycle.validate(k.period, self.can.base_id) {
+            c.errors.push(Violation {
+                key: format!("cycle.{}", e.key),
+                value: e.value,
+                allowed: e.allowed,
+            });
         }
         if let Err(e) = self.can.validate() {
             c.errors.push(Violation {

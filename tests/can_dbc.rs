@@ -4,7 +4,7 @@
 use can_dbc::{
     AttributeValue, AttributeValuedForObjectType, ByteOrder, MessageId, Transmitter, ValueType, DBC,
 };
-use proxgrip::can::spec::SignalSpec;
+use proxgrip::can::spec::{self, MessageSpec, SignalSpec};
 use proxgrip::can::MessageKind;
 
 /// IDs in the DBC are written for the default base.
@@ -42,45 +42,60 @@ fn dbc_matches_codec_tables() {
     let dbc = dbc();
     assert_eq!(
         dbc.messages().len(),
-        MessageKind::ALL.len(),
-        "DBC has messages the codec lacks (or vice versa)"
+        MessageKind::ALL.len() + 1,
+        "DBC has messages the codec lacks (or vice versa): the base_id streams and the SYNC"
     );
     for kind in MessageKind::ALL {
         let spec = kind.spec();
-        let id = MessageId::Standard((DBC_BASE + u32::from(spec.id_offset)) as u16);
-        let msg = dbc
-            .messages()
-            .iter()
-            .find(|m| *m.message_id() == id)
-            .unwrap_or_else(|| panic!("{}: ID {id:?} not in the DBC", spec.name));
-        assert_eq!(msg.message_name(), spec.name);
-        assert_eq!(
-            *msg.message_size(),
-            u64::from(spec.dlc),
-            "{} DLC",
-            spec.name
-        );
-        assert_eq!(
-            *msg.transmitter(),
-            Transmitter::NodeName(spec.transmitter.into()),
-            "{} transmitter",
-            spec.name
-        );
-        assert_eq!(
-            cycle_time(&dbc, id),
-            Some(u64::from(spec.cycle_ms)),
-            "{} cycle",
-            spec.name
-        );
-        assert_eq!(
-            msg.signals().len(),
-            spec.signals.len(),
-            "{} signals",
-            spec.name
-        );
-        for s in spec.signals {
-            check_signal(&dbc, id, spec.name, s);
-        }
+        check_message(&dbc, (DBC_BASE + u32::from(spec.id_offset)) as u16, spec);
+    }
+}
+
+#[test]
+fn dbc_sync_is_the_cia301_sync_at_its_default_cob_id() {
+    let dbc = dbc();
+    check_message(&dbc, spec::SYNC_COB_ID_DEFAULT, &spec::SYNC_SPEC);
+    assert_eq!(spec::SYNC_COB_ID_DEFAULT, 0x080);
+    assert_eq!(
+        spec::SYNC_COUNTER.raw_max,
+        i64::from(spec::SYNC_COUNTER_OVERFLOW_MAX)
+    );
+}
+
+fn check_message(dbc: &DBC, raw_id: u16, spec: &MessageSpec) {
+    let id = MessageId::Standard(raw_id);
+    let msg = dbc
+        .messages()
+        .iter()
+        .find(|m| *m.message_id() == id)
+        .unwrap_or_else(|| panic!("{}: ID {id:?} not in the DBC", spec.name));
+    assert_eq!(msg.message_name(), spec.name);
+    assert_eq!(
+        *msg.message_size(),
+        u64::from(spec.dlc),
+        "{} DLC",
+        spec.name
+    );
+    assert_eq!(
+        *msg.transmitter(),
+        Transmitter::NodeName(spec.transmitter.into()),
+        "{} transmitter",
+        spec.name
+    );
+    assert_eq!(
+        cycle_time(dbc, id),
+        Some(u64::from(spec.cycle_ms)),
+        "{} cycle",
+        spec.name
+    );
+    assert_eq!(
+        msg.signals().len(),
+        spec.signals.len(),
+        "{} signals",
+        spec.name
+    );
+    for s in spec.signals {
+        check_signal(dbc, id, spec.name, s);
     }
 }
 

@@ -88,3 +88,112 @@ fn grasp_ticks_allocate_nothing() {
     let (_, n) = alloc_count::measure(|| black_box(vec![1u8; 16]));
     assert!(n.allocs >= 1);
 }
+
+/// SYNC mode: the SYNC, the wait for the cycle's inputs (here through the
+/// virtual ring: the nodes answer between the two halves of the tick) and
+/// the rest of the tick allocate nothing, over a whole grasp.
+#[test]
+fn sync_mode_grasp_ticks_allocate_nothing() {
+    let mut cfg = Config::default();
+    cfg.cycle.mode = proxgrip::daemon::cycle::CycleMode::Sync;
+    cfg.cycle.sync_counter_overflow = 240;
+    let (d, mut g, clock) = ringbus::virtual_link(64);
+    let (mut task, mut ends) = test_task(&cfg, d);
+    let mut sim = SimGripper::new(&cfg);
+    let mut counted = AllocStats::default();
+    let mut states = Vec::with_capacity(8);
+    let mut tick = |task: &mut proxgrip::daemon::runtime::RtTask<_>, k: u64, measure: bool| {
+        let now = 1_000_000_000 + k * 1_000_000;
+        clock.set(now);
+        if measure {
+            alloc_count::start();
+        }
+        let done = task.begin(now);
+        let n = alloc_count::stop();
+        counted.allocs += n.allocs;
+        while let Ok(Some(f)) = g.try_recv() {
+            sim.handle_frame(now, &f);
+        }
+        if let Some(at) = sim.take_sync() {
+            for f in sim.tick(at).iter().flatten() {
+                let _ = g.try_send(f);
+            }
+        }
+        if done.is_none() {
+            if measure {
+                alloc_count::start();
+            }
+            black_box(task.finish(k));
+            let n = alloc_count::stop();
+            counted.allocs += n.allocs;
+            counted.bytes += n.bytes;
+        }
+    };
+    for k in 0..100 {
+        tick(&mut task, k, false);
+        ends.drain();
+    }
+    assert!(task.core().ready());
+    ends.command(Command::Grasp {
+        f_d: None,
+        d_pd: None,
+    });
+    for k in 100..6100 {
+        tick(&mut task, k, true);
+        if states.last() != Some(&task.core().state()) {
+            states.push(task.core().state());
+        }
+        if k % 100 == 0 {
+            ends.drain();
+        }
+    }
+    assert_eq!(
+        states,
+        [
+            DaemonState::Approaching,
+            DaemonState::Contact,
+            DaemonState::Holding
+        ]
+    );
+    assert_eq!(task.cycle().counters().incomplete, 0);
+    assert_eq!(counted.allocs, 0, "{} bytes allocated", counted.bytes);
+}
+
+/// SYNC mode in real time: the simulated nodes on their own (self-paced)
+/// thread, the daemon's tick here, waiting in `ppoll` on the link's eventfd.
+/// Only this thread's allocations are counted.
+#[test]
+fn sync_mode_real_wait_allocates_nothing() {
+    let mut cfg = Config::default();
+    cfg.cycle.mode = proxgrip::daemon::cycle::CycleMode::Sync;
+    cfg.rt.require_realtime = false;
+    cfg.can.sensor_timeout_ms = 50.0;
+    cfg.can.feedback_timeout_ms = 50.0;
+    cfg.can.command_watchdog_ms = 100.0;
+    let (d, g) = ringbus::link(256);
+    let sim = proxgrip::sim::realtime::spawn(&cfg, g, 1).expect("sim");
+    let (mut task, mut ends) = test_task(&cfg, d);
+    let t0 = proxgrip::rt::now_ns() + 1_000_000;
+    let mut counted = AllocStats::default();
+    for k in 0..600u64 {
+        let at = t0 + k * 1_000_000;
+        proxgrip::rt::sleep_until_ns(at).unwrap();
+        let now = proxgrip::rt::now_ns();
+        if k >= 100 {
+            alloc_count::start();
+        }
+        black_box(task.tick(k, now));
+        let n = alloc_count::stop();
+        if k >= 100 {
+            counted.allocs += n.allocs;
+        }
+        if k % 50 == 0 {
+            ends.drain();
+        }
+    }
+    sim.handle.request_stop();
+    let _ = sim.handle.join();
+    assert!(task.core().ready(), "the nodes answered the SYNCs");
+    assert!(task.cycle().counters().complete > 0);
+    assert_eq!(counted.allocs, 0);
+}

@@ -530,6 +530,108 @@ impl Codec {
     }
 }
 
+/// Why a SYNC producer could not be set up, or a frame is not a valid SYNC.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum SyncError {
+    /// The COB-ID is not an 11-bit ID.
+    #[error("SYNC COB-ID {0:#x} is not a standard 11-bit ID")]
+    CobId(u16),
+    /// CiA 301 object 0x1019 allows 0 (no counter) or 2..=240.
+    #[error("SYNC counter overflow value {0} invalid: 0 (no counter) or 2..=240 (CiA 301 0x1019)")]
+    Overflow(u8),
+    /// Not a standard data frame with the SYNC COB-ID.
+    #[error("not a SYNC frame")]
+    NotSync,
+    /// DLC other than 0 (no counter) or 1 (counter).
+    #[error("SYNC with DLC {0}, expected 0 or 1")]
+    WrongDlc(u8),
+    /// Counter 0 or above 240.
+    #[error("SYNC counter {0} outside 1..=240")]
+    Counter(u8),
+}
+
+/// The CANopen SYNC producer (CiA 301): COB-ID (object 0x1005) and the
+/// synchronous counter overflow value (object 0x1019). With overflow 0 the
+/// SYNC has no data; with 2..=240 it carries a counter that starts at 1,
+/// counts up by one per SYNC and goes back to 1 after the overflow value.
+/// Sans-IO and `Copy`: the daemon's cycle and a CiA 402 drive backend use it
+/// the same way.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SyncProducer {
+    /// The SYNC as sent (DLC 0, or DLC 1 with the counter byte patched in).
+    frame: Frame,
+    overflow: u8,
+    next: u8,
+}
+
+impl SyncProducer {
+    /// A producer; the first SYNC carries counter 1 (if any).
+    pub fn new(cob_id: u16, overflow: u8) -> Result<Self, SyncError> {
+        if cob_id > 0x7FF {
+            return Err(SyncError::CobId(cob_id));
+        }
+        if overflow == 1 || overflow > SYNC_COUNTER_OVERFLOW_MAX {
+            return Err(SyncError::Overflow(overflow));
+        }
+        let counter = (overflow > 0).then_some(1);
+        let frame = encode_sync(cob_id, counter).ok_or(SyncError::CobId(cob_id))?;
+        Ok(Self {
+            frame,
+            overflow,
+            next: 1,
+        })
+    }
+
+    /// COB-ID.
+    pub fn cob_id(&self) -> u16 {
+        self.frame.raw_id() as u16
+    }
+
+    /// Synchronous counter overflow value (0: no counter).
+    pub fn overflow(&self) -> u8 {
+        self.overflow
+    }
+
+    /// Restarts the counter at 1 (CiA 301: on NMT start or a new overflow value).
+    pub fn reset(&mut self) {
+        self.next = 1;
+    }
+
+    /// The next SYNC frame and the counter it carries.
+    pub fn next_frame(&mut self) -> (Frame, Option<u8>) {
+        if self.overflow == 0 {
+            return (self.frame, None);
+        }
+        let c = self.next;
+        self.next = if c >= self.overflow { 1 } else { c + 1 };
+        let mut f = self.frame;
+        f.data_mut()[0] = c;
+        (f, Some(c))
+    }
+}
+
+/// A SYNC frame on `cob_id`, with the counter if given; `None` if the
+/// COB-ID is not an 11-bit ID.
+pub fn encode_sync(cob_id: u16, counter: Option<u8>) -> Option<Frame> {
+    match counter {
+        Some(c) => Frame::new_standard(cob_id, &[c]),
+        None => Frame::new_standard(cob_id, &[]),
+    }
+}
+
+/// Decodes a SYNC on `cob_id`: `Ok(None)` without a counter, `Ok(Some(c))` with one.
+pub fn decode_sync(cob_id: u16, frame: &Frame) -> Result<Option<u8>, SyncError> {
+    if frame.is_remote_frame() || !matches!(frame.id(), Id::Standard(s) if s.as_raw() == cob_id) {
+        return Err(SyncError::NotSync);
+    }
+    match frame.data() {
+        [] => Ok(None),
+        [c] if (1..=SYNC_COUNTER_OVERFLOW_MAX).contains(c) => Ok(Some(*c)),
+        [c] => Err(SyncError::Counter(*c)),
+        d => Err(SyncError::WrongDlc(d.len() as u8)),
+    }
+}
+
 fn put(w: &mut u64, s: &SignalSpec, physical: f64) -> Result<(), EncodeError> {
     if !physical.is_finite() {
         return Err(EncodeError::NotFinite { signal: s.name });
@@ -709,6 +811,40 @@ mod tests {
                 signal: "ForceSetpoint"
             })
         );
+    }
+
+    #[test]
+    fn sync_counts_one_to_overflow_and_wraps_to_one() {
+        let mut p = SyncProducer::new(0x080, 3).unwrap();
+        let got: Vec<_> = (0..7).map(|_| p.next_frame().1.unwrap()).collect();
+        assert_eq!(got, [1, 2, 3, 1, 2, 3, 1]);
+        let (f, c) = p.next_frame();
+        assert_eq!(
+            (f.raw_id(), f.dlc(), f.data(), c),
+            (0x080, 1, &[2u8][..], Some(2))
+        );
+        assert_eq!(decode_sync(0x080, &f), Ok(Some(2)));
+        let mut bare = SyncProducer::new(0x081, 0).unwrap();
+        let (f, c) = bare.next_frame();
+        assert_eq!((f.raw_id(), f.dlc(), c), (0x081, 0, None));
+        assert_eq!(decode_sync(0x081, &f), Ok(None));
+        assert_eq!(decode_sync(0x080, &f), Err(SyncError::NotSync));
+        let mut p = SyncProducer::new(0x080, 240).unwrap();
+        for _ in 0..240 {
+            p.next_frame();
+        }
+        assert_eq!(p.next_frame().1, Some(1), "240 then back to 1");
+    }
+
+    #[test]
+    fn sync_rejects_what_cia301_does_not_allow() {
+        assert_eq!(SyncProducer::new(0x080, 1), Err(SyncError::Overflow(1)));
+        assert_eq!(SyncProducer::new(0x080, 241), Err(SyncError::Overflow(241)));
+        assert_eq!(SyncProducer::new(0x800, 0), Err(SyncError::CobId(0x800)));
+        let bad = |d: &[u8]| decode_sync(0x080, &Frame::new_standard(0x080, d).unwrap());
+        assert_eq!(bad(&[0]), Err(SyncError::Counter(0)));
+        assert_eq!(bad(&[241]), Err(SyncError::Counter(241)));
+        assert_eq!(bad(&[1, 2]), Err(SyncError::WrongDlc(2)));
     }
 
     #[test]

@@ -6,6 +6,9 @@
 //! `recv_own_msgs`). Frames are stamped with the bus's virtual time at
 //! delivery, which the driver sets with [`MemBus::set_now`]/[`MemBus::advance`].
 //!
+//! [`CanTransport::wait_readable`] never sleeps: it moves the virtual clock to
+//! the next delivery due by the deadline, or to the deadline.
+//!
 //! The state sits behind a `Mutex` so a simulator and a daemon may run on two
 //! threads. That lock makes this bus unfit for the real-time path; there the
 //! SocketCAN transport is used.
@@ -306,6 +309,32 @@ impl CanTransport for MemEndpoint {
         }
     }
 
+    /// Virtual time: if a delivery is due by `until_ns` the bus clock moves
+    /// to it (`Ok(true)`, at once if one is due now); otherwise the clock
+    /// moves to `until_ns` (`Ok(false)`). Never sleeps, so a single-threaded
+    /// driver stays deterministic; the clock is the whole bus's, as if the
+    /// receiver had slept that long.
+    fn wait_readable(&mut self, until_ns: u64) -> Result<bool, TransportError> {
+        let mut g = self.bus.lock();
+        let now = g.now_ns;
+        let due = g.nodes[self.idx].queue.peek().map(|p| p.0.at);
+        match due {
+            Some(at) if at <= now => Ok(true),
+            Some(at) if at <= until_ns => {
+                g.now_ns = at;
+                Ok(true)
+            }
+            _ => {
+                g.now_ns = now.max(until_ns);
+                Ok(false)
+            }
+        }
+    }
+
+    fn now_ns(&self) -> u64 {
+        self.bus.now()
+    }
+
     fn try_send(&mut self, frame: &Frame) -> Result<(), TransportError> {
         let mut g = self.bus.lock();
         let faults = g.nodes[self.idx].faults;
@@ -462,6 +491,32 @@ mod tests {
         }
         assert_eq!(drain(&mut b).len(), 2);
         assert_eq!(b.stats().rx_overflow, 1);
+    }
+
+    #[test]
+    fn a_wait_moves_virtual_time_to_the_next_delivery_or_the_deadline() {
+        let bus = MemBus::new();
+        let (mut a, mut b) = (bus.endpoint("a"), bus.endpoint("b"));
+        bus.set_faults(
+            "b",
+            FaultConfig {
+                delay_ns: 300,
+                ..Default::default()
+            },
+        );
+        bus.set_now(1_000);
+        a.try_send(&frame(1)).unwrap();
+        assert_eq!(
+            b.wait_readable(1_200),
+            Ok(false),
+            "due at 1300, after the deadline"
+        );
+        assert_eq!(b.now_ns(), 1_200);
+        assert_eq!(b.wait_readable(2_000), Ok(true));
+        assert_eq!(bus.now(), 1_300, "moved to the delivery, not the deadline");
+        assert_eq!(drain(&mut b), [(1_300, 1)]);
+        assert_eq!(b.wait_readable(1_000), Ok(false), "never backwards");
+        assert_eq!(bus.now(), 1_300);
     }
 
     #[test]

@@ -1,6 +1,7 @@
 //! SocketCAN transport (the real-time path), via the `socketcan` crate.
 //!
-//! Non-blocking in both directions. Kernel filters pass only our IDs (standard
+//! Non-blocking in both directions; [`CanTransport::wait_readable`] sleeps in
+//! `ppoll` on the socket until a frame arrives or the deadline passes. Kernel filters pass only our IDs (standard
 //! data frames); all error classes are subscribed and turned into a
 //! [`BusState`]. A full queue on send (ENOBUFS/EAGAIN) is backpressure: the
 //! frame is counted and dropped. `socketcan`'s blocking `transmit` retries in
@@ -19,6 +20,7 @@ use super::transport::{BusState, CanTransport, ErrorFrame, Rx, TransportError, T
 use embedded_can::Frame as _;
 use socketcan::{CanFilter, CanFrame, CanSocket, ShouldRetry, Socket, SocketOptions};
 use std::io;
+use std::os::fd::AsRawFd;
 
 /// Why a SocketCAN interface could not be set up.
 #[derive(Debug, thiserror::Error)]
@@ -133,6 +135,13 @@ impl CanTransport for SocketCanTransport {
             // Filtered out by the kernel; consumed like an error frame if one slips through.
             CanFrame::Remote(_) => Ok(Rx::Error),
         }
+    }
+
+    /// `ppoll` on the socket with the time left until `until_ns`
+    /// (CLOCK_MONOTONIC, the clock of the receive stamps).
+    fn wait_readable(&mut self, until_ns: u64) -> Result<bool, TransportError> {
+        crate::rt::clock::poll_readable_until(self.sock.as_raw_fd(), until_ns)
+            .map_err(|errno| TransportError::Io { errno })
     }
 
     fn try_send(&mut self, frame: &Frame) -> Result<(), TransportError> {

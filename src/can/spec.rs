@@ -228,6 +228,21 @@ pub const ST_FAULT_CODE: SignalSpec = plain("FaultCode", 24, 8, false, (1.0, 0.0
 /// Adapted impedance stiffness K_i [N/m], 0.01 steps, 0..2000.
 pub const ST_KI: SignalSpec = plain("Ki", 32, 18, false, (0.01, 0.0), (0, 200000), "N/m");
 
+/// CANopen SYNC counter (CiA 301): 1 ..= the synchronous counter overflow
+/// value (object 0x1019, at most 240), then back to 1.
+pub const SYNC_COUNTER: SignalSpec = plain("SyncCounter", 0, 8, false, (1.0, 0.0), (1, 240), "");
+/// Default SYNC COB-ID (CiA 301 object 0x1005: 0x080).
+pub const SYNC_COB_ID_DEFAULT: u16 = 0x080;
+/// Largest synchronous counter overflow value CiA 301 allows (object 0x1019).
+pub const SYNC_COUNTER_OVERFLOW_MAX: u8 = 240;
+/// The CANopen SYNC proxgripd sends every period in `[cycle] mode = "sync"`.
+///
+/// Not a `base_id` stream: its COB-ID is absolute (`cycle.sync_cob_id`,
+/// default [`SYNC_COB_ID_DEFAULT`]), so `id_offset` is unused (0). It carries
+/// no CRC and no E2E counter, as CiA 301 defines it: DLC 0 without a counter,
+/// DLC 1 with [`SYNC_COUNTER`] (the DBC describes the DLC 1 form).
+pub const SYNC_SPEC: MessageSpec = spec("Sync", 0, 1, 1, "proxgripd", &[SYNC_COUNTER]);
+
 /// Which finger: j = 0 is finger 1 (right, +x), j = 1 is finger 2 (left).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Finger {

@@ -1,9 +1,11 @@
 //! The transport trait shared by SocketCAN ([`super::socket`]) and the
 //! in-memory bus ([`super::membus`]), and the bus-state logic both use.
 //!
-//! Every call is non-blocking. A full transmit queue is backpressure: the
-//! frame is counted and dropped, never retried in a loop (the RT loop sends
-//! fresh values next cycle anyway).
+//! Every call is non-blocking except [`CanTransport::wait_readable`], which
+//! blocks (sleeps, never spins) until a frame may be read or an absolute
+//! deadline passes. A full transmit queue is backpressure: the frame is
+//! counted and dropped, never retried in a loop (the RT loop sends fresh
+//! values next cycle anyway).
 
 use super::frame::Frame;
 
@@ -93,6 +95,34 @@ pub trait CanTransport {
             }
         }
         Ok(None)
+    }
+
+    /// Blocks until a frame (data or error) may be read, or until the
+    /// transport's clock ([`CanTransport::now_ns`]) reaches `until_ns`
+    /// (absolute). `Ok(true)`: something may be readable (the next
+    /// [`CanTransport::recv`] can still find nothing); `Ok(false)`: the
+    /// deadline passed with nothing to read. Returns at once if something is
+    /// waiting or the deadline has passed. Sleeps in the kernel (poll, or the
+    /// bus's virtual clock moves); never spins, allocates, locks a lock the
+    /// RT loop could wait on, or logs.
+    ///
+    /// The default, for transports that cannot wait: sleep until `until_ns`
+    /// on CLOCK_MONOTONIC and report `Ok(true)`, so the caller reads once more.
+    fn wait_readable(&mut self, until_ns: u64) -> Result<bool, TransportError> {
+        match crate::rt::clock::sleep_until_ns(until_ns) {
+            Ok(()) => Ok(true),
+            Err(crate::rt::RtError::Sleep { errno }) => Err(TransportError::Io { errno }),
+            Err(_) => Err(TransportError::Io {
+                errno: libc::EINVAL,
+            }),
+        }
+    }
+
+    /// Now on the clock of this transport's receive stamps and of
+    /// [`CanTransport::wait_readable`]: CLOCK_MONOTONIC [ns], or the virtual
+    /// clock of an in-memory bus in virtual time.
+    fn now_ns(&self) -> u64 {
+        crate::rt::clock::now_ns()
     }
 
     /// Queue one frame for sending; never blocks or retries.

@@ -3,6 +3,7 @@
 
 pub mod api;
 pub mod core;
+pub mod cycle;
 pub mod fault;
 pub mod runtime;
 

@@ -14,8 +14,9 @@
 //! - API client threads submit commands through [`ControlHandle`].
 
 use super::core::{state_name, Command, CommandError, Core, Record, Snapshot};
+use super::cycle::{Cycle, CycleCounters, CycleMode};
 use super::fault::{FaultCode, FaultSet};
-use crate::can::{CanTransport, Rx, TransportStats};
+use crate::can::{CanTransport, Codec, Rx, TransportStats};
 use crate::config::Config;
 use crate::rt::stats::StatsCell;
 use crate::rt::{self, LoopControl, LoopHandle, LoopStats, RtError};
@@ -141,6 +142,39 @@ pub struct LiveSnapshot {
     pub transport: TransportStats,
     /// Receive errors of the transport (other than "nothing waiting").
     pub rx_errors: u64,
+    /// The control cycle (SYNC mode; zero when free-running).
+    pub cycle: CycleView,
+}
+
+/// The cycle's counters as the API reports them.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct CycleView {
+    /// `"sync"` or `"free"`.
+    pub mode: CycleMode,
+    /// SYNCs sent.
+    pub cycles: u64,
+    /// Cycles with all four inputs in before the deadline.
+    pub complete: u64,
+    /// Cycles that ticked at the deadline with an input missing.
+    pub incomplete: u64,
+    /// Cycles missed per input (sensor 0, sensor 1, drive 0, drive 1).
+    pub missed: [u64; 4],
+    /// SYNC → all inputs in: p50, p99, max [ns] (complete cycles).
+    pub inputs_after_sync_ns: [u64; 3],
+}
+
+impl CycleView {
+    fn of(mode: CycleMode, c: &CycleCounters) -> Self {
+        let h = c.inputs_after_sync.summary();
+        Self {
+            mode,
+            cycles: c.cycles,
+            complete: c.complete,
+            incomplete: c.incomplete,
+            missed: c.missed,
+            inputs_after_sync_ns: [h.p50, h.p99, h.max],
+        }
+    }
 }
 
 /// The loop body: owns the core and the transport. Public so the
@@ -159,12 +193,31 @@ pub struct RtTask<T: CanTransport> {
     estop_seen: u64,
     /// Safe-stop periods sent so far once `stop` was seen.
     stopping: u32,
+    /// SYNC production and "are this cycle's inputs in".
+    cycle: Cycle,
+    /// Loop time the current tick began [ns].
+    now_ns: u64,
+    /// Reads left in this tick's budget (shared by both phases).
+    rx_left: usize,
+    /// When this tick's compute began (its inputs were in) [ns].
+    inputs_ns: u64,
 }
 
 impl<T: CanTransport> RtTask<T> {
-    /// One period at loop time `now_ns`.
+    /// One period at loop time `now_ns`: [`Self::begin`] then [`Self::finish`].
     pub fn tick(&mut self, tick: u64, now_ns: u64) -> LoopControl {
-        // E-stop first: before the bus, the queue or anything else.
+        match self.begin(now_ns) {
+            Some(done) => done,
+            None => self.finish(tick),
+        }
+    }
+
+    /// The top of a tick: the e-stop line first (before the bus, the queue
+    /// or anything else), then an orderly stop (`Some`: the tick is done).
+    /// In SYNC mode then: read what is waiting (it belongs to earlier
+    /// cycles) and send this cycle's SYNC. Single-threaded drivers let their
+    /// simulated nodes answer the SYNC between this and [`Self::finish`].
+    pub fn begin(&mut self, now_ns: u64) -> Option<LoopControl> {
         let posted = self.estop.requested.load(Ordering::Acquire);
         let signalled = self.estop.signal.swap(false, Ordering::AcqRel);
         if posted != self.estop_seen || signalled {
@@ -173,24 +226,53 @@ impl<T: CanTransport> RtTask<T> {
             self.estop.taken.store(posted, Ordering::Release);
         }
         if self.stopping > 0 || self.stop.load(Ordering::Relaxed) {
-            return self.safe_stop_tick(now_ns);
+            self.inputs_ns = now_ns;
+            return Some(self.safe_stop_tick(now_ns));
         }
-        let budget = if self.core.ready() {
+        self.now_ns = now_ns;
+        self.rx_left = if self.core.ready() {
             MAX_RX_PER_TICK
         } else {
             MAX_RX_STARTUP
         };
-        for _ in 0..budget {
-            match self.transport.recv() {
-                Ok(Rx::Data(f)) => self.core.handle_frame(now_ns, &f),
-                Ok(Rx::Error) => {} // bus state and counters updated; read on
-                Ok(Rx::Empty) => break,
-                Err(_) => {
-                    self.rx_errors += 1;
-                    break;
-                }
+        if self.cycle.mode() == CycleMode::Sync {
+            self.read(false);
+            let sync_ns = self.transport.now_ns().max(now_ns);
+            if let Some(f) = self.cycle.open(sync_ns) {
+                // Backpressure and bus-off are counted by the transport.
+                let _ = self.transport.try_send(&f);
             }
         }
+        None
+    }
+
+    fn read(&mut self, wait: bool) {
+        let errors = receive(
+            &mut self.transport,
+            &mut self.core,
+            &mut self.cycle,
+            self.now_ns,
+            &mut self.rx_left,
+            wait,
+        );
+        self.rx_errors += errors;
+    }
+
+    /// The rest of a tick after [`Self::begin`] returned `None`: receive
+    /// (SYNC mode: wait for this cycle's inputs), queued commands, the core's
+    /// tick at the time the inputs were in, and the frames it sends.
+    pub fn finish(&mut self, tick: u64) -> LoopControl {
+        let sync = self.cycle.mode() == CycleMode::Sync;
+        self.read(sync);
+        let now_ns = if sync {
+            self.cycle.close();
+            // The tick runs when the inputs are in: its timeouts, records
+            // and command deadlines are judged at that time.
+            self.transport.now_ns().max(self.now_ns)
+        } else {
+            self.now_ns
+        };
+        self.inputs_ns = now_ns;
         self.core.handle_bus_state(self.transport.bus_state());
         while let Ok(req) = self.cmd_rx.pop() {
             let result = if now_ns > req.deadline_ns {
@@ -220,6 +302,7 @@ impl<T: CanTransport> RtTask<T> {
                 core: self.core.snapshot(),
                 transport: self.transport.stats(),
                 rx_errors: self.rx_errors,
+                cycle: CycleView::of(self.cycle.mode(), self.cycle.counters()),
             });
         }
         LoopControl::Continue
@@ -240,6 +323,17 @@ impl<T: CanTransport> RtTask<T> {
         }
     }
 
+    /// When the last tick's compute began [ns]: the wake time when
+    /// free-running, the end of the input wait in SYNC mode.
+    pub fn inputs_ns(&self) -> u64 {
+        self.inputs_ns
+    }
+
+    /// The cycle (SYNC mode state and counters).
+    pub fn cycle(&self) -> &Cycle {
+        &self.cycle
+    }
+
     /// The e-stop line of this task.
     pub fn estop_line(&self) -> Arc<EStopLine> {
         self.estop.clone()
@@ -254,6 +348,50 @@ impl<T: CanTransport> RtTask<T> {
     pub fn transport_mut(&mut self) -> &mut T {
         &mut self.transport
     }
+}
+
+/// Reads from `transport` into `core` within the budget `rx_left` (every
+/// `recv` call counts: data, error, empty), until nothing is waiting — or,
+/// with `wait` (SYNC mode), until `cycle`'s inputs are in or its deadline
+/// passed, sleeping in [`CanTransport::wait_readable`] in between (bounded
+/// by the deadline: never a spin). Frames go to [`Core::handle_frame`] with
+/// loop time `now_ns` (and, while waiting, to [`Cycle::note`]). Returns the
+/// receive errors seen. The RT loop and the virtual-time driver
+/// ([`crate::sim::inloop`]) both read through this.
+pub fn receive<T: CanTransport>(
+    transport: &mut T,
+    core: &mut Core,
+    cycle: &mut Cycle,
+    now_ns: u64,
+    rx_left: &mut usize,
+    wait: bool,
+) -> u64 {
+    let deadline = cycle.deadline_ns();
+    let mut waited_out = !wait;
+    while *rx_left > 0 {
+        *rx_left -= 1;
+        match transport.recv() {
+            Ok(Rx::Data(f)) => {
+                core.handle_frame(now_ns, &f);
+                if wait {
+                    cycle.note(&f);
+                }
+            }
+            Ok(Rx::Error) => {} // bus state and counters updated; read on
+            Ok(Rx::Empty) => {
+                if waited_out || cycle.complete() {
+                    break;
+                }
+                match transport.wait_readable(deadline) {
+                    Ok(true) => waited_out = transport.now_ns() >= deadline,
+                    Ok(false) => break,
+                    Err(_) => return 1,
+                }
+            }
+            Err(_) => return 1,
+        }
+    }
+    0
 }
 
 /// The non-RT ends of the rings.
@@ -289,6 +427,10 @@ fn task<T: CanTransport>(
             estop: Arc::new(EStopLine::default()),
             estop_seen: 0,
             stopping: 0,
+            cycle: Cycle::new(&cfg.cycle, &Codec::from_config(&cfg.can)),
+            now_ns: 0,
+            rx_left: 0,
+            inputs_ns: 0,
         },
         Outer {
             cmd_tx,
@@ -513,6 +655,17 @@ impl ControlHandle {
                 "tx_dropped_bus_off": t.tx_dropped_bus_off, "error_frames": t.error_frames,
                 "rx_overflow": t.rx_overflow, "rx_errors": live.map_or(0, |l| l.rx_errors),
             },
+            "cycle": live.map(|l| {
+                let c = l.cycle;
+                let us = |v: u64| v as f64 / 1e3;
+                serde_json::json!({
+                    "mode": c.mode, "cycles": c.cycles, "complete": c.complete,
+                    "incomplete": c.incomplete, "missed": c.missed,
+                    "inputs_after_sync_p50_us": us(c.inputs_after_sync_ns[0]),
+                    "inputs_after_sync_p99_us": us(c.inputs_after_sync_ns[1]),
+                    "inputs_after_sync_max_us": us(c.inputs_after_sync_ns[2]),
+                })
+            }),
             "telemetry_dropped": self.telemetry_dropped(),
         })
     }
@@ -813,7 +966,10 @@ impl Daemon {
         let estop = task.estop_line();
         let mut rtc = cfg.rt;
         rtc.period_ns = (cfg.control.period * 1e9).round() as u64;
-        let loop_handle = rt::spawn(&rtc, move |t| task.tick(t.tick, t.wake_ns))?;
+        let loop_handle = rt::spawn_phased(rt::runner::THREAD_NAME, &rtc, move |t| {
+            let c = task.tick(t.tick, t.wake_ns);
+            (c, task.inputs_ns())
+        })?;
         let control = Arc::new(ControlHandle {
             link: Mutex::new((outer.cmd_tx, outer.reply_rx, 0)),
             latest: Mutex::new(None),

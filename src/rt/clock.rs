@@ -51,6 +51,38 @@ pub fn sleep_until_ns(deadline_ns: u64) -> Result<(), RtError> {
     }
 }
 
+/// Waits until `fd` is readable or CLOCK_MONOTONIC reaches `until_ns`
+/// (absolute): `ppoll` with the remaining time, re-armed with the new
+/// remainder after EINTR. `Ok(true)` readable (or in error/hang-up state, so
+/// the next read reports it), `Ok(false)` deadline passed; `Err(errno)`.
+/// A deadline in the past polls once without blocking.
+pub fn poll_readable_until(fd: std::os::fd::RawFd, until_ns: u64) -> Result<bool, i32> {
+    loop {
+        let left = until_ns.saturating_sub(now_ns());
+        let ts = libc::timespec {
+            tv_sec: (left / NS_PER_S) as libc::time_t,
+            tv_nsec: (left % NS_PER_S) as libc::c_long,
+        };
+        let mut pfd = libc::pollfd {
+            fd,
+            events: libc::POLLIN,
+            revents: 0,
+        };
+        // SAFETY: one valid pollfd, a valid timespec, no signal mask change (null).
+        let rc = unsafe { libc::ppoll(&mut pfd, 1, &ts, std::ptr::null()) };
+        match rc {
+            0 => return Ok(false),
+            n if n > 0 => return Ok(true),
+            _ => {
+                let errno = std::io::Error::last_os_error().raw_os_error().unwrap_or(0);
+                if errno != libc::EINTR {
+                    return Err(errno);
+                }
+            }
+        }
+    }
+}
+
 /// A fixed grid of absolute deadlines `first + k·period`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Deadline {
@@ -146,6 +178,32 @@ mod tests {
             prop_assert!(n - finished <= period);
             prop_assert_eq!(n, first + (1 + skipped) * period);
             prop_assert_eq!(skipped > 0, finished > first + period);
+        }
+    }
+
+    #[test]
+    fn poll_times_out_at_the_deadline_and_sees_a_readable_fd() {
+        let mut fds = [0; 2];
+        // SAFETY: a valid array of two ints for pipe(2).
+        assert_eq!(unsafe { libc::pipe(fds.as_mut_ptr()) }, 0);
+        let t0 = now_ns();
+        assert_eq!(poll_readable_until(fds[0], t0 + 2_000_000), Ok(false));
+        assert!(now_ns() >= t0 + 2_000_000, "slept to the deadline");
+        // SAFETY: writes one byte from a valid buffer to our pipe.
+        assert_eq!(unsafe { libc::write(fds[1], [1u8].as_ptr().cast(), 1) }, 1);
+        assert_eq!(
+            poll_readable_until(fds[0], now_ns() + 1_000_000_000),
+            Ok(true)
+        );
+        assert_eq!(
+            poll_readable_until(fds[0], 0),
+            Ok(true),
+            "past deadline: one check"
+        );
+        // SAFETY: closing the two fds this test opened.
+        unsafe {
+            libc::close(fds[0]);
+            libc::close(fds[1]);
         }
     }
 

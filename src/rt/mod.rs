@@ -41,7 +41,8 @@ pub use config::{RtConfig, RtConfigError};
 pub use error::RtError;
 pub use hist::{Histogram, Summary};
 pub use runner::{
-    spawn, spawn_named, Heartbeat, LoopControl, LoopHandle, LoopReport, Stopper, TickInfo,
+    spawn, spawn_named, spawn_phased, spawn_self_paced, Heartbeat, LoopControl, LoopHandle,
+    LoopReport, Stopper, TickInfo,
 };
 pub use sched::{apply_current_thread, realtime_permission, RtApplied, RtPermission};
 pub use stats::{LoopStats, StatsCell};

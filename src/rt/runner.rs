@@ -3,10 +3,12 @@
 //!
 //! Per tick: sleep to the deadline → read the clock (wake) → call the
 //! callback → read the clock (finish) → record latency (wake − deadline) and
-//! compute time (finish − wake) → bump the heartbeat → advance the deadline
+//! compute time (finish − wake, or finish − the end of the callback's input
+//! wait for [`spawn_phased`]) → bump the heartbeat → advance the deadline
 //! (skipping missed periods on overrun) → every ~100 ms publish the stats
 //! snapshot. None of this allocates, locks, logs or makes a syscall other
-//! than `clock_gettime` and `clock_nanosleep`.
+//! than `clock_gettime` and `clock_nanosleep`. [`spawn_self_paced`] runs an
+//! event-driven node whose callback blocks in `poll` instead.
 
 use super::clock::{now_ns, Deadline};
 use super::config::RtConfig;
@@ -157,18 +159,61 @@ impl LoopHandle {
 /// Returns once the RT settings are applied, or their error. `tick` must
 /// return within the period and must not block, allocate or log; it runs at
 /// SCHED_FIFO and must never busy-wait.
-pub fn spawn<F>(cfg: &RtConfig, tick: F) -> Result<LoopHandle, RtError>
+pub fn spawn<F>(cfg: &RtConfig, mut tick: F) -> Result<LoopHandle, RtError>
 where
     F: FnMut(TickInfo) -> LoopControl + Send + 'static,
 {
-    spawn_named(THREAD_NAME, cfg, tick)
+    spawn_impl(THREAD_NAME, cfg, Pace::Grid, move |t| (tick(t), t.wake_ns))
 }
 
 /// [`spawn`] with another thread name (at most 15 bytes show in `/proc`), for
 /// a second loop in the same process such as the simulated gripper.
-pub fn spawn_named<F>(name: &str, cfg: &RtConfig, tick: F) -> Result<LoopHandle, RtError>
+pub fn spawn_named<F>(name: &str, cfg: &RtConfig, mut tick: F) -> Result<LoopHandle, RtError>
 where
     F: FnMut(TickInfo) -> LoopControl + Send + 'static,
+{
+    spawn_impl(name, cfg, Pace::Grid, move |t| (tick(t), t.wake_ns))
+}
+
+/// [`spawn_named`] for a tick that first waits for its inputs (SYNC mode:
+/// the daemon sends the SYNC at the deadline and sleeps in `poll` until the
+/// nodes' answers are in). `tick` returns its verdict and the time its
+/// compute began (the wait ended) [ns, CLOCK_MONOTONIC]; the compute
+/// histogram then holds finish − that time, not the wait. The wait must end
+/// before the next deadline (a bounded `poll`), never by spinning.
+pub fn spawn_phased<F>(name: &str, cfg: &RtConfig, tick: F) -> Result<LoopHandle, RtError>
+where
+    F: FnMut(TickInfo) -> (LoopControl, u64) + Send + 'static,
+{
+    spawn_impl(name, cfg, Pace::Grid, tick)
+}
+
+/// A loop paced by its callback instead of a timer: an event-driven node
+/// (a simulated sensor board answering SYNC) whose `tick` blocks in the
+/// kernel with a timeout (`poll`) and returns after each event. To bound the
+/// damage of a callback that returns without blocking, calls are at least
+/// `cfg.period_ns / 16` apart. `TickInfo::deadline_ns` equals `wake_ns`
+/// (no wake-up latency to speak of); `tick` returns its verdict and when its
+/// compute began, as in [`spawn_phased`].
+pub fn spawn_self_paced<F>(name: &str, cfg: &RtConfig, tick: F) -> Result<LoopHandle, RtError>
+where
+    F: FnMut(TickInfo) -> (LoopControl, u64) + Send + 'static,
+{
+    spawn_impl(name, cfg, Pace::SelfPaced, tick)
+}
+
+/// Who decides when the next tick starts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Pace {
+    /// `clock_nanosleep` to the next grid point.
+    Grid,
+    /// The callback blocks; the runner only enforces a minimum gap.
+    SelfPaced,
+}
+
+fn spawn_impl<F>(name: &str, cfg: &RtConfig, pace: Pace, tick: F) -> Result<LoopHandle, RtError>
+where
+    F: FnMut(TickInfo) -> (LoopControl, u64) + Send + 'static,
 {
     cfg.validate()?;
     let cfg = *cfg;
@@ -192,7 +237,10 @@ where
                 };
                 let _ = setup_tx.send(Ok(applied));
                 drop(setup_tx);
-                run(&cfg, tick, &stop.0, &heartbeat.0, &stats)
+                match pace {
+                    Pace::Grid => run(&cfg, tick, &stop.0, &heartbeat.0, &stats),
+                    Pace::SelfPaced => run_self_paced(&cfg, tick, &stop.0, &heartbeat.0, &stats),
+                }
             })
             .map_err(|e| RtError::Spawn {
                 errno: e.raw_os_error().unwrap_or(0),
@@ -210,10 +258,12 @@ where
         }
     };
     tracing::info!(
+        thread = name,
         fifo_priority = ?applied.fifo_priority,
         cpu = ?applied.cpu,
         memory_locked = applied.memory_locked,
         period_ns = cfg.period_ns,
+        self_paced = pace == Pace::SelfPaced,
         "real-time loop started"
     );
     Ok(LoopHandle {
@@ -225,6 +275,58 @@ where
     })
 }
 
+/// The self-paced loop body (see [`spawn_self_paced`]).
+fn run_self_paced<F>(
+    cfg: &RtConfig,
+    mut tick: F,
+    stop: &AtomicBool,
+    heartbeat: &AtomicU64,
+    cell: &StatsCell,
+) -> Result<LoopStats, RtError>
+where
+    F: FnMut(TickInfo) -> (LoopControl, u64),
+{
+    let publish_every = (PUBLISH_INTERVAL_NS / cfg.period_ns).max(1);
+    let min_gap = (cfg.period_ns / 16).max(1);
+    let mut stats = LoopStats::default();
+    let mut last: Option<u64> = None;
+    let result = loop {
+        if stop.load(Ordering::Acquire) {
+            break Ok(());
+        }
+        let mut wake_ns = now_ns();
+        if let Some(l) = last.filter(|l| wake_ns < l + min_gap) {
+            if let Err(e) = super::clock::sleep_until_ns(l + min_gap) {
+                break Err(e);
+            }
+            wake_ns = now_ns();
+        }
+        last = Some(wake_ns);
+        let info = TickInfo {
+            tick: stats.ticks,
+            deadline_ns: wake_ns,
+            wake_ns,
+            skipped: 0,
+        };
+        let (control, from_ns) = tick(info);
+        let finish_ns = now_ns();
+        stats.latency.record(0);
+        stats
+            .compute
+            .record(finish_ns.saturating_sub(from_ns.clamp(wake_ns, finish_ns)));
+        stats.ticks += 1;
+        heartbeat.store(stats.ticks, Ordering::Release);
+        if stats.ticks % publish_every == 0 {
+            cell.publish(&stats);
+        }
+        if control == LoopControl::Stop {
+            break Ok(());
+        }
+    };
+    cell.publish(&stats);
+    result.map(|()| stats)
+}
+
 /// The loop body, on the RT thread after setup.
 fn run<F>(
     cfg: &RtConfig,
@@ -234,7 +336,7 @@ fn run<F>(
     cell: &StatsCell,
 ) -> Result<LoopStats, RtError>
 where
-    F: FnMut(TickInfo) -> LoopControl,
+    F: FnMut(TickInfo) -> (LoopControl, u64),
 {
     let publish_every = (PUBLISH_INTERVAL_NS / cfg.period_ns).max(1);
     let mut stats = LoopStats::default();
@@ -254,10 +356,13 @@ where
             wake_ns,
             skipped,
         };
-        let control = tick(info);
+        let (control, from_ns) = tick(info);
         let finish_ns = now_ns();
         stats.latency.record(info.latency_ns());
-        stats.compute.record(finish_ns.saturating_sub(wake_ns));
+        // Compute from when the inputs were in (the wake for a plain tick).
+        stats
+            .compute
+            .record(finish_ns.saturating_sub(from_ns.clamp(wake_ns, finish_ns)));
         stats.ticks += 1;
         heartbeat.store(stats.ticks, Ordering::Release);
         skipped = deadline.advance(finish_ns);

@@ -2,12 +2,21 @@
 //! in deterministic virtual time: every frame is really encoded, sent,
 //! (optionally) faulted, received and decoded.
 //!
-//! Per period at time t: the bus clock moves to t; the simulated gripper takes
-//! the commands that arrived and ticks (plant up to t, samples out); the daemon
-//! takes the samples, its queued commands, and ticks (commands out).
+//! Per period at time t, free-running: the bus clock moves to t; the
+//! simulated gripper takes the commands that arrived and ticks (plant up to
+//! t, samples out); the daemon takes the samples, its queued commands, and
+//! ticks (commands out).
+//!
+//! In `[cycle] mode = "sync"` the daemon first reads what is waiting and
+//! sends the SYNC, the gripper samples on it, and the daemon waits for the
+//! cycle's inputs through the bus's virtual-time wait (the bus clock moves
+//! to a delayed frame or to the deadline), then ticks at that time — the
+//! same read path ([`crate::daemon::runtime::receive`]) as the RT loop.
 
 use crate::can::{CanTransport, MemBus, MemEndpoint};
 use crate::config::Config;
+use crate::daemon::cycle::{Cycle, CycleMode};
+use crate::daemon::runtime::receive;
 use crate::daemon::{Command, CommandError, Core, Record};
 use crate::sim::node::SimGripper;
 
@@ -26,6 +35,8 @@ pub struct InLoop {
     pub core: Core,
     /// The simulated gripper.
     pub gripper: SimGripper,
+    /// The daemon's cycle (SYNC mode).
+    pub cycle: Cycle,
     now_ns: u64,
     period_ns: u64,
 }
@@ -42,6 +53,7 @@ impl InLoop {
             gripper_ep,
             core: Core::new(cfg),
             gripper: SimGripper::new(cfg),
+            cycle: Cycle::new(&cfg.cycle, &crate::can::Codec::from_config(&cfg.can)),
             now_ns: 1_000_000_000,
             period_ns: (cfg.control.period * 1e9).round() as u64,
         }
@@ -62,17 +74,50 @@ impl InLoop {
         self.now_ns += self.period_ns;
         let now = self.now_ns;
         self.bus.set_now(now);
+        let sync = self.cycle.mode() == CycleMode::Sync;
+        let mut budget = usize::MAX;
+        if sync {
+            receive(
+                &mut self.daemon_ep,
+                &mut self.core,
+                &mut self.cycle,
+                now,
+                &mut budget,
+                false,
+            );
+            if let Some(f) = self.cycle.open(self.bus.now()) {
+                let _ = self.daemon_ep.try_send(&f);
+            }
+        }
         while let Ok(Some(f)) = self.gripper_ep.try_recv() {
             self.gripper.handle_frame(now, &f);
         }
-        for f in self.gripper.tick(now).iter().flatten() {
-            let _ = self.gripper_ep.try_send(f);
+        let sample_at = if sync {
+            self.gripper.take_sync()
+        } else {
+            Some(now)
+        };
+        if let Some(at) = sample_at {
+            for f in self.gripper.tick(at).iter().flatten() {
+                let _ = self.gripper_ep.try_send(f);
+            }
         }
-        while let Ok(Some(f)) = self.daemon_ep.try_recv() {
-            self.core.handle_frame(now, &f);
-        }
+        receive(
+            &mut self.daemon_ep,
+            &mut self.core,
+            &mut self.cycle,
+            now,
+            &mut budget,
+            sync,
+        );
+        let t = if sync {
+            self.cycle.close();
+            self.bus.now().max(now)
+        } else {
+            now
+        };
         self.core.handle_bus_state(self.daemon_ep.bus_state());
-        let (frames, rec) = self.core.tick(now);
+        let (frames, rec) = self.core.tick(t);
         for f in frames.iter() {
             let _ = self.daemon_ep.try_send(f);
         }

@@ -206,6 +206,11 @@ pub struct SimGripper {
     burst_left: u32,
     ticks: u64,
     feedback_divider: u32,
+    /// SYNC COB-ID in `[cycle] mode = "sync"`: the nodes sample on SYNC.
+    sync_cob_id: Option<u16>,
+    /// Receive time of a SYNC not yet answered [ns].
+    pending_sync: Option<u64>,
+    syncs: u64,
 }
 
 impl SimGripper {
@@ -236,7 +241,28 @@ impl SimGripper {
             burst_left: 0,
             ticks: 0,
             feedback_divider: 1,
+            sync_cob_id: (cfg.cycle.mode == crate::daemon::cycle::CycleMode::Sync)
+                .then_some(cfg.cycle.sync_cob_id),
+            pending_sync: None,
+            syncs: 0,
         }
+    }
+
+    /// The SYNC COB-ID the nodes follow (`[cycle] mode = "sync"`), if any.
+    pub fn sync_cob_id(&self) -> Option<u16> {
+        self.sync_cob_id
+    }
+
+    /// The receive time [ns] of a SYNC that arrived since the last call, if
+    /// one did: the driver then samples with [`Self::tick`]. Several SYNCs
+    /// before one call are answered once (a node that falls behind skips).
+    pub fn take_sync(&mut self) -> Option<u64> {
+        self.pending_sync.take()
+    }
+
+    /// SYNCs received.
+    pub fn syncs(&self) -> u64 {
+        self.syncs
     }
 
     /// Drive feedback on every `n`-th tick only (1 = every tick, the DBC's
@@ -310,8 +336,22 @@ impl SimGripper {
         self.tripped[j]
     }
 
-    /// Takes one frame from the bus; only motor commands matter to the drives.
+    /// Takes one frame from the bus: motor commands for the drives, and in
+    /// SYNC mode the SYNC (see [`Self::take_sync`]).
     pub fn handle_frame(&mut self, now_ns: u64, frame: &Frame) {
+        if let Some(id) = self
+            .sync_cob_id
+            .filter(|&id| u32::from(id) == frame.raw_id())
+        {
+            if crate::can::codec::decode_sync(id, frame).is_ok() {
+                self.syncs += 1;
+                self.pending_sync = Some(match frame.timestamp_ns() {
+                    0 => now_ns,
+                    t => t,
+                });
+            }
+            return;
+        }
         let Some(kind) = self.codec.kind_of(frame.raw_id() as u16) else {
             return;
         };
@@ -378,9 +418,14 @@ impl SimGripper {
         c
     }
 
-    /// Integrates the plant up to `now_ns` with the newest commands, then
-    /// samples: two sensor frames and two feedback frames.
-    pub fn tick(&mut self, now_ns: u64) -> [Option<Frame>; 4] {
+    /// Integrates the plant up to `now_ns` with the newest commands (and
+    /// runs the drives' watchdogs) without sampling: time passing for nodes
+    /// that wait for a SYNC that does not come.
+    pub fn advance(&mut self, now_ns: u64) {
+        self.integrate(now_ns);
+    }
+
+    fn integrate(&mut self, now_ns: u64) {
         // A drive applies a command as soon as it arrives, so the newest one
         // acts over the whole interval since the last tick (in lockstep
         // virtual time this is exactly the offline simulator's timing).
@@ -401,6 +446,14 @@ impl SimGripper {
             }
         }
         self.last_ns = Some(now_ns);
+    }
+
+    /// Integrates the plant up to `now_ns` with the newest commands, then
+    /// samples: two sensor frames and two feedback frames. Sensor
+    /// `SampleTime` is `now_ns` in µs: in SYNC mode the driver passes the
+    /// instant it saw the SYNC, so the sample carries the cycle's time.
+    pub fn tick(&mut self, now_ns: u64) -> [Option<Frame>; 4] {
+        self.integrate(now_ns);
         let mut r = self.plant.read_sensors();
         for j in 0..2 {
             if self.faults.sensor_stuck[j] {
@@ -478,6 +531,28 @@ impl SimGripper {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn in_sync_mode_the_nodes_note_each_valid_sync() {
+        let mut cfg = Config::default();
+        cfg.cycle.mode = crate::daemon::cycle::CycleMode::Sync;
+        let mut g = SimGripper::new(&cfg);
+        assert_eq!(g.sync_cob_id(), Some(0x080));
+        assert_eq!(g.take_sync(), None);
+        let sync = Frame::new_standard(0x080, &[7])
+            .unwrap()
+            .with_timestamp(5_000);
+        g.handle_frame(6_000, &sync);
+        assert_eq!(g.take_sync(), Some(5_000), "the SYNC's own receive stamp");
+        assert_eq!(g.take_sync(), None, "answered once");
+        let bad = Frame::new_standard(0x080, &[1, 2]).unwrap();
+        g.handle_frame(7_000, &bad);
+        assert_eq!((g.take_sync(), g.syncs()), (None, 1), "DLC 2 is no SYNC");
+        // Free-running nodes ignore a SYNC.
+        let mut free = SimGripper::new(&Config::default());
+        free.handle_frame(6_000, &sync);
+        assert_eq!((free.take_sync(), free.syncs()), (None, 0));
+    }
 
     #[test]
     fn feedback_divider_keeps_counters_contiguous() {

@@ -2,17 +2,29 @@
 //! transport: the in-process ring link (`proxgripd --sim`) or vcan0
 //! (`proxgrip-sim run`).
 //!
-//! Per tick at wake time t: take the motor commands that arrived (at most
+//! Free-running (`[cycle] mode = "free"`), per tick at wake time t on the
+//! gripper's own 1 kHz timer: take the motor commands that arrived (at most
 //! [`MAX_RX`]), integrate the plant up to t (with the node's substeps), pass
 //! the sensor and feedback frames through the [`BusInjector`] and send what
-//! it releases. Runtime fault changes ([`GripperThread::set_faults`]) take
-//! effect at the next tick; a fault set with a duration switches itself off.
+//! it releases.
+//!
+//! SYNC mode: no timer. The thread sleeps in
+//! [`CanTransport::wait_readable`] (at most a period at a time); when a SYNC
+//! has come in, it samples at once (plant up to now, frames out as above),
+//! like sensor boards and drives with synchronous TPDOs. Without SYNC for
+//! two periods it only integrates the plant and runs the drive watchdogs.
+//!
+//! Runtime fault changes ([`GripperThread::set_faults`]) take effect at the
+//! next tick; a fault set with a duration switches itself off.
+//!
+//! [`LatencyProbe`] measures, on the bus side, sample instant → the next
+//! command frame of that finger and SYNC → command (`scripts/bench-latency`).
 
 use super::inject::{BusInjector, InjectStats};
 use super::node::{SimFaults, SimGripper};
-use crate::can::{CanTransport, Codec};
+use crate::can::{CanTransport, Codec, Finger, Frame, MessageKind};
 use crate::config::Config;
-use crate::rt::{self, LoopControl, LoopHandle, RtConfig, RtError};
+use crate::rt::{self, Histogram, LoopControl, LoopHandle, RtConfig, RtError};
 use std::sync::{Arc, Mutex};
 
 /// Frames read per tick at most.
@@ -38,10 +50,71 @@ pub struct TripEvent {
     pub last_command_ns: Option<u64>,
 }
 
+/// Latency on the gripper's side of the bus, per finger: from the instant
+/// a sensor sample was taken (and sent) to the first command frame for that
+/// finger sent after it, and from a SYNC to the first command after it.
+/// Command times are the frames' stamps (the daemon's send time on the
+/// in-process link; the read time on SocketCAN). Allocation-free.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct LatencyProbe {
+    sample_ns: [Option<u64>; 2],
+    sync_ns: [Option<u64>; 2],
+    command_ids: [u16; 2],
+    /// Sample instant → command [ns].
+    pub sample_to_command: Histogram,
+    /// SYNC → command [ns] (SYNC mode only).
+    pub sync_to_command: Histogram,
+}
+
+impl LatencyProbe {
+    fn new(codec: &Codec) -> Self {
+        Self {
+            command_ids: Finger::ALL.map(|f| codec.id(MessageKind::MotorCommand(f))),
+            ..Self::default()
+        }
+    }
+
+    fn sampled(&mut self, j: usize, at_ns: u64) {
+        self.sample_ns[j] = Some(at_ns);
+    }
+
+    fn synced(&mut self, at_ns: u64) {
+        self.sync_ns = [Some(at_ns); 2];
+    }
+
+    fn received(&mut self, f: &Frame, now_ns: u64) {
+        let Some(j) = self
+            .command_ids
+            .iter()
+            .position(|&id| u32::from(id) == f.raw_id())
+        else {
+            return;
+        };
+        let t = match f.timestamp_ns() {
+            0 => now_ns,
+            t => t,
+        };
+        if let Some(s) = self.sample_ns[j].take() {
+            self.sample_to_command.record(t.saturating_sub(s));
+        }
+        if let Some(s) = self.sync_ns[j].take() {
+            self.sync_to_command.record(t.saturating_sub(s));
+        }
+    }
+
+    /// Clears both histograms (e.g. after a warm-up).
+    pub fn reset(&mut self) {
+        self.sample_to_command.clear();
+        self.sync_to_command.clear();
+    }
+}
+
 /// Bus-side state of a running simulated gripper.
 #[derive(Debug, Clone)]
 pub struct BusSide {
     injector: BusInjector,
+    /// Bus-side latency figures.
+    pub probe: LatencyProbe,
     faults_until_ns: Option<u64>,
     last_trip: [Option<TripEvent>; 2],
     last_tick_ns: Option<u64>,
@@ -153,8 +226,10 @@ where
     node.set_feedback_divider(opts.feedback_divider);
     node.set_faults(opts.faults);
     let gripper = Arc::new(Mutex::new(node));
+    let codec = Codec::from_config(&cfg.can);
     let bus = Arc::new(Mutex::new(BusSide {
-        injector: BusInjector::new(&Codec::from_config(&cfg.can), cfg.sensor.noise_seed),
+        injector: BusInjector::new(&codec, cfg.sensor.noise_seed),
+        probe: LatencyProbe::new(&codec),
         faults_until_ns: None,
         last_trip: [None; 2],
         last_tick_ns: None,
@@ -163,54 +238,109 @@ where
         rx: 0,
     }));
     let (g, b) = (gripper.clone(), bus.clone());
-    let handle = rt::spawn_named("proxgrip-sim", &rtc, move |t| {
-        let now = t.wake_ns;
-        let mut s = g.lock().unwrap_or_else(|p| p.into_inner());
-        let mut rx = 0;
-        for _ in 0..MAX_RX {
-            match transport.try_recv() {
-                Ok(Some(f)) => {
-                    s.handle_frame(now, &f);
-                    rx += 1;
+    let sync = g
+        .lock()
+        .unwrap_or_else(|p| p.into_inner())
+        .sync_cob_id()
+        .is_some();
+    let handle = if sync {
+        let idle_ns = 2 * rtc.period_ns;
+        let mut last_tick = 0u64;
+        rt::spawn_self_paced("proxgrip-sim", &rtc, move |_| {
+            // Sleep until a frame comes (no lock held while waiting).
+            let _ = transport.wait_readable(transport.now_ns() + rtc.period_ns);
+            let now = transport.now_ns();
+            let mut s = g.lock().unwrap_or_else(|p| p.into_inner());
+            let mut bus = b.lock().unwrap_or_else(|p| p.into_inner());
+            let rx = drain(&mut transport, &mut s, &mut bus, now);
+            bus.rx += rx;
+            match s.take_sync() {
+                Some(at) => {
+                    bus.probe.synced(at);
+                    last_tick = now;
+                    step(&mut transport, &mut s, &mut bus, now, true);
                 }
-                _ => break,
+                None if now.saturating_sub(last_tick) > idle_ns => {
+                    // No SYNC: the plant moves on and the watchdogs run, silently.
+                    last_tick = now;
+                    step(&mut transport, &mut s, &mut bus, now, false);
+                }
+                None => {}
             }
-        }
-        let was = [s.tripped(0), s.tripped(1)];
-        let frames = s.tick(now);
-        let mut bus = b.lock().unwrap_or_else(|p| p.into_inner());
-        for (j, was_tripped) in was.into_iter().enumerate() {
-            if s.tripped(j) && !was_tripped {
-                bus.last_trip[j] = Some(TripEvent {
-                    at_ns: now,
-                    last_command_ns: s.last_command_ns(j),
-                });
-            }
-        }
-        if bus.faults_until_ns.is_some_and(|until| now >= until) {
-            bus.faults_until_ns = None;
-            s.set_faults(SimFaults::default());
-        }
-        let faults = s.faults();
-        drop(s);
-        let dt = bus.last_tick_ns.map_or(0, |l| now.saturating_sub(l));
-        bus.last_tick_ns = Some(now);
-        bus.rx += rx;
-        let (mut ok, mut failed) = (0, 0);
-        bus.injector.process(now, dt, &faults, &frames, |f| {
-            if transport.try_send(f).is_ok() {
-                ok += 1;
-            } else {
-                failed += 1;
-            }
-        });
-        bus.tx_ok += ok;
-        bus.tx_failed += failed;
-        LoopControl::Continue
-    })?;
+            (LoopControl::Continue, now)
+        })?
+    } else {
+        rt::spawn_named("proxgrip-sim", &rtc, move |t| {
+            let now = t.wake_ns;
+            let mut s = g.lock().unwrap_or_else(|p| p.into_inner());
+            let mut bus = b.lock().unwrap_or_else(|p| p.into_inner());
+            let rx = drain(&mut transport, &mut s, &mut bus, now);
+            bus.rx += rx;
+            step(&mut transport, &mut s, &mut bus, now, true);
+            LoopControl::Continue
+        })?
+    };
     Ok(GripperThread {
         handle,
         gripper,
         bus,
     })
+}
+
+/// Takes the frames that arrived (at most [`MAX_RX`]); returns how many.
+fn drain<T: CanTransport>(t: &mut T, s: &mut SimGripper, bus: &mut BusSide, now: u64) -> u64 {
+    let mut rx = 0;
+    for _ in 0..MAX_RX {
+        match t.try_recv() {
+            Ok(Some(f)) => {
+                bus.probe.received(&f, now);
+                s.handle_frame(now, &f);
+                rx += 1;
+            }
+            _ => break,
+        }
+    }
+    rx
+}
+
+/// One step of the nodes at `now`: the plant, the watchdogs and, with
+/// `sample`, the sensor and feedback frames through the injector onto the bus.
+fn step<T: CanTransport>(t: &mut T, s: &mut SimGripper, bus: &mut BusSide, now: u64, sample: bool) {
+    let was = [s.tripped(0), s.tripped(1)];
+    let frames = if sample {
+        s.tick(now)
+    } else {
+        s.advance(now);
+        [None; 4]
+    };
+    for (j, was_tripped) in was.into_iter().enumerate() {
+        if s.tripped(j) && !was_tripped {
+            bus.last_trip[j] = Some(TripEvent {
+                at_ns: now,
+                last_command_ns: s.last_command_ns(j),
+            });
+        }
+    }
+    if bus.faults_until_ns.is_some_and(|until| now >= until) {
+        bus.faults_until_ns = None;
+        s.set_faults(SimFaults::default());
+    }
+    let faults = s.faults();
+    let dt = bus.last_tick_ns.map_or(0, |l| now.saturating_sub(l));
+    bus.last_tick_ns = Some(now);
+    for (j, f) in frames[..2].iter().enumerate() {
+        if f.is_some() {
+            bus.probe.sampled(j, now);
+        }
+    }
+    let (mut ok, mut failed) = (0, 0);
+    bus.injector.process(now, dt, &faults, &frames, |f| {
+        if t.try_send(f).is_ok() {
+            ok += 1;
+        } else {
+            failed += 1;
+        }
+    });
+    bus.tx_ok += ok;
+    bus.tx_failed += failed;
 }

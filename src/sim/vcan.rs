@@ -2,10 +2,11 @@
 //! SocketCAN interface (vcan0 for HIL tests): two motor drives and two
 //! fingertip sensor boards, exactly per `docs/can/proxgrip.dbc`.
 //!
-//! The socket's kernel filter passes only the two `MotorCommandN` IDs; the
-//! real-time loop ([`super::realtime::spawn_with`]) integrates the plant at
-//! the control period, sends `SensorSampleN` every tick and `MotorFeedbackN`
-//! every `feedback_divider`-th tick. The optional control socket
+//! The socket's kernel filter passes only the two `MotorCommandN` IDs (and
+//! the SYNC in `[cycle] mode = "sync"`); the real-time loop
+//! ([`super::realtime::spawn_with`]) integrates the plant at the control
+//! period (or on each SYNC), sends `SensorSampleN` every tick and
+//! `MotorFeedbackN` every `feedback_divider`-th tick. The optional control socket
 //! ([`super::control`]) injects faults at run time and reports the ground
 //! truth. See `docs/hil.md`.
 
@@ -105,7 +106,11 @@ pub fn run(cfg: &Config, opts: &RunOptions, stop: &AtomicBool) -> Result<SimRepo
         )));
     }
     let codec = Codec::from_config(&cfg.can);
-    let ids = command_ids(&codec);
+    let mut ids = command_ids(&codec).to_vec();
+    if cfg.cycle.mode == crate::daemon::cycle::CycleMode::Sync {
+        // The nodes sample on the daemon's SYNC.
+        ids.push(cfg.cycle.sync_cob_id);
+    }
     let transport = SocketCanTransport::open(&opts.iface, &ids)?;
     let period_ms = cfg.control.period * 1e3;
     tracing::info!(
@@ -113,6 +118,8 @@ pub fn run(cfg: &Config, opts: &RunOptions, stop: &AtomicBool) -> Result<SimRepo
         base_id = format_args!("{:#x}", cfg.can.base_id),
         period_ms,
         feedback_every_ms = period_ms * f64::from(opts.feedback_divider),
+        cycle = ?cfg.cycle.mode,
+        sync_cob_id = format_args!("{:#x}", cfg.cycle.sync_cob_id),
         command_watchdog_ms = cfg.can.command_watchdog_ms,
         stiffness = cfg.object.stiffness,
         width = cfg.object.width,
