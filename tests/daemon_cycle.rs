@@ -118,7 +118,7 @@ fn a_missing_input_ticks_at_the_deadline_and_times_out_as_when_free_running() {
         for _ in 0..50 {
             let rec = l.step();
             if mode == CycleMode::Sync {
-                assert_eq!(rec.t_ns, l.now_ns() + 500_000, "ticked at the deadline");
+                assert_eq!(rec.t_ns, l.now_ns() + 700_000, "ticked at the deadline");
             }
             if first.is_none() && l.core.fault().is_some() {
                 first = Some((l.now_ns() - t_silent) / 1_000_000);
@@ -180,7 +180,7 @@ fn rt_task_sends_a_counting_sync_and_waits_through_the_virtual_ring() {
     clock.set(now);
     task.begin(now);
     task.finish(200);
-    assert_eq!(task.inputs_ns(), now + 500_000);
+    assert_eq!(task.inputs_ns(), now + 700_000);
     assert_eq!(task.cycle().counters().incomplete, 1);
 }
 

@@ -54,7 +54,10 @@ pub struct CycleConfig {
     /// without data; 2..=240 = a 1-byte counter 1..=value.
     pub sync_counter_overflow: u8,
     /// After the SYNC, tick at the latest this long later even if an input
-    /// is missing [ms]; below the control period.
+    /// is missing [ms]; below the control period. The default 0.7 ms covers
+    /// a real 1 Mbit/s bus: SYNC plus the four answers take 0.48 ms on the
+    /// wire, 0.59 ms with worst-case bit stuffing (`docs/can-protocol.md`),
+    /// and leaves 0.3 ms for the tick and the two commands.
     pub input_deadline_ms: f64,
 }
 
@@ -64,7 +67,7 @@ impl Default for CycleConfig {
             mode: CycleMode::Free,
             sync_cob_id: SYNC_COB_ID_DEFAULT,
             sync_counter_overflow: 0,
-            input_deadline_ms: 0.5,
+            input_deadline_ms: 0.7,
         }
     }
 }
@@ -342,7 +345,7 @@ mod tests {
         let (mut c, codec) = sync_cycle();
         let sync = c.open(1_000_000).unwrap();
         assert_eq!((sync.raw_id(), sync.data()), (0x080, &[1u8][..]));
-        assert_eq!(c.deadline_ns(), 1_500_000);
+        assert_eq!(c.deadline_ns(), 1_700_000);
         let f = frames(&codec, 1_000_100);
         assert!(!c.note(&f[0]) && !c.note(&f[0]), "a repeat is no new input");
         assert!(!c.note(&f[1]) && !c.note(&f[2]));
