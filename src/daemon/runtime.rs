@@ -649,6 +649,7 @@ impl ControlHandle {
                 "wakeup_latency": hist(&s.latency), "tick_compute": hist(&s.compute),
                 "fifo_priority": self.applied.fifo_priority, "cpu": self.applied.cpu,
                 "memory_locked": self.applied.memory_locked,
+                "cpu_dma_latency_us": self.applied.cpu_dma_latency_us,
             },
             "transport": {
                 "tx": t.tx, "rx": t.rx, "tx_dropped_backpressure": t.tx_dropped_backpressure,

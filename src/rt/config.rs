@@ -33,6 +33,11 @@ pub struct RtConfig {
     /// Bytes of the loop thread's stack touched before the loop starts, so
     /// the first ticks take no page faults.
     pub prefault_stack_bytes: usize,
+    /// Held in `/dev/cpu_dma_latency` while the loop thread runs [µs]: the
+    /// CPUs enter no idle state that takes longer to leave (0: none but
+    /// polling; what cyclictest holds for itself). -1: leave the system's
+    /// setting alone. Not permitted (not root): warned once, not an error.
+    pub cpu_dma_latency_us: i32,
 }
 
 impl Default for RtConfig {
@@ -44,6 +49,7 @@ impl Default for RtConfig {
             require_realtime: true,
             lock_memory: true,
             prefault_stack_bytes: 256 << 10,
+            cpu_dma_latency_us: 0,
         }
     }
 }
@@ -94,6 +100,13 @@ impl RtConfig {
                 "rt.prefault_stack_bytes",
                 self.prefault_stack_bytes.to_string(),
                 "at most 8388608 (8 MiB)",
+            );
+        }
+        if self.cpu_dma_latency_us < -1 {
+            return fail(
+                "rt.cpu_dma_latency_us",
+                self.cpu_dma_latency_us.to_string(),
+                "-1 (leave alone) or a latency >= 0 µs",
             );
         }
         Ok(())

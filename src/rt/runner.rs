@@ -228,19 +228,24 @@ where
             .stack_size(cfg.prefault_stack_bytes + STACK_MARGIN)
             .spawn(move || {
                 super::sched::block_signals_on_current_thread();
-                let applied = match apply_current_thread(&cfg) {
+                let mut applied = match apply_current_thread(&cfg) {
                     Ok(a) => a,
                     Err(e) => {
                         let _ = setup_tx.send(Err(e.clone()));
                         return Err(e);
                     }
                 };
+                // Held exactly as long as this thread runs.
+                let dma = super::sched::hold_cpu_dma_latency(&cfg);
+                applied.cpu_dma_latency_us = dma.as_ref().map(|d| d.us);
                 let _ = setup_tx.send(Ok(applied));
                 drop(setup_tx);
-                match pace {
+                let r = match pace {
                     Pace::Grid => run(&cfg, tick, &stop.0, &heartbeat.0, &stats),
                     Pace::SelfPaced => run_self_paced(&cfg, tick, &stop.0, &heartbeat.0, &stats),
-                }
+                };
+                drop(dma);
+                r
             })
             .map_err(|e| RtError::Spawn {
                 errno: e.raw_os_error().unwrap_or(0),
@@ -262,6 +267,7 @@ where
         fifo_priority = ?applied.fifo_priority,
         cpu = ?applied.cpu,
         memory_locked = applied.memory_locked,
+        cpu_dma_latency_us = ?applied.cpu_dma_latency_us,
         period_ns = cfg.period_ns,
         self_paced = pace == Pace::SelfPaced,
         "real-time loop started"

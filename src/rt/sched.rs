@@ -55,6 +55,47 @@ pub struct RtApplied {
     pub memory_locked: bool,
     /// Stack bytes pre-faulted.
     pub stack_prefaulted: usize,
+    /// The `/dev/cpu_dma_latency` request held while the thread runs [µs].
+    pub cpu_dma_latency_us: Option<u32>,
+}
+
+/// An open `/dev/cpu_dma_latency` request: the kernel keeps the CPUs out of
+/// idle states slower to leave than the value while the file is open, and
+/// drops the request when it closes (Documentation/power/pm_qos_interface).
+#[derive(Debug)]
+pub struct DmaLatencyRequest {
+    _file: std::fs::File,
+    /// The latency requested [µs].
+    pub us: u32,
+}
+
+/// Opens `/dev/cpu_dma_latency` and writes `us` (a native 32-bit integer).
+pub fn request_cpu_dma_latency(us: u32) -> std::io::Result<DmaLatencyRequest> {
+    use std::io::Write;
+    let mut f = std::fs::OpenOptions::new()
+        .write(true)
+        .open("/dev/cpu_dma_latency")?;
+    f.write_all(&(us.min(i32::MAX as u32) as i32).to_ne_bytes())?;
+    Ok(DmaLatencyRequest { _file: f, us })
+}
+
+static WARNED_DMA: AtomicBool = AtomicBool::new(false);
+
+/// [`request_cpu_dma_latency`] for `cfg.cpu_dma_latency_us` (none for -1);
+/// a refusal is warned once and not an error: it is a latency aid, not a
+/// safety requirement.
+pub fn hold_cpu_dma_latency(cfg: &RtConfig) -> Option<DmaLatencyRequest> {
+    let us = u32::try_from(cfg.cpu_dma_latency_us).ok()?;
+    match request_cpu_dma_latency(us) {
+        Ok(r) => Some(r),
+        Err(e) => {
+            if !WARNED_DMA.swap(true, Ordering::Relaxed) {
+                tracing::warn!(error = %e, us,
+                    "cannot hold /dev/cpu_dma_latency (needs root): deep idle states stay allowed, wake-ups are slower");
+            }
+            None
+        }
+    }
 }
 
 /// Whether SCHED_FIFO at `priority` is permitted for this process, from its
@@ -132,6 +173,22 @@ pub fn current_thread_scheduler() -> (SchedPolicy, i32) {
         other => SchedPolicy::Raw(other),
     };
     (p, param.sched_priority)
+}
+
+/// The lowest CPU other than `busy` that the calling thread may run on, if
+/// there is one: where to put a helper (the in-process simulated gripper)
+/// that must not share the real-time loop's CPU.
+pub fn other_cpu(busy: usize) -> Option<usize> {
+    // SAFETY: cpu_set_t is plain bits; all-zero is the empty set.
+    let mut set: libc::cpu_set_t = unsafe { std::mem::zeroed() };
+    // SAFETY: pid 0 = the calling thread; `set` is valid for its full size.
+    let rc =
+        unsafe { libc::sched_getaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &mut set) };
+    if rc != 0 {
+        return None;
+    }
+    // SAFETY: every index is below CPU_SETSIZE; CPU_ISSET only reads the set.
+    (0..libc::CPU_SETSIZE as usize).find(|&c| c != busy && unsafe { libc::CPU_ISSET(c, &set) })
 }
 
 /// Pins the calling thread to `cpu`.
@@ -294,6 +351,29 @@ mod tests {
             assert_eq!(p, RtPermission::CapSysNice);
         }
         assert_eq!(p.is_permitted(), !matches!(p, RtPermission::Denied { .. }));
+    }
+
+    #[test]
+    fn a_held_dma_latency_request_is_in_effect_until_dropped() {
+        use std::io::Read;
+        let Ok(r) = request_cpu_dma_latency(0) else {
+            eprintln!("SKIPPED: /dev/cpu_dma_latency not writable (not root)");
+            return;
+        };
+        let mut cur = [0u8; 4];
+        let mut f = std::fs::File::open("/dev/cpu_dma_latency").unwrap();
+        f.read_exact(&mut cur).unwrap();
+        assert_eq!(
+            i32::from_ne_bytes(cur),
+            0,
+            "the system-wide target is ours (0 is the floor)"
+        );
+        assert_eq!(r.us, 0);
+        let off = RtConfig {
+            cpu_dma_latency_us: -1,
+            ..RtConfig::default()
+        };
+        assert!(hold_cpu_dma_latency(&off).is_none(), "-1 leaves it alone");
     }
 
     #[test]

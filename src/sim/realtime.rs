@@ -39,6 +39,10 @@ pub struct SimOptions {
     pub feedback_divider: u32,
     /// Faults active from the first tick.
     pub faults: SimFaults,
+    /// CPU of the gripper's thread. `None`: any CPU but the daemon's loop CPU
+    /// (`rt.cpu`) if one is configured, so the simulated boards never compete
+    /// with the loop they stand in for hardware for (`docs/performance.md`).
+    pub cpu: Option<usize>,
 }
 
 /// A drive's watchdog trip, as the simulated drive saw it.
@@ -201,6 +205,7 @@ where
             priority,
             feedback_divider: 1,
             faults: SimFaults::default(),
+            cpu: None,
         },
     )
 }
@@ -214,9 +219,12 @@ pub fn spawn_with<T>(
 where
     T: CanTransport + Send + 'static,
 {
+    let cpu = opts
+        .cpu
+        .or_else(|| cfg.rt.cpu.and_then(rt::sched::other_cpu));
     let rtc = RtConfig {
         priority: opts.priority,
-        cpu: None,
+        cpu,
         period_ns: (cfg.control.period * 1e9).round() as u64,
         require_realtime: false,
         lock_memory: false,

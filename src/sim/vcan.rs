@@ -136,6 +136,7 @@ pub fn run(cfg: &Config, opts: &RunOptions, stop: &AtomicBool) -> Result<SimRepo
             priority: opts.priority,
             feedback_divider: opts.feedback_divider,
             faults: opts.faults,
+            cpu: None,
         },
     )?);
     let server = match &opts.control_socket {
