@@ -11,7 +11,8 @@
 //! "doorbell" and a `waiting` flag. The waiter raises the flag, clears the
 //! doorbell, looks at the ring once more and only then sleeps in `ppoll`; a
 //! sender rings the peer's doorbell (one `write`) only while that flag is up,
-//! so a link nobody waits on costs no syscall per frame. The flag and the
+//! and takes it down, so a link nobody waits on costs no syscall per frame
+//! and a burst costs one. The flag and the
 //! ring are ordered by SeqCst fences on both sides (the Dekker pattern): a
 //! frame pushed while the receiver goes to sleep always wakes it.
 //!
@@ -76,9 +77,12 @@ impl Doorbell {
     }
 
     /// Wakes the owner if it is (about to be) asleep. Called after a push.
+    /// Only the first push of a wait writes: taking the flag down means the
+    /// frames that follow it in the same burst cost no syscall (the woken
+    /// owner looks at the ring anyway).
     fn ring(&self) {
         fence(Ordering::SeqCst);
-        if !self.waiting.load(Ordering::Relaxed) {
+        if !self.waiting.swap(false, Ordering::Relaxed) {
             return;
         }
         if let Some(fd) = &self.fd {
