@@ -303,3 +303,52 @@ fn hil_inproc_faults() {
         &format!("sim: {} commands, {} rejected", r.commands, r.rejected),
     );
 }
+
+/// `[cycle] mode = "sync"` over vcan0: the in-process daemon sends SYNC,
+/// `proxgrip-sim run` (a separate process, SYNC COB-ID in its filter)
+/// samples on it and answers; a grasp still equals the offline simulation
+/// within 5 %, and the cycle counters show the answers arriving in cycle.
+#[test]
+fn hil_inproc_sync_cycle_grasp() {
+    let Some(env) = env("hil_inproc_sync_cycle_grasp") else {
+        return;
+    };
+    let (cfg_path, cfg) = env.config("[cycle]\nmode = \"sync\"\nsync_counter_overflow = 240\n");
+    let (mut api, mut sim, bus) = pair(&env, &cfg_path, &cfg);
+    let hold = 5.0;
+    let t0 = Instant::now();
+    grasp_to_holding(&env, &bus, &mut api, "sync grasp");
+    std::thread::sleep(Duration::from_secs_f64(hold).saturating_sub(t0.elapsed()));
+    let st = api.status().unwrap();
+    let truth = sim.report();
+    let c = api.d().control().snapshot().expect("snapshot").cycle;
+    let mut off_cfg = cfg.clone();
+    off_cfg.sim.duration = hold;
+    let off = run_grasp(&off_cfg, None).unwrap();
+    note(
+        env.test,
+        &format!(
+            "sync grasp after {hold} s: K_i {:.3} (offline {:.3}); cycles {} complete {} at the deadline {} \
+             missed {:?}; SYNC -> inputs in p50 {:.1} µs p99 {:.1} µs",
+            st.k_i,
+            off.k_i_final,
+            c.cycles,
+            c.complete,
+            c.incomplete,
+            c.missed,
+            c.inputs_after_sync_ns[0] as f64 / 1e3,
+            c.inputs_after_sync_ns[1] as f64 / 1e3
+        ),
+    );
+    assert_eq!(st.state, "holding");
+    assert_eq!(c.mode, proxgrip::daemon::cycle::CycleMode::Sync);
+    assert!(c.cycles > 1000 && c.complete > 0, "{c:?}");
+    assert!(
+        rel(st.k_i, off.k_i_final) < 0.05,
+        "K_i {} vs {}",
+        st.k_i,
+        off.k_i_final
+    );
+    assert!(rel(truth.contact_force, off.force_n) < 0.05, "force");
+    assert!(rel(truth.sinkage, off.sinkage_m) < 0.05, "sinkage");
+}
