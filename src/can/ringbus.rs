@@ -9,10 +9,11 @@
 //!
 //! Waiting ([`CanTransport::wait_readable`]): each end has an eventfd
 //! "doorbell" and a `waiting` flag. The waiter raises the flag, clears the
-//! doorbell, looks at the ring once more and only then sleeps in `ppoll`; a
-//! sender rings the peer's doorbell (one `write`) only while that flag is up,
-//! and takes it down, so a link nobody waits on costs no syscall per frame
-//! and a burst costs one. The flag and the
+//! doorbell, looks at the ring once more and only then sleeps in `ppoll`. A
+//! sender rings the peer's doorbell (one `write`) at the end of a burst —
+//! [`CanTransport::flush`], or its own next `recv`/`wait_readable` — and only
+//! while that flag is up (taking it down), so a link nobody waits on costs no
+//! syscall and a burst of frames wakes the peer once, not once per frame. The flag and the
 //! ring are ordered by SeqCst fences on both sides (the Dekker pattern): a
 //! frame pushed while the receiver goes to sleep always wakes it.
 //!
@@ -111,6 +112,8 @@ pub struct RingEndpoint {
     own: Arc<Doorbell>,
     /// Rung by us when we send to the peer.
     peer: Arc<Doorbell>,
+    /// Frames pushed since the peer's doorbell was last rung.
+    unrung: bool,
 }
 
 fn pair(capacity: usize, clock: Clock) -> (RingEndpoint, RingEndpoint) {
@@ -124,6 +127,7 @@ fn pair(capacity: usize, clock: Clock) -> (RingEndpoint, RingEndpoint) {
         clock: clock.clone(),
         own: own.clone(),
         peer: peer.clone(),
+        unrung: false,
     };
     (
         mk(a_tx, a_rx, &bell_a, &bell_b),
@@ -155,8 +159,23 @@ impl RingEndpoint {
     }
 }
 
+impl RingEndpoint {
+    fn ring_peer(&mut self) {
+        if std::mem::replace(&mut self.unrung, false) {
+            self.peer.ring();
+        }
+    }
+}
+
+impl Drop for RingEndpoint {
+    fn drop(&mut self) {
+        self.ring_peer();
+    }
+}
+
 impl CanTransport for RingEndpoint {
     fn recv(&mut self) -> Result<Rx, TransportError> {
+        self.ring_peer();
         match self.rx.pop() {
             Ok(f) => {
                 self.stats.rx += 1;
@@ -167,6 +186,7 @@ impl CanTransport for RingEndpoint {
     }
 
     fn wait_readable(&mut self, until_ns: u64) -> Result<bool, TransportError> {
+        self.ring_peer();
         if !self.rx.is_empty() {
             return Ok(true);
         }
@@ -215,7 +235,7 @@ impl CanTransport for RingEndpoint {
         match self.tx.push(f) {
             Ok(()) => {
                 self.stats.tx += 1;
-                self.peer.ring();
+                self.unrung = true;
                 Ok(())
             }
             Err(_) => {
@@ -223,6 +243,10 @@ impl CanTransport for RingEndpoint {
                 Err(TransportError::Backpressure)
             }
         }
+    }
+
+    fn flush(&mut self) {
+        self.ring_peer();
     }
 
     fn bus_state(&self) -> BusState {
@@ -264,13 +288,15 @@ mod tests {
         let sender = std::thread::spawn(move || {
             std::thread::sleep(std::time::Duration::from_millis(20));
             b.try_send(&f).unwrap();
+            b.try_send(&f).unwrap();
+            b.flush();
             b
         });
         let t1 = now_ns();
         // A 10 s deadline: only the send can end this wait early.
         assert_eq!(a.wait_readable(t1 + 10_000_000_000), Ok(true));
         assert!(now_ns() - t1 < 5_000_000_000, "woken by the send");
-        assert!(a.try_recv().unwrap().is_some());
+        assert!(a.try_recv().unwrap().is_some() && a.try_recv().unwrap().is_some());
         drop(sender.join().unwrap());
         // Something waiting: returns at once, even with a past deadline.
         let (mut c, mut d) = link(2);

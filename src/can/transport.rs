@@ -128,6 +128,12 @@ pub trait CanTransport {
     /// Queue one frame for sending; never blocks or retries.
     fn try_send(&mut self, frame: &Frame) -> Result<(), TransportError>;
 
+    /// Ends a burst of [`CanTransport::try_send`] calls: a transport that
+    /// wakes a waiting peer once per burst (the in-process ring link) does it
+    /// now. Senders call it after the last frame of a cycle. Default: nothing
+    /// (the kernel wakes a socket's readers itself).
+    fn flush(&mut self) {}
+
     /// The controller state as of the last error frame.
     fn bus_state(&self) -> BusState;
 

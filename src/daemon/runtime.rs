@@ -241,6 +241,7 @@ impl<T: CanTransport> RtTask<T> {
             if let Some(f) = self.cycle.open(sync_ns) {
                 // Backpressure and bus-off are counted by the transport.
                 let _ = self.transport.try_send(&f);
+                self.transport.flush();
             }
         }
         None
@@ -294,6 +295,7 @@ impl<T: CanTransport> RtTask<T> {
             // Backpressure and bus-off are counted by the transport; never retry here.
             let _ = self.transport.try_send(f);
         }
+        self.transport.flush();
         if self.telem_tx.push(rec).is_err() {
             self.telem_dropped.fetch_add(1, Ordering::Relaxed);
         }
@@ -315,6 +317,7 @@ impl<T: CanTransport> RtTask<T> {
         for f in frames.iter() {
             let _ = self.transport.try_send(f);
         }
+        self.transport.flush();
         self.stopping += 1;
         if self.stopping >= SAFE_STOP_TICKS {
             LoopControl::Stop

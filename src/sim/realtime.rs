@@ -351,4 +351,5 @@ fn step<T: CanTransport>(t: &mut T, s: &mut SimGripper, bus: &mut BusSide, now: 
     });
     bus.tx_ok += ok;
     bus.tx_failed += failed;
+    t.flush();
 }
