@@ -340,9 +340,20 @@ fn hil_inproc_sync_cycle_grasp() {
             c.inputs_after_sync_ns[1] as f64 / 1e3
         ),
     );
-    assert_eq!(st.state, "holding");
     assert_eq!(c.mode, proxgrip::daemon::cycle::CycleMode::Sync);
     assert!(c.cycles > 1000 && c.complete > 0, "{c:?}");
+    assert!(st.fault.is_none(), "{:?}", st.fault);
+    if !matches!(env.at, Where::Native) {
+        // Under TCG the simulator's answer (debug build, emulated) often takes
+        // longer than the 0.7 ms window, so the loop runs a period or more
+        // behind; the comparison with the offline run is for native vcan.
+        note(
+            env.test,
+            "guest: equivalence with the offline run not asserted",
+        );
+        return;
+    }
+    assert_eq!(st.state, "holding");
     assert!(
         rel(st.k_i, off.k_i_final) < 0.05,
         "K_i {} vs {}",
