@@ -11,9 +11,10 @@
 //! "doorbell" and a `waiting` flag. The waiter raises the flag, clears the
 //! doorbell, looks at the ring once more and only then sleeps in `ppoll`. A
 //! sender rings the peer's doorbell (one `write`) at the end of a burst —
-//! [`CanTransport::flush`], or its own next `recv`/`wait_readable` — and only
-//! while that flag is up (taking it down), so a link nobody waits on costs no
-//! syscall and a burst of frames wakes the peer once, not once per frame. The flag and the
+//! [`CanTransport::flush`] (or when the endpoint is dropped) — and only while
+//! that flag is up (taking it down), so a link nobody waits on costs no
+//! syscall and a burst of frames wakes the peer once, not once per frame.
+//! Frames sent without a flush are read when the peer next wakes. The flag and the
 //! ring are ordered by SeqCst fences on both sides (the Dekker pattern): a
 //! frame pushed while the receiver goes to sleep always wakes it.
 //!
@@ -175,7 +176,6 @@ impl Drop for RingEndpoint {
 
 impl CanTransport for RingEndpoint {
     fn recv(&mut self) -> Result<Rx, TransportError> {
-        self.ring_peer();
         match self.rx.pop() {
             Ok(f) => {
                 self.stats.rx += 1;
@@ -186,7 +186,6 @@ impl CanTransport for RingEndpoint {
     }
 
     fn wait_readable(&mut self, until_ns: u64) -> Result<bool, TransportError> {
-        self.ring_peer();
         if !self.rx.is_empty() {
             return Ok(true);
         }

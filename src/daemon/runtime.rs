@@ -295,7 +295,12 @@ impl<T: CanTransport> RtTask<T> {
             // Backpressure and bus-off are counted by the transport; never retry here.
             let _ = self.transport.try_send(f);
         }
-        self.transport.flush();
+        if !sync {
+            // In SYNC mode the commands ride with the next SYNC's wake-up:
+            // the nodes act on them at that SYNC, and the in-process link
+            // saves one wake-up of its peer per period.
+            self.transport.flush();
+        }
         if self.telem_tx.push(rec).is_err() {
             self.telem_dropped.fetch_add(1, Ordering::Relaxed);
         }
