@@ -14,8 +14,9 @@
 //! - API client threads submit commands through [`ControlHandle`].
 
 use super::core::{state_name, Command, CommandError, Core, Record, Snapshot};
+use super::cycle::{Cycle, CycleCounters, CycleMode};
 use super::fault::{FaultCode, FaultSet};
-use crate::can::{CanTransport, Rx, TransportStats};
+use crate::can::{CanTransport, Codec, Rx, TransportStats};
 use crate::config::Config;
 use crate::rt::stats::StatsCell;
 use crate::rt::{self, LoopControl, LoopHandle, LoopStats, RtError};
@@ -159,6 +160,39 @@ pub struct LiveSnapshot {
     pub transport: TransportStats,
     /// Receive errors of the transport (other than "nothing waiting").
     pub rx_errors: u64,
+    /// The control cycle (SYNC mode; zero when free-running).
+    pub cycle: CycleView,
+}
+
+/// The cycle's counters as the API reports them.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct CycleView {
+    /// `"sync"` or `"free"`.
+    pub mode: CycleMode,
+    /// SYNCs sent.
+    pub cycles: u64,
+    /// Cycles with all four inputs in before the deadline.
+    pub complete: u64,
+    /// Cycles that ticked at the deadline with an input missing.
+    pub incomplete: u64,
+    /// Cycles missed per input (sensor 0, sensor 1, drive 0, drive 1).
+    pub missed: [u64; 4],
+    /// SYNC → all inputs in: p50, p99, max [ns] (complete cycles).
+    pub inputs_after_sync_ns: [u64; 3],
+}
+
+impl CycleView {
+    fn of(mode: CycleMode, c: &CycleCounters) -> Self {
+        let h = c.inputs_after_sync.summary();
+        Self {
+            mode,
+            cycles: c.cycles,
+            complete: c.complete,
+            incomplete: c.incomplete,
+            missed: c.missed,
+            inputs_after_sync_ns: [h.p50, h.p99, h.max],
+        }
+    }
 }
 
 /// The loop body: owns the core and the transport. Public so the
@@ -180,33 +214,85 @@ pub struct RtTask<T: CanTransport> {
     /// The one request in flight: its `seq` while the client waits, `seq |
     /// TAKEN` once the loop claimed it, 0 after the client gave up.
     claim: Arc<AtomicU64>,
+    /// SYNC production and "are this cycle's inputs in".
+    cycle: Cycle,
+    /// Loop time the current tick began [ns].
+    now_ns: u64,
+    /// Reads left in this tick's budget (shared by both phases).
+    rx_left: usize,
+    /// When this tick's compute began (its inputs were in) [ns].
+    inputs_ns: u64,
 }
 
 impl<T: CanTransport> RtTask<T> {
-    /// One period at loop time `now_ns`.
+    /// One period at loop time `now_ns`: [`Self::begin`] then [`Self::finish`].
     pub fn tick(&mut self, tick: u64, now_ns: u64) -> LoopControl {
+        match self.begin(now_ns) {
+            Some(done) => done,
+            None => self.finish(tick),
+        }
+    }
+
+    /// The top of a tick: an orderly stop first (`Some`: the tick is done;
+    /// an e-stop posted now is still taken). In SYNC mode then: read what
+    /// is waiting (it belongs to earlier cycles) and send this cycle's SYNC.
+    /// Single-threaded drivers let their simulated nodes answer the SYNC
+    /// between this and [`Self::finish`]. The e-stop line is read in
+    /// [`Self::finish`], after the command queue and right before the core's
+    /// tick, the first point where frames leave.
+    pub fn begin(&mut self, now_ns: u64) -> Option<LoopControl> {
         if self.stopping > 0 || self.stop.load(Ordering::Relaxed) {
+            self.inputs_ns = now_ns;
             let taken = self.take_estop(now_ns);
             let c = self.safe_stop_tick(now_ns);
             self.ack_estop(taken);
-            return c;
+            return Some(c);
         }
-        let budget = if self.core.ready() {
+        self.now_ns = now_ns;
+        self.rx_left = if self.core.ready() {
             MAX_RX_PER_TICK
         } else {
             MAX_RX_STARTUP
         };
-        for _ in 0..budget {
-            match self.transport.recv() {
-                Ok(Rx::Data(f)) => self.core.handle_frame(now_ns, &f),
-                Ok(Rx::Error) => {} // bus state and counters updated; read on
-                Ok(Rx::Empty) => break,
-                Err(_) => {
-                    self.rx_errors += 1;
-                    break;
-                }
+        if self.cycle.mode() == CycleMode::Sync {
+            self.read(false);
+            let sync_ns = self.transport.now_ns().max(now_ns);
+            if let Some(f) = self.cycle.open(sync_ns) {
+                // Backpressure and bus-off are counted by the transport.
+                let _ = self.transport.try_send(&f);
+                self.transport.flush();
             }
         }
+        None
+    }
+
+    fn read(&mut self, wait: bool) {
+        let errors = receive(
+            &mut self.transport,
+            &mut self.core,
+            &mut self.cycle,
+            self.now_ns,
+            &mut self.rx_left,
+            wait,
+        );
+        self.rx_errors += errors;
+    }
+
+    /// The rest of a tick after [`Self::begin`] returned `None`: receive
+    /// (SYNC mode: wait for this cycle's inputs), queued commands, the core's
+    /// tick at the time the inputs were in, and the frames it sends.
+    pub fn finish(&mut self, tick: u64) -> LoopControl {
+        let sync = self.cycle.mode() == CycleMode::Sync;
+        self.read(sync);
+        let now_ns = if sync {
+            self.cycle.close();
+            // The tick runs when the inputs are in: its timeouts, records
+            // and command deadlines are judged at that time.
+            self.transport.now_ns().max(self.now_ns)
+        } else {
+            self.now_ns
+        };
+        self.inputs_ns = now_ns;
         self.core.handle_bus_state(self.transport.bus_state());
         while let Ok(req) = self.cmd_rx.pop() {
             // Executed only if the client still waits for it: the claim
@@ -246,6 +332,12 @@ impl<T: CanTransport> RtTask<T> {
             // Backpressure and bus-off are counted by the transport; never retry here.
             let _ = self.transport.try_send(f);
         }
+        if !sync {
+            // In SYNC mode the commands ride with the next SYNC's wake-up:
+            // the nodes act on them at that SYNC, and the in-process link
+            // saves one wake-up of its peer per period.
+            self.transport.flush();
+        }
         if self.telem_tx.push(rec).is_err() {
             self.telem_dropped.fetch_add(1, Ordering::Relaxed);
         }
@@ -255,6 +347,7 @@ impl<T: CanTransport> RtTask<T> {
                 core: self.core.snapshot(),
                 transport: self.transport.stats(),
                 rx_errors: self.rx_errors,
+                cycle: CycleView::of(self.cycle.mode(), self.cycle.counters()),
             });
         }
         LoopControl::Continue
@@ -291,12 +384,24 @@ impl<T: CanTransport> RtTask<T> {
         if self.telem_tx.push(rec).is_err() {
             self.telem_dropped.fetch_add(1, Ordering::Relaxed);
         }
+        self.transport.flush();
         self.stopping += 1;
         if self.stopping >= SAFE_STOP_TICKS {
             LoopControl::Stop
         } else {
             LoopControl::Continue
         }
+    }
+
+    /// When the last tick's compute began [ns]: the wake time when
+    /// free-running, the end of the input wait in SYNC mode.
+    pub fn inputs_ns(&self) -> u64 {
+        self.inputs_ns
+    }
+
+    /// The cycle (SYNC mode state and counters).
+    pub fn cycle(&self) -> &Cycle {
+        &self.cycle
     }
 
     /// The e-stop line of this task.
@@ -313,6 +418,50 @@ impl<T: CanTransport> RtTask<T> {
     pub fn transport_mut(&mut self) -> &mut T {
         &mut self.transport
     }
+}
+
+/// Reads from `transport` into `core` within the budget `rx_left` (every
+/// `recv` call counts: data, error, empty), until nothing is waiting — or,
+/// with `wait` (SYNC mode), until `cycle`'s inputs are in or its deadline
+/// passed, sleeping in [`CanTransport::wait_readable`] in between (bounded
+/// by the deadline: never a spin). Frames go to [`Core::handle_frame`] with
+/// loop time `now_ns` (and, while waiting, to [`Cycle::note`]). Returns the
+/// receive errors seen. The RT loop and the virtual-time driver
+/// ([`crate::sim::inloop`]) both read through this.
+pub fn receive<T: CanTransport>(
+    transport: &mut T,
+    core: &mut Core,
+    cycle: &mut Cycle,
+    now_ns: u64,
+    rx_left: &mut usize,
+    wait: bool,
+) -> u64 {
+    let deadline = cycle.deadline_ns();
+    let mut waited_out = !wait;
+    while *rx_left > 0 {
+        *rx_left -= 1;
+        match transport.recv() {
+            Ok(Rx::Data(f)) => {
+                core.handle_frame(now_ns, &f);
+                if wait {
+                    cycle.note(&f);
+                }
+            }
+            Ok(Rx::Error) => {} // bus state and counters updated; read on
+            Ok(Rx::Empty) => {
+                if waited_out || cycle.complete() {
+                    break;
+                }
+                match transport.wait_readable(deadline) {
+                    Ok(true) => waited_out = transport.now_ns() >= deadline,
+                    Ok(false) => break,
+                    Err(_) => return 1,
+                }
+            }
+            Err(_) => return 1,
+        }
+    }
+    0
 }
 
 /// The non-RT ends of the rings.
@@ -351,6 +500,10 @@ fn task<T: CanTransport>(
             estop_seen: 0,
             stopping: 0,
             claim: claim.clone(),
+            cycle: Cycle::new(&cfg.cycle, &Codec::from_config(&cfg.can)),
+            now_ns: 0,
+            rx_left: 0,
+            inputs_ns: 0,
         },
         Outer {
             cmd_tx,
@@ -609,12 +762,24 @@ impl ControlHandle {
                 "wakeup_latency": hist(&s.latency), "tick_compute": hist(&s.compute),
                 "fifo_priority": self.applied.fifo_priority, "cpu": self.applied.cpu,
                 "memory_locked": self.applied.memory_locked,
+                "cpu_dma_latency_us": self.applied.cpu_dma_latency_us,
             },
             "transport": {
                 "tx": t.tx, "rx": t.rx, "tx_dropped_backpressure": t.tx_dropped_backpressure,
                 "tx_dropped_bus_off": t.tx_dropped_bus_off, "error_frames": t.error_frames,
                 "rx_overflow": t.rx_overflow, "rx_errors": live.map_or(0, |l| l.rx_errors),
             },
+            "cycle": live.map(|l| {
+                let c = l.cycle;
+                let us = |v: u64| v as f64 / 1e3;
+                serde_json::json!({
+                    "mode": c.mode, "cycles": c.cycles, "complete": c.complete,
+                    "incomplete": c.incomplete, "missed": c.missed,
+                    "inputs_after_sync_p50_us": us(c.inputs_after_sync_ns[0]),
+                    "inputs_after_sync_p99_us": us(c.inputs_after_sync_ns[1]),
+                    "inputs_after_sync_max_us": us(c.inputs_after_sync_ns[2]),
+                })
+            }),
             "telemetry_dropped": self.telemetry_dropped(),
         })
     }
@@ -999,7 +1164,10 @@ impl Daemon {
         let hk_stop = Arc::new(AtomicBool::new(false));
         let mut rtc = cfg.rt;
         rtc.period_ns = (cfg.control.period * 1e9).round() as u64;
-        let loop_handle = rt::spawn(&rtc, move |t| task.tick(t.tick, t.wake_ns))?;
+        let loop_handle = rt::spawn_phased(rt::runner::THREAD_NAME, &rtc, move |t| {
+            let c = task.tick(t.tick, t.wake_ns);
+            (c, task.inputs_ns())
+        })?;
         let control = Arc::new(ControlHandle {
             link: Mutex::new((outer.cmd_tx, outer.reply_rx, 0)),
             claim: outer.claim,
