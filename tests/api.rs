@@ -235,7 +235,7 @@ fn status_has_every_field() {
         assert!(c[k].is_u64(), "{k}");
     }
     let faults = c["faults"].as_object().unwrap();
-    assert_eq!(faults.len(), 9);
+    assert_eq!(faults.len(), proxgrip::daemon::FaultCode::ALL.len());
     assert_eq!(faults["estop"], 0);
 }
 

@@ -242,6 +242,8 @@ struct Running {
     trigger_t: Option<f64>,
     impulse_pd: f64,
     plaus: SampleGate,
+    /// ln of `xi_floor` (computed once per grasp).
+    ln_xi_floor: f64,
 }
 
 /// The controller. Create once; [`Mvdc::start`] begins a grasp, [`Mvdc::step`]
@@ -493,6 +495,7 @@ impl Mvdc {
             trigger_t: None,
             impulse_pd: 0.0,
             plaus,
+            ln_xi_floor: self.p.xi_floor.ln(),
         });
         Ok(width)
     }
@@ -572,7 +575,11 @@ impl Mvdc {
         };
         let s = &verdict.sample;
         let xi = [s.xi[0].max(p.xi_floor), s.xi[1].max(p.xi_floor)];
-        let ln_xi = [xi[0].ln(), xi[1].ln()];
+        // ln(max(ξ, floor)) = max(ln ξ, ln floor): the gate's logarithm, reused.
+        let ln_xi = [
+            verdict.ln_xi[0].max(r.ln_xi_floor),
+            verdict.ln_xi[1].max(r.ln_xi_floor),
+        ];
 
         // The interval the virtual dynamics advance over; a longer gap than
         // `max_sample_gap` advances them by that much only (time dilation).

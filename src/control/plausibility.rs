@@ -109,6 +109,18 @@ pub struct Verdict {
     pub sample: Sample,
     /// [`HELD_XI`] << j, [`HELD_L`] << j, [`HELD_ENCODER`].
     pub held: u8,
+    /// ln ξ_j of `sample` (−∞ for ξ_j ≤ 0), so the controller takes no second logarithm.
+    pub ln_xi: [f64; 2],
+}
+
+/// ln ξ, or −∞ for ξ ≤ 0.
+#[inline]
+fn ln_or_neg_inf(xi: f64) -> f64 {
+    if xi > 0.0 {
+        xi.ln()
+    } else {
+        f64::NEG_INFINITY
+    }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -168,7 +180,7 @@ impl SampleGate {
         for j in 0..2 {
             self.good[j] = Good {
                 xi: s.xi[j],
-                ln_xi: s.xi[j].max(f64::MIN_POSITIVE).ln(),
+                ln_xi: ln_or_neg_inf(s.xi[j]),
                 l: s.l[j],
                 l_valid: s.l_valid[j],
                 t_xi: s.t_xi[j],
@@ -198,6 +210,7 @@ impl SampleGate {
             return Some(Verdict {
                 sample: *s,
                 held: 0,
+                ln_xi: [ln_or_neg_inf(s.xi[0]), ln_or_neg_inf(s.xi[1])],
             });
         }
         if !encoder_plausible(p, s) {
@@ -208,32 +221,34 @@ impl SampleGate {
             return Some(Verdict {
                 sample: *s,
                 held: 0,
+                ln_xi: [self.good[0].ln_xi, self.good[1].ln_xi],
             });
         }
         let mut out = *s;
         let mut held = 0;
+        let mut out_ln = [0.0; 2];
         // The object surface moves relative to finger j at most as fast as
         // both fingers plus what the encoders cannot see.
         let speed = s.v[0].abs() + s.v[1].abs() + p.surface_speed;
         for j in 0..2 {
             let g = &mut self.good[j];
             let t = s.t_xi[j];
-            let ln_xi = if s.xi[j] > 0.0 {
-                s.xi[j].ln()
-            } else {
-                f64::NEG_INFINITY
-            };
+            let ln_xi = ln_or_neg_inf(s.xi[j]);
             let dt = (t - g.t_xi).max(0.0);
-            if (ln_xi - g.ln_xi).abs() <= p.xi_band + p.xi_slope * speed * dt {
+            // No valid reference (ξ ≤ 0 so far): the first valid ξ is taken.
+            let no_ref = g.ln_xi == f64::NEG_INFINITY;
+            if no_ref || (ln_xi - g.ln_xi).abs() <= p.xi_band + p.xi_slope * speed * dt {
                 g.xi = s.xi[j];
                 g.ln_xi = ln_xi;
                 g.t_xi = t;
                 g.xi_held_since = None;
+                out_ln[j] = ln_xi;
             } else {
                 // Held: the old value with its old sample time, so the
                 // controller forms no rate from it (the sample "did not arrive").
                 out.xi[j] = g.xi;
                 out.t_xi[j] = g.t_xi;
+                out_ln[j] = g.ln_xi;
                 held |= HELD_XI << j;
                 g.xi_held_since.get_or_insert(t);
             }
@@ -253,7 +268,11 @@ impl SampleGate {
                 g.l_held_since.get_or_insert(t);
             }
         }
-        Some(Verdict { sample: out, held })
+        Some(Verdict {
+            sample: out,
+            held,
+            ln_xi: out_ln,
+        })
     }
 }
 

@@ -131,6 +131,10 @@ pub struct CountersView {
     pub grasps: u64,
     /// Grasps given up without contact.
     pub approach_timeouts: u64,
+    /// Sensor frames rejected for a stale SampleTime.
+    pub stale_samples: u64,
+    /// Controller steps in which the sample gate held a value.
+    pub held_samples: u64,
 }
 
 /// Per-code fault counts; serialized as `{name: count}` in [`FaultCode::ALL`] order.
@@ -192,6 +196,8 @@ impl From<&Counters> for CountersView {
             clock_resyncs: c.clock_resyncs,
             grasps: c.grasps,
             approach_timeouts: c.approach_timeouts,
+            stale_samples: c.stale_samples,
+            held_samples: c.held_samples,
         }
     }
 }
@@ -237,7 +243,7 @@ mod tests {
         let v = serde_json::to_value(CountersView::from(&c)).unwrap();
         assert_eq!(v["faults"]["estop"], 2);
         assert_eq!(v["faults"]["bus_off"], 0);
-        assert_eq!(v["faults"].as_object().unwrap().len(), 9);
+        assert_eq!(v["faults"].as_object().unwrap().len(), FaultCode::ALL.len());
     }
 
     #[test]
