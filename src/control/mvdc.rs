@@ -354,8 +354,8 @@ impl Running {
 
     /// Layer A, deformation suppression: f_pd (eq. 6, as the impulse
     /// −D_pd·Σ Δln ξ_j over the interval) drives virtual object A (eq. 10);
-    /// K_i is its position bounded to [floor, K_i,init]. Returns f_pd and
-    /// whether a bound holds K_i.
+    /// K_i is its position bounded to [floor, K_i,init] ([`Running::k_i`]).
+    /// Returns f_pd.
     fn virtual_dynamics_a(&mut self, p: &Params, gate: bool, d_ln: [f64; 2], dt: f64) -> f64 {
         let f_pd = if gate && dt > 0.0 {
             -self.gains.d_pd * (d_ln[0] + d_ln[1]) / dt // eq. 6
