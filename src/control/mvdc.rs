@@ -242,6 +242,8 @@ struct Running {
     trigger_t: Option<f64>,
     impulse_pd: f64,
     plaus: SampleGate,
+    /// ln of `xi_floor` (computed once per grasp).
+    ln_xi_floor: f64,
 }
 
 /// The controller. Create once; [`Mvdc::start`] begins a grasp, [`Mvdc::step`]
@@ -352,8 +354,8 @@ impl Running {
 
     /// Layer A, deformation suppression: f_pd (eq. 6, as the impulse
     /// −D_pd·Σ Δln ξ_j over the interval) drives virtual object A (eq. 10);
-    /// K_i is its position bounded to [floor, K_i,init]. Returns f_pd and
-    /// whether a bound holds K_i.
+    /// K_i is its position bounded to [floor, K_i,init] ([`Running::k_i`]).
+    /// Returns f_pd.
     fn virtual_dynamics_a(&mut self, p: &Params, gate: bool, d_ln: [f64; 2], dt: f64) -> f64 {
         let f_pd = if gate && dt > 0.0 {
             -self.gains.d_pd * (d_ln[0] + d_ln[1]) / dt // eq. 6
@@ -493,6 +495,7 @@ impl Mvdc {
             trigger_t: None,
             impulse_pd: 0.0,
             plaus,
+            ln_xi_floor: self.p.xi_floor.ln(),
         });
         Ok(width)
     }
@@ -572,7 +575,11 @@ impl Mvdc {
         };
         let s = &verdict.sample;
         let xi = [s.xi[0].max(p.xi_floor), s.xi[1].max(p.xi_floor)];
-        let ln_xi = [xi[0].ln(), xi[1].ln()];
+        // ln(max(ξ, floor)) = max(ln ξ, ln floor): the gate's logarithm, reused.
+        let ln_xi = [
+            verdict.ln_xi[0].max(r.ln_xi_floor),
+            verdict.ln_xi[1].max(r.ln_xi_floor),
+        ];
 
         // The interval the virtual dynamics advance over; a longer gap than
         // `max_sample_gap` advances them by that much only (time dilation).
