@@ -393,7 +393,8 @@ impl Default for ApiConfig {
     }
 }
 
-/// Telemetry leaving the loop.
+/// Telemetry leaving the loop: CSV, MCAP recording and the live view
+/// (`docs/telemetry.md`). All of it is written by the housekeeping thread.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TelemetryConfig {
@@ -402,6 +403,26 @@ pub struct TelemetryConfig {
     /// Records the lock-free ring holds between loop and writer (4096 = 4 s
     /// at 1 kHz; the memory is locked, ~1.3 MB).
     pub ring_capacity: usize,
+    /// MCAP recording of every tick, the fault log and the raw CAN frames
+    /// (none: not recorded). With rotation, segments `STEM-NNNNNN.mcap`.
+    pub mcap: Option<PathBuf>,
+    /// Start a new MCAP segment at this size [MiB] (0: never).
+    pub mcap_rotate_mb: u64,
+    /// Start a new MCAP segment after this long [s] (0: never).
+    pub mcap_rotate_s: u64,
+    /// All MCAP segments together stay within this [MiB]: the oldest are
+    /// deleted; without rotation, recording stops at it.
+    pub mcap_budget_mb: u64,
+    /// LZ4-compress MCAP chunks (about 4× smaller).
+    pub mcap_compress: bool,
+    /// Record the raw CAN frames the loop receives and sends (`/can/frames`).
+    pub can_frames: bool,
+    /// CAN frames the lock-free ring holds between loop and writer.
+    pub can_ring_capacity: usize,
+    /// The 3D scene (`/proxgrip/scene`) rate in the recording [Hz].
+    pub scene_hz: f64,
+    /// Foxglove WebSocket live view.
+    pub live: LiveConfig,
 }
 
 impl Default for TelemetryConfig {
@@ -409,6 +430,43 @@ impl Default for TelemetryConfig {
         Self {
             csv: None,
             ring_capacity: 4096,
+            mcap: None,
+            mcap_rotate_mb: 0,
+            mcap_rotate_s: 0,
+            mcap_budget_mb: 2048,
+            mcap_compress: true,
+            can_frames: true,
+            can_ring_capacity: 16384,
+            scene_hz: 50.0,
+            live: LiveConfig::default(),
+        }
+    }
+}
+
+/// The Foxglove WebSocket live view (`[telemetry.live]`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LiveConfig {
+    /// Serve the live view.
+    pub enabled: bool,
+    /// Address to listen on; loopback unless you mean to expose it.
+    pub listen: String,
+    /// Rate of the per-tick channels and the 3D scene sent to clients [Hz].
+    pub rate_hz: f64,
+    /// Clients at once.
+    pub max_clients: usize,
+    /// How far a client may fall behind before it is dropped [KiB].
+    pub client_buffer_kb: usize,
+}
+
+impl Default for LiveConfig {
+    fn default() -> Self {
+        Self {
+            enabled: false,
+            listen: "127.0.0.1:8765".into(),
+            rate_hz: 50.0,
+            max_clients: 4,
+            client_buffer_kb: 1024,
         }
     }
 }
@@ -722,6 +780,55 @@ impl Config {
                 "telemetry.ring_capacity",
                 self.telemetry.ring_capacity,
                 "16 to 4194304",
+            );
+        }
+        let t = &self.telemetry;
+        if !(64..=1 << 22).contains(&t.can_ring_capacity) {
+            c.fail(
+                "telemetry.can_ring_capacity",
+                t.can_ring_capacity,
+                "64 to 4194304",
+            );
+        }
+        if t.mcap.as_ref().is_some_and(|p| p.as_os_str().is_empty()) {
+            c.fail("telemetry.mcap", "\"\"", "a file path");
+        }
+        if t.mcap_rotate_mb > 1 << 20 {
+            c.fail(
+                "telemetry.mcap_rotate_mb",
+                t.mcap_rotate_mb,
+                "0 (never) to 1048576",
+            );
+        }
+        if t.mcap_budget_mb == 0 || t.mcap_budget_mb < t.mcap_rotate_mb * 2 {
+            c.fail(
+                "telemetry.mcap_budget_mb",
+                t.mcap_budget_mb,
+                "at least 1 and at least twice mcap_rotate_mb",
+            );
+        }
+        if !(t.scene_hz.is_finite() && t.scene_hz > 0.0 && t.scene_hz <= 1000.0) {
+            c.fail("telemetry.scene_hz", t.scene_hz, "> 0 and <= 1000");
+        }
+        let l = &t.live;
+        if l.listen.parse::<std::net::SocketAddr>().is_err() {
+            c.fail(
+                "telemetry.live.listen",
+                format!("{:?}", l.listen),
+                "IP:PORT, e.g. 127.0.0.1:8765",
+            );
+        }
+        if !(l.rate_hz.is_finite() && l.rate_hz > 0.0 && l.rate_hz <= 1000.0) {
+            c.fail("telemetry.live.rate_hz", l.rate_hz, "> 0 and <= 1000");
+        }
+        if !(1..=64).contains(&l.max_clients) {
+            c.fail("telemetry.live.max_clients", l.max_clients, "1 to 64");
+        }
+        if !(128..=1 << 20).contains(&l.client_buffer_kb) {
+            c.fail(
+                "telemetry.live.client_buffer_kb",
+                l.client_buffer_kb,
+                "128 to 1048576",
             );
         }
         if let Err(e) = self.rt.validate() {

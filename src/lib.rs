@@ -11,6 +11,7 @@
 //! - [`can`]: frame codec (from `docs/can/proxgrip.dbc`) and transports.
 //! - [`rt`]: SCHED_FIFO loop, deadlines, latency statistics.
 //! - [`daemon`]: the sans-IO daemon core, safety supervisor and control API.
+//! - [`telemetry`]: MCAP recordings and the Foxglove WebSocket live view.
 #![warn(missing_docs)]
 // Loops over the finger index j mirror the paper's subscripts.
 #![allow(clippy::needless_range_loop)]
@@ -22,3 +23,4 @@ pub mod daemon;
 pub mod plant;
 pub mod rt;
 pub mod sim;
+pub mod telemetry;

@@ -1,7 +1,9 @@
 //! The daemon's real-time loop body allocates nothing: thousands of ticks of
 //! [`RtTask::tick`] — receive, decode, command, control, supervise, encode,
-//! send, telemetry and snapshot rings — through a full grasp, under a
-//! counting global allocator. The simulated gripper runs on the same thread
+//! send, telemetry, raw-CAN-frame and snapshot rings — through a full grasp,
+//! under a counting global allocator. The CAN frame ring is drained in the
+//! first half and left full in the second, so both its push and its
+//! counted-drop path run under the counter. The simulated gripper runs on the same thread
 //! between ticks, outside the counted region.
 
 use proxgrip::can::codec::DaemonState;
@@ -26,6 +28,7 @@ fn grasp_ticks_allocate_nothing() {
     let mut sim = SimGripper::new(&cfg);
     let mut counted = AllocStats::default();
     let mut states = Vec::with_capacity(8);
+    let mut can = (0, 0);
     let mut tick = |task: &mut proxgrip::daemon::runtime::RtTask<_>, k: u64, measure: bool| {
         let now = 1_000_000_000 + k * 1_000_000;
         while let Ok(Some(f)) = g.try_recv() {
@@ -66,6 +69,10 @@ fn grasp_ticks_allocate_nothing() {
         }
         if k % 100 == 0 {
             ends.drain();
+            if k < 3000 {
+                let (tx, rx) = ends.drain_can();
+                can = (can.0 + tx, can.1 + rx);
+            }
         }
     }
     assert_eq!(
@@ -78,6 +85,9 @@ fn grasp_ticks_allocate_nothing() {
         "the measured ticks cover the whole grasp"
     );
     assert!(task.core().fault().is_none());
+    // Frames went through the CAN ring both ways, then it filled: drops counted.
+    assert!(can.0 > 2 * 2800 && can.1 > 4 * 2800, "CAN ring: {can:?}");
+    assert!(ends.can_dropped() > 0, "the full CAN ring was never hit");
     assert_eq!(
         counted.allocs, 0,
         "{} bytes allocated in the loop",

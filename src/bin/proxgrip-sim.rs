@@ -4,6 +4,10 @@
 //! - `run`: the gripper hardware on a SocketCAN bus (vcan0) in real time, with
 //!   fault injection; see `docs/hil.md`.
 
+#[macro_use]
+#[path = "common/mod.rs"]
+mod common;
+
 use clap::{Args, Parser, Subcommand};
 use proxgrip::config::Config;
 use proxgrip::sim::node::SimFaults;
@@ -67,7 +71,7 @@ fn ctl(socket: &std::path::Path, request: Option<&str>) -> ExitCode {
         eprintln!("proxgrip-sim ctl: {e}");
         return ExitCode::from(3);
     }
-    print!("{line}");
+    out!("{line}");
     let ok = serde_json::from_str::<serde_json::Value>(&line)
         .is_ok_and(|v| v["ok"] == serde_json::Value::Bool(true));
     ExitCode::from(if ok { 0 } else { 1 })
@@ -206,10 +210,7 @@ impl FaultFlags {
 }
 
 fn run(a: Run) -> ExitCode {
-    tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::new(&a.log))
-        .with_writer(std::io::stderr)
-        .init();
+    common::init_logging(&a.log);
     let usage = |e: &dyn std::fmt::Display| {
         eprintln!("proxgrip-sim run: {e}");
         ExitCode::from(vcan::EXIT_USAGE)
@@ -252,7 +253,7 @@ fn run(a: Run) -> ExitCode {
     match vcan::run(&cfg, &opts, &stop) {
         Ok(report) => {
             let line = serde_json::json!({ "report": report }).to_string();
-            println!("{line}");
+            outln!("{line}");
             if let Some(p) = &a.report {
                 if let Err(e) = std::fs::write(p, format!("{line}\n")) {
                     eprintln!("proxgrip-sim run: cannot write {}: {e}", p.display());
@@ -336,10 +337,10 @@ fn offline(a: Offline) -> Result<(), Box<dyn std::error::Error>> {
         Some(1) => {
             let runs = cases::case1(&cfg, a.quiet)?;
             output::write_case1(&a.out, &runs, a.every)?;
-            println!("d_pd  k_i_final  force_n  sinkage_mm  trigger_s");
+            outln!("d_pd  k_i_final  force_n  sinkage_mm  trigger_s");
             for r in &runs {
                 let s = &r.summary;
-                println!(
+                outln!(
                     "{:4}  {:9.3}  {:7.4}  {:10.3}  {}",
                     s.d_pd,
                     s.k_i_final,
@@ -352,14 +353,14 @@ fn offline(a: Offline) -> Result<(), Box<dyn std::error::Error>> {
         Some(_) => {
             let runs = cases::case2(&cfg, a.quiet)?;
             output::write_case2(&a.out, &runs)?;
-            println!("{} runs", runs.len());
+            outln!("{} runs", runs.len());
         }
         None => {
             let mut rows = Vec::new();
             let s = run_grasp(&cfg, Some(&mut rows))?;
             output::write_summary(&a.out.join("summary.csv"), &s)?;
             output::write_timeseries(&a.out.join("timeseries.csv"), &rows, 1)?;
-            println!(
+            outln!(
                 "K = {} N/m, D_pd = {} N·s: K_i {:.3} -> {:.3} N/m, force {:.4} N, sinkage {:.3} mm, f_pd active at {}",
                 s.stiffness,
                 s.d_pd,

@@ -4,6 +4,10 @@
 //! Exit codes: 0 ok; 1 the daemon refused (or a waited-for grasp did not
 //! reach holding); 2 usage or configuration error; 3 cannot talk to the daemon.
 
+#[macro_use]
+#[path = "common/mod.rs"]
+mod common;
+
 use proxgrip::can::candump;
 use std::io::{self, BufRead, BufReader, IsTerminal, Write};
 use std::path::{Path, PathBuf};
@@ -97,6 +101,10 @@ enum Cmd {
     Decode {
         /// Log file.
         file: Option<PathBuf>,
+        /// Write the frames and their decoded signals as MCAP (for Foxglove)
+        /// instead of printing them.
+        #[arg(long, value_name = "OUT")]
+        mcap: Option<PathBuf>,
     },
 }
 
@@ -180,20 +188,20 @@ fn connect(cli: &Cli) -> Result<ApiClient, Failure> {
 fn run(cli: &Cli) -> Result<(), Failure> {
     let simple = |req: Request| -> Result<(), Failure> {
         connect(cli)?.request(&req)?;
-        println!("ok: {} accepted", req.name());
+        outln!("ok: {} accepted", req.name());
         Ok(())
     };
     match &cli.cmd {
         Cmd::CheckConfig { file } => {
             load_config(file)?;
-            println!("OK: {}", file.display());
+            outln!("OK: {}", file.display());
             Ok(())
         }
-        Cmd::Decode { file } => decode(cli, file.as_deref()),
+        Cmd::Decode { file, mcap } => decode(cli, file.as_deref(), mcap.as_deref()),
         Cmd::Status { json } => {
             let v = connect(cli)?.request(&Request::Status {})?;
             if *json {
-                println!("{v}");
+                outln!("{v}");
             } else {
                 print_status(&v);
             }
@@ -202,7 +210,7 @@ fn run(cli: &Cli) -> Result<(), Failure> {
         Cmd::Stats { json } => {
             let v = connect(cli)?.request(&Request::Stats {})?;
             if *json {
-                println!("{v}");
+                outln!("{v}");
             } else {
                 print_tree(&v, 0);
             }
@@ -235,7 +243,7 @@ fn run(cli: &Cli) -> Result<(), Failure> {
     }
 }
 
-fn decode(cli: &Cli, file: Option<&Path>) -> Result<(), Failure> {
+fn decode(cli: &Cli, file: Option<&Path>, mcap: Option<&Path>) -> Result<(), Failure> {
     let can = match &cli.config {
         Some(c) => load_config(c)?.can,
         None => CanConfig::default(),
@@ -248,9 +256,21 @@ fn decode(cli: &Cli, file: Option<&Path>) -> Result<(), Failure> {
         }
         None => Box::new(io::stdin().lock()),
     };
+    if let Some(path) = mcap {
+        let (bad, frames) = proxgrip::telemetry::candump_to_mcap(reader, path, &can)
+            .map_err(|e| Failure::Usage(format!("decode: {e}")))?;
+        outln!(
+            "wrote {}: {frames} frames, {bad} lines not parsed",
+            path.display()
+        );
+        return Ok(());
+    }
     let out = io::stdout().lock();
-    candump::decode_log(reader, out, &can).map_err(|e| Failure::Usage(format!("decode: {e}")))?;
-    Ok(())
+    match candump::decode_log(reader, out, &can) {
+        Ok(_) => Ok(()),
+        Err(e) if e.kind() == io::ErrorKind::BrokenPipe => common::stdout_failed(&e),
+        Err(e) => Err(Failure::Usage(format!("decode: {e}"))),
+    }
 }
 
 fn num(v: &Value, key: &str) -> f64 {
@@ -297,7 +317,7 @@ fn grasp_text(g: &Value) -> String {
 
 fn print_status(v: &Value) {
     let c = &v["counters"];
-    println!(
+    outln!(
         "state      {} ({}, bus {}, t {:.3} s)",
         v["state"].as_str().unwrap_or("?"),
         if v["ready"] == true {
@@ -308,18 +328,18 @@ fn print_status(v: &Value) {
         v["bus"].as_str().unwrap_or("?"),
         num(v, "t_ns") * 1e-9
     );
-    println!("fault      {}", fault_text(&v["fault"]));
-    println!(
+    outln!("fault      {}", fault_text(&v["fault"]));
+    outln!(
         "gains      F_d {:.3} N, D_pd {:.1} N·s",
         num(&v["gains"], "f_d"),
         num(&v["gains"], "d_pd")
     );
-    println!("x [mm]     {}", pair(v, "x", 1e3, 3));
-    println!("v [mm/s]   {}", pair(v, "v", 1e3, 3));
-    println!("l [mm]     {}", pair(v, "l", 1e3, 3));
-    println!("xi         {}", pair(v, "xi", 1.0, 6));
-    println!("u [N]      {}", pair(v, "u", 1.0, 3));
-    println!(
+    outln!("x [mm]     {}", pair(v, "x", 1e3, 3));
+    outln!("v [mm/s]   {}", pair(v, "v", 1e3, 3));
+    outln!("l [mm]     {}", pair(v, "l", 1e3, 3));
+    outln!("xi         {}", pair(v, "xi", 1.0, 6));
+    outln!("u [N]      {}", pair(v, "u", 1.0, 3));
+    outln!(
         "control    K_i {:.1} N/m, D_i {:.2} N·s/m, f_pd {:.3} N, gate {}",
         num(v, "k_i"),
         num(v, "d_i"),
@@ -327,18 +347,20 @@ fn print_status(v: &Value) {
         if v["gate"] == true { "on" } else { "off" }
     );
     match &v["grasp"] {
-        Value::Null => println!("grasp      none"),
-        g => println!("grasp      {}", grasp_text(g)),
+        Value::Null => outln!("grasp      none"),
+        g => outln!("grasp      {}", grasp_text(g)),
     }
     let d = &c["decode"];
-    println!(
+    outln!(
         "counters   ticks {}, rx {}, decoded {}, bad {}, lost {}, foreign master {}, clamped {}, resyncs {}",
         c["ticks"], c["rx_frames"], d["ok"], c["bad_frames"], c["lost_frames"],
         c["foreign_master"], c["force_clamped"], c["clock_resyncs"]
     );
-    println!(
+    outln!(
         "commands   ok {}, rejected {}, grasps {}",
-        c["commands_ok"], c["commands_rejected"], c["grasps"]
+        c["commands_ok"],
+        c["commands_rejected"],
+        c["grasps"]
     );
     let faults: Vec<String> = c["faults"]
         .as_object()
@@ -347,7 +369,7 @@ fn print_status(v: &Value) {
         .filter(|(_, n)| n.as_u64().unwrap_or(0) > 0)
         .map(|(k, n)| format!("{k} {n}"))
         .collect();
-    println!(
+    outln!(
         "faults     {}",
         if faults.is_empty() {
             "none".into()
@@ -365,24 +387,24 @@ fn print_tree(v: &Value, depth: usize) {
             for (k, x) in m {
                 match x {
                     Value::Object(_) => {
-                        println!("{pad}{k}:");
+                        outln!("{pad}{k}:");
                         print_tree(x, depth + 1);
                     }
                     Value::Array(a) if a.iter().any(|e| e.is_object() || e.is_array()) => {
-                        println!("{pad}{k}:");
+                        outln!("{pad}{k}:");
                         print_tree(x, depth + 1);
                     }
-                    _ => println!("{pad}{k}: {}", scalar(x)),
+                    _ => outln!("{pad}{k}: {}", scalar(x)),
                 }
             }
         }
         Value::Array(a) if a.iter().any(|e| e.is_object() || e.is_array()) => {
             for (i, x) in a.iter().enumerate() {
-                println!("{pad}[{i}]");
+                outln!("{pad}[{i}]");
                 print_tree(x, depth + 1);
             }
         }
-        x => println!("{pad}{}", scalar(x)),
+        x => outln!("{pad}{}", scalar(x)),
     }
 }
 
@@ -407,7 +429,7 @@ fn grasp_wait(c: &mut ApiClient, req: Request, timeout_s: f64) -> Result<(), Fai
         let started = v["counters"]["grasps"].as_u64().unwrap_or(0) > before;
         match state {
             "holding" if started => {
-                println!("holding: {}", grasp_text(&v["grasp"]));
+                outln!("holding: {}", grasp_text(&v["grasp"]));
                 return Ok(());
             }
             "fault" => {
@@ -447,12 +469,14 @@ fn watch(c: &mut ApiClient, hz: f64, count: Option<u64>) -> Result<(), Failure> 
             num(&v, "k_i"),
             v["fault"]["code"].as_str().unwrap_or("none"),
         );
-        let _ = if tty {
+        let w = if tty {
             write!(out, "\r\x1b[2K{line}")
         } else {
             writeln!(out, "{line}")
         };
-        let _ = out.flush();
+        if let Err(e) = w.and_then(|_| out.flush()) {
+            common::stdout_failed(&e);
+        }
         n += 1;
         next += period;
         std::thread::sleep(next.saturating_duration_since(Instant::now()));

@@ -1,6 +1,10 @@
 //! `proxgripd`: the gripper daemon. A thin front end over
 //! [`proxgrip::daemon::runtime`]; see `docs/operations.md`.
 
+#[macro_use]
+#[path = "common/mod.rs"]
+mod common;
+
 use clap::Parser;
 use proxgrip::can::codec::DaemonState;
 use proxgrip::can::{ringbus, SocketCanTransport};
@@ -31,14 +35,21 @@ struct Cli {
     #[arg(long, requires = "sim")]
     grasp: bool,
     /// With --grasp: how long to run the grasp [s].
-    #[arg(long, default_value_t = 10.0)]
+    #[arg(long, default_value_t = 10.0, allow_negative_numbers = true, value_parser = positive)]
     hold: f64,
-    /// With --grasp: output directory for telemetry.csv and grasp.png/svg.
+    /// With --grasp: output directory for telemetry.csv, grasp.mcap and grasp.png/svg.
     #[arg(long, default_value = "out/sim-grasp")]
     out: PathBuf,
     /// Telemetry CSV of every tick (overrides `telemetry.csv`).
     #[arg(long)]
     telemetry: Option<PathBuf>,
+    /// MCAP recording (overrides `telemetry.mcap`; with --grasp: instead of OUT/grasp.mcap).
+    #[arg(long, value_name = "PATH")]
+    mcap: Option<PathBuf>,
+    /// Serve the Foxglove WebSocket live view on ADDR (e.g. 127.0.0.1:8765;
+    /// enables `[telemetry.live]` and overrides its `listen`).
+    #[arg(long, value_name = "ADDR")]
+    live: Option<String>,
     /// Validate a configuration file and exit (0 valid, 2 invalid).
     #[arg(long, value_name = "FILE")]
     check_config: Option<PathBuf>,
@@ -51,6 +62,13 @@ struct Cli {
     /// Log filter (tracing EnvFilter syntax), e.g. `info` or `proxgrip=debug`.
     #[arg(long, default_value = "info")]
     log: String,
+}
+
+fn positive(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if v.is_finite() && v > 0.0 => Ok(v),
+        _ => Err(format!("`{s}` is not a positive number")),
+    }
 }
 
 fn load(cli: &Cli) -> Result<Config, String> {
@@ -76,6 +94,10 @@ fn load(cli: &Cli) -> Result<Config, String> {
     if let Some(p) = &cli.api_socket {
         cfg.api.socket = p.clone();
     }
+    if let Some(a) = &cli.live {
+        cfg.telemetry.live.enabled = true;
+        cfg.telemetry.live.listen = a.clone();
+    }
     cfg.validate().map_err(|e| e.to_string())?;
     Ok(cfg)
 }
@@ -99,6 +121,12 @@ fn pct(a: f64, b: f64) -> f64 {
     100.0 * (a - b) / b
 }
 
+fn mcap_path(cli: &Cli) -> PathBuf {
+    cli.mcap
+        .clone()
+        .unwrap_or_else(|| cli.out.join("grasp.mcap"))
+}
+
 /// `--sim --grasp`: one grasp against the in-process simulated gripper.
 fn sim_grasp(cli: &Cli, cfg: &Config) -> Result<bool, Box<dyn std::error::Error>> {
     std::fs::create_dir_all(&cli.out)?;
@@ -110,6 +138,7 @@ fn sim_grasp(cli: &Cli, cfg: &Config) -> Result<bool, Box<dyn std::error::Error>
         telemetry_csv: Some(cli.out.join("telemetry.csv")),
         capture: true,
         notify: false,
+        mcap: Some(mcap_path(cli)),
     };
     let daemon = Daemon::start(cfg, daemon_end, opts)?;
     if !daemon.wait_ready(Duration::from_secs(2)) {
@@ -145,50 +174,52 @@ fn sim_grasp(cli: &Cli, cfg: &Config) -> Result<bool, Box<dyn std::error::Error>
     let lat = down.loop_stats.latency.summary();
     let comp = down.loop_stats.compute.summary();
 
-    println!(
+    outln!(
         "proxgripd --sim --grasp: K = {} N/m, F_d = {} N, D_pd = {} N·s",
-        cfg.object.stiffness, g.f_d, g.d_pd
+        cfg.object.stiffness,
+        g.f_d,
+        g.d_pd
     );
-    println!(
+    outln!(
         "  state {:?}{}",
         core.state,
         core.fault
             .map_or(String::new(), |f| format!(", fault {}", f.code.name()))
     );
-    println!(
+    outln!(
         "  W measured {:.2} mm, K_i,init {:.2} N/m",
         g.width * 1e3,
         g.k_i_init
     );
-    println!(
+    outln!(
         "  contact (f_pd active) at {} s, holding at {} s",
         secs(g.contact_ns).map_or("-".into(), |t| format!("{t:.3}")),
         secs(g.holding_ns).map_or("-".into(), |t| format!("{t:.3}"))
     );
-    println!("                 in-loop    offline   diff");
-    println!(
+    outln!("                 in-loop    offline   diff");
+    outln!(
         "  K_i [N/m]   {:10.3} {:10.3} {:+6.2} %",
         g.k_i,
         off.k_i_final,
         pct(g.k_i, off.k_i_final)
     );
-    println!(
+    outln!(
         "  force [N]   {:10.4} {:10.4} {:+6.2} %",
         truth.0,
         off.force_n,
         pct(truth.0, off.force_n)
     );
-    println!(
+    outln!(
         "  sinkage [mm]{:10.3} {:10.3} {:+6.2} %",
         truth.1 * 1e3,
         off.sinkage_m * 1e3,
         pct(truth.1, off.sinkage_m)
     );
-    println!(
+    outln!(
         "  (force and sinkage from the simulated plant; the daemon estimates force {:.4} N)",
         g.force
     );
-    println!(
+    outln!(
         "  loop: {} ticks, {} overruns; wake-up latency p50 {:.1} µs p99 {:.1} µs max {:.1} µs; tick compute p50 {:.2} µs p99 {:.2} µs",
         down.loop_stats.ticks,
         down.loop_stats.overruns,
@@ -199,7 +230,7 @@ fn sim_grasp(cli: &Cli, cfg: &Config) -> Result<bool, Box<dyn std::error::Error>
         comp.p99 as f64 / 1e3
     );
     let c = core.counters;
-    println!(
+    outln!(
         "  frames: {} received, {} bad, {} lost; telemetry {} written, {} dropped",
         c.rx_frames,
         c.bad_frames,
@@ -208,9 +239,18 @@ fn sim_grasp(cli: &Cli, cfg: &Config) -> Result<bool, Box<dyn std::error::Error>
         ctl.telemetry_dropped()
     );
     plot(cli, &down.housekeeping.captured, g.start_ns)?;
-    println!(
-        "  wrote {}/telemetry.csv, grasp.png, grasp.svg",
-        cli.out.display()
+    if let Some(m) = down.housekeeping.telemetry.and_then(|t| t.mcap) {
+        outln!(
+            "  MCAP: {} messages, {} dropped, {} write errors",
+            m.messages,
+            m.dropped,
+            m.write_errors
+        );
+    }
+    outln!(
+        "  wrote {}/telemetry.csv, grasp.png, grasp.svg, {}",
+        cli.out.display(),
+        mcap_path(cli).display()
     );
     Ok(holding.is_some_and(|s| s.core.state == DaemonState::Holding) && core.fault.is_none())
 }
@@ -271,6 +311,7 @@ fn serve(cli: &Cli, cfg: &Config) -> Result<(), Box<dyn std::error::Error>> {
         telemetry_csv: cli.telemetry.clone(),
         capture: false,
         notify: true,
+        mcap: cli.mcap.clone(),
     };
     let mut sim = None;
     let daemon = if cli.sim {
@@ -324,14 +365,11 @@ fn serve(cli: &Cli, cfg: &Config) -> Result<(), Box<dyn std::error::Error>> {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::new(&cli.log))
-        .with_writer(std::io::stderr)
-        .init();
+    common::init_logging(&cli.log);
     if let Some(p) = &cli.check_config {
         return match Config::from_file(p) {
             Ok(_) => {
-                println!("OK: {}", p.display());
+                outln!("OK: {}", p.display());
                 ExitCode::SUCCESS
             }
             Err(e) => {

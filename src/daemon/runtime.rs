@@ -7,7 +7,8 @@
 //!   sends its frames. It talks to the rest only through lock-free SPSC rings
 //!   (`rtrb`): commands in, replies / telemetry records / snapshots out. It
 //!   never allocates, locks, blocks or logs (`tests/daemon_no_alloc.rs`).
-//! - `proxgrip-hk` (normal priority): drains telemetry into the CSV file, keeps
+//! - `proxgrip-hk` (normal priority): drains telemetry into the CSV file and
+//!   the MCAP recording / live view ([`crate::telemetry`]), keeps
 //!   the latest snapshot for the API, logs state and fault changes through
 //!   `tracing`, and speaks `sd_notify` (READY, STATUS, WATCHDOG only while the
 //!   loop advances).
@@ -18,6 +19,7 @@ use crate::can::{CanTransport, TransportStats};
 use crate::config::Config;
 use crate::rt::stats::StatsCell;
 use crate::rt::{self, LoopControl, LoopHandle, LoopStats, RtError};
+use crate::telemetry::{CanLog, LiveCounters, Telemetry, TelemetryError, TelemetryReport};
 use rtrb::{Consumer, Producer, RingBuffer};
 use std::fs::File;
 use std::io::{BufWriter, Write};
@@ -58,6 +60,9 @@ pub enum RuntimeError {
     /// A thread could not be spawned.
     #[error("cannot spawn thread: {0}")]
     Spawn(std::io::Error),
+    /// The MCAP recording or the live view could not start.
+    #[error("telemetry: {0}")]
+    Sink(#[from] TelemetryError),
 }
 
 /// Why a submitted command got no verdict.
@@ -107,6 +112,9 @@ pub struct RtTask<T: CanTransport> {
     telem_tx: Producer<Record>,
     snap_tx: Producer<LiveSnapshot>,
     telem_dropped: Arc<AtomicU64>,
+    /// Raw CAN frames for the MCAP recording / live view (`None`: not wanted).
+    can_tx: Option<Producer<CanLog>>,
+    can_dropped: Arc<AtomicU64>,
     stop: Arc<AtomicBool>,
     rx_errors: u64,
 }
@@ -121,7 +129,10 @@ impl<T: CanTransport> RtTask<T> {
         };
         for _ in 0..budget {
             match self.transport.try_recv() {
-                Ok(Some(f)) => self.core.handle_frame(now_ns, &f),
+                Ok(Some(f)) => {
+                    self.core.handle_frame(now_ns, &f);
+                    self.log_can(f, false, now_ns);
+                }
                 Ok(None) => break,
                 Err(_) => {
                     self.rx_errors += 1;
@@ -140,7 +151,9 @@ impl<T: CanTransport> RtTask<T> {
         let (frames, rec) = self.core.tick(now_ns);
         for f in frames.iter() {
             // Backpressure and bus-off are counted by the transport; never retry here.
-            let _ = self.transport.try_send(f);
+            if self.transport.try_send(f).is_ok() {
+                self.log_can(*f, true, now_ns);
+            }
         }
         if self.telem_tx.push(rec).is_err() {
             self.telem_dropped.fetch_add(1, Ordering::Relaxed);
@@ -156,6 +169,16 @@ impl<T: CanTransport> RtTask<T> {
             LoopControl::Stop
         } else {
             LoopControl::Continue
+        }
+    }
+
+    /// Hands a frame to the telemetry ring: push or count the drop, never wait.
+    #[inline]
+    fn log_can(&mut self, frame: crate::can::Frame, tx: bool, tick_ns: u64) {
+        if let Some(ring) = &mut self.can_tx {
+            if ring.push(CanLog { frame, tx, tick_ns }).is_err() {
+                self.can_dropped.fetch_add(1, Ordering::Relaxed);
+            }
         }
     }
 
@@ -176,19 +199,31 @@ struct Outer {
     reply_rx: Consumer<Reply>,
     telem_rx: Consumer<Record>,
     snap_rx: Consumer<LiveSnapshot>,
+    can_rx: Option<Consumer<CanLog>>,
+    can_dropped: Arc<AtomicU64>,
 }
 
-/// Builds an [`RtTask`] and the other ends of its rings.
+/// Builds an [`RtTask`] and the other ends of its rings (a CAN frame ring
+/// of `can_ring` frames unless 0).
 fn task<T: CanTransport>(
     cfg: &Config,
     transport: T,
     stop: Arc<AtomicBool>,
+    can_ring: usize,
 ) -> (RtTask<T>, Outer, Arc<AtomicU64>) {
     let (cmd_tx, cmd_rx) = RingBuffer::new(COMMAND_RING);
     let (reply_tx, reply_rx) = RingBuffer::new(COMMAND_RING);
     let (telem_tx, telem_rx) = RingBuffer::new(cfg.telemetry.ring_capacity);
     let (snap_tx, snap_rx) = RingBuffer::new(SNAPSHOT_RING);
     let dropped = Arc::new(AtomicU64::new(0));
+    let (can_tx, can_rx) = match can_ring {
+        0 => (None, None),
+        n => {
+            let (t, r) = RingBuffer::new(n);
+            (Some(t), Some(r))
+        }
+    };
+    let can_dropped = Arc::new(AtomicU64::new(0));
     (
         RtTask {
             core: Core::new(cfg),
@@ -198,6 +233,8 @@ fn task<T: CanTransport>(
             telem_tx,
             snap_tx,
             telem_dropped: dropped.clone(),
+            can_tx,
+            can_dropped: can_dropped.clone(),
             stop,
             rx_errors: 0,
         },
@@ -206,6 +243,8 @@ fn task<T: CanTransport>(
             reply_rx,
             telem_rx,
             snap_rx,
+            can_rx,
+            can_dropped,
         },
         dropped,
     )
@@ -214,7 +253,9 @@ fn task<T: CanTransport>(
 /// A task with in-test ends of its rings: `(task, commands, telemetry)`.
 /// For tests that drive [`RtTask::tick`] themselves.
 pub fn test_task<T: CanTransport>(cfg: &Config, transport: T) -> (RtTask<T>, TestEnds) {
-    let (t, o, _) = task(cfg, transport, Arc::new(AtomicBool::new(false)));
+    // With the CAN frame ring, so tests cover the loop's busiest configuration.
+    let ring = cfg.telemetry.can_ring_capacity;
+    let (t, o, _) = task(cfg, transport, Arc::new(AtomicBool::new(false)), ring);
     (
         t,
         TestEnds {
@@ -222,6 +263,8 @@ pub fn test_task<T: CanTransport>(cfg: &Config, transport: T) -> (RtTask<T>, Tes
             telem_rx: o.telem_rx,
             snap_rx: o.snap_rx,
             reply_rx: o.reply_rx,
+            can_rx: o.can_rx,
+            can_dropped: o.can_dropped,
         },
     )
 }
@@ -232,6 +275,8 @@ pub struct TestEnds {
     reply_rx: Consumer<Reply>,
     telem_rx: Consumer<Record>,
     snap_rx: Consumer<LiveSnapshot>,
+    can_rx: Option<Consumer<CanLog>>,
+    can_dropped: Arc<AtomicU64>,
 }
 
 impl TestEnds {
@@ -250,6 +295,24 @@ impl TestEnds {
         while self.reply_rx.pop().is_ok() {}
         n
     }
+
+    /// Drains the CAN frame ring: `(tx, rx)` frames drained.
+    pub fn drain_can(&mut self) -> (usize, usize) {
+        let mut n = (0, 0);
+        while let Some(Ok(f)) = self.can_rx.as_mut().map(|r| r.pop()) {
+            if f.tx {
+                n.0 += 1;
+            } else {
+                n.1 += 1;
+            }
+        }
+        n
+    }
+
+    /// CAN frames the loop could not hand out (ring full).
+    pub fn can_dropped(&self) -> u64 {
+        self.can_dropped.load(Ordering::Relaxed)
+    }
 }
 
 /// How API threads reach the loop.
@@ -260,6 +323,8 @@ pub struct ControlHandle {
     applied: rt::RtApplied,
     stats: Arc<StatsCell>,
     telem_dropped: Arc<AtomicU64>,
+    can_dropped: Arc<AtomicU64>,
+    live: Option<Arc<LiveCounters>>,
     stopping: Arc<AtomicBool>,
     started: Instant,
 }
@@ -340,6 +405,13 @@ impl ControlHandle {
                 "rx_overflow": t.rx_overflow, "rx_errors": live.map_or(0, |l| l.rx_errors),
             },
             "telemetry_dropped": self.telemetry_dropped(),
+            "can_frames_dropped": self.can_dropped.load(Ordering::Relaxed),
+            "live": self.live.as_ref().map(|l| {
+                let n = |a: &AtomicU64| a.load(Ordering::Relaxed);
+                serde_json::json!({"clients": n(&l.clients), "connected": n(&l.connected),
+                    "slow_dropped": n(&l.slow_dropped), "refused": n(&l.refused),
+                    "sent": n(&l.sent), "queue_full": n(&l.queue_full)})
+            }),
         })
     }
 }
@@ -373,6 +445,8 @@ pub struct StartOptions {
     pub capture: bool,
     /// Speak sd_notify (READY, STATUS, WATCHDOG) when `NOTIFY_SOCKET` is set.
     pub notify: bool,
+    /// Record MCAP here; overrides `telemetry.mcap`.
+    pub mcap: Option<PathBuf>,
 }
 
 /// Header of the telemetry CSV.
@@ -396,12 +470,16 @@ pub struct HousekeepingReport {
     pub written: u64,
     /// Records kept in memory (with `capture`).
     pub captured: Vec<Record>,
+    /// The MCAP recording / live view, if any.
+    pub telemetry: Option<TelemetryReport>,
 }
 
 struct Housekeeping {
     telem_rx: Consumer<Record>,
     snap_rx: Consumer<LiveSnapshot>,
     csv: Option<BufWriter<File>>,
+    can_rx: Option<Consumer<CanLog>>,
+    sink: Option<Telemetry>,
     capture: bool,
     notify: bool,
     heartbeat: rt::runner::Heartbeat,
@@ -439,9 +517,20 @@ impl Housekeeping {
                         rep.written += 1;
                     }
                 }
+                if let Some(t) = &mut self.sink {
+                    t.record(&r);
+                }
                 if self.capture {
                     rep.captured.push(r);
                 }
+            }
+            while let Some(Ok(f)) = self.can_rx.as_mut().map(|c| c.pop()) {
+                if let Some(t) = &mut self.sink {
+                    t.can(&f);
+                }
+            }
+            if let Some(t) = &mut self.sink {
+                t.maintain();
             }
             let mut newest = None;
             while let Ok(s) = self.snap_rx.pop() {
@@ -482,6 +571,7 @@ impl Housekeeping {
         if let Some(w) = &mut self.csv {
             let _ = w.flush();
         }
+        rep.telemetry = self.sink.take().map(Telemetry::finish);
         rep
     }
 }
@@ -561,10 +651,19 @@ impl Daemon {
             }
             None => None,
         };
-        let stop = Arc::new(AtomicBool::new(false));
-        let (mut task, outer, dropped) = task(cfg, transport, stop.clone());
         let mut rtc = cfg.rt;
         rtc.period_ns = (cfg.control.period * 1e9).round() as u64;
+        let period = Duration::from_nanos(rtc.period_ns);
+        let sink = Telemetry::start(&cfg.telemetry, opts.mcap.clone(), period)?;
+        let wants_can = cfg.telemetry.can_frames && sink.is_some();
+        let can_ring = if wants_can {
+            cfg.telemetry.can_ring_capacity
+        } else {
+            0
+        };
+        let live = sink.as_ref().and_then(|s| s.live()).map(|l| l.1);
+        let stop = Arc::new(AtomicBool::new(false));
+        let (mut task, outer, dropped) = task(cfg, transport, stop.clone(), can_ring);
         let loop_handle = rt::spawn(&rtc, move |t| task.tick(t.tick, t.wake_ns))?;
         let control = Arc::new(ControlHandle {
             link: Mutex::new((outer.cmd_tx, outer.reply_rx, 0)),
@@ -573,6 +672,8 @@ impl Daemon {
             applied: loop_handle.applied(),
             stats: loop_handle.stats_cell(),
             telem_dropped: dropped,
+            can_dropped: outer.can_dropped.clone(),
+            live,
             stopping: stop.clone(),
             started: Instant::now(),
         });
@@ -580,6 +681,8 @@ impl Daemon {
             telem_rx: outer.telem_rx,
             snap_rx: outer.snap_rx,
             csv,
+            can_rx: outer.can_rx,
+            sink,
             capture: opts.capture,
             notify: opts.notify,
             heartbeat: loop_handle.heartbeat(),
