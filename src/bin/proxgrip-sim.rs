@@ -104,17 +104,17 @@ struct Run {
     #[arg(long)]
     config: Option<PathBuf>,
     /// Drive feedback every N-th period (1 = 1 kHz at the default 1 ms period).
-    #[arg(long, default_value_t = 1)]
+    #[arg(allow_negative_numbers = true, long, default_value_t = 1)]
     feedback_divider: u32,
     /// SCHED_FIFO priority of the simulator's loop (default: `rt.priority` − 5).
-    #[arg(long)]
+    #[arg(allow_negative_numbers = true, long)]
     priority: Option<i32>,
     /// Unix socket for run-time fault injection and reports (JSON lines).
     /// Put it on a tmpfs (/run, /tmp), not on a 9p share.
     #[arg(long)]
     control_socket: Option<PathBuf>,
     /// Stop after this many seconds (default: run until SIGTERM/SIGINT).
-    #[arg(long)]
+    #[arg(allow_negative_numbers = true, long)]
     exit_after: Option<f64>,
     /// Also write the final report (JSON) to this file.
     #[arg(long)]
@@ -130,46 +130,46 @@ struct Run {
 #[derive(Args)]
 struct FaultFlags {
     /// Probability per sensor frame that a loss burst starts.
-    #[arg(long)]
+    #[arg(allow_negative_numbers = true, long)]
     drop_rate: Option<f64>,
     /// Further sensor frames lost after the first of a burst.
-    #[arg(long)]
+    #[arg(allow_negative_numbers = true, long)]
     drop_burst: Option<u32>,
     /// Delay of sensor frames [ms].
-    #[arg(long)]
+    #[arg(allow_negative_numbers = true, long)]
     delay_ms: Option<f64>,
     /// Extra uniform random delay of sensor frames, up to [ms].
-    #[arg(long)]
+    #[arg(allow_negative_numbers = true, long)]
     jitter_ms: Option<f64>,
     /// Sensor J repeats its last value (fresh counter and time).
-    #[arg(long, value_parser = finger)]
+    #[arg(allow_negative_numbers = true, long, value_parser = finger)]
     stuck: Vec<usize>,
     /// Sensor board J sends nothing.
-    #[arg(long, value_parser = finger)]
+    #[arg(allow_negative_numbers = true, long, value_parser = finger)]
     silent_sensor: Vec<usize>,
     /// Drive J sends no feedback.
-    #[arg(long, value_parser = finger)]
+    #[arg(allow_negative_numbers = true, long, value_parser = finger)]
     silent_drive: Vec<usize>,
     /// Sensor J sets its SensorFault flag.
-    #[arg(long, value_parser = finger)]
+    #[arg(allow_negative_numbers = true, long, value_parser = finger)]
     sensor_fault: Vec<usize>,
     /// Drive J reports DriveFault.
-    #[arg(long, value_parser = finger)]
+    #[arg(allow_negative_numbers = true, long, value_parser = finger)]
     drive_fault: Vec<usize>,
     /// Drive J ignores commands (zero torque) but keeps reporting.
-    #[arg(long, value_parser = finger)]
+    #[arg(allow_negative_numbers = true, long, value_parser = finger)]
     motor_unresponsive: Vec<usize>,
     /// Probability per sent frame that its CRC is corrupted.
-    #[arg(long)]
+    #[arg(allow_negative_numbers = true, long)]
     corrupt_rate: Option<f64>,
     /// Garbage frames (our IDs, wrong DLC / random payload) per second (≤ 1000).
-    #[arg(long)]
+    #[arg(allow_negative_numbers = true, long)]
     garbage_per_s: Option<f64>,
     /// High-priority flood frames per second (≤ 20000; stops after 30 s).
-    #[arg(long)]
+    #[arg(allow_negative_numbers = true, long)]
     flood_per_s: Option<f64>,
     /// ID of the flood frames (default 0x001).
-    #[arg(long, value_parser = hex_or_dec)]
+    #[arg(allow_negative_numbers = true, long, value_parser = hex_or_dec)]
     flood_id: Option<u16>,
 }
 
@@ -228,6 +228,11 @@ fn run(a: Run) -> ExitCode {
     if let Err(e) = cfg.validate() {
         return usage(&e);
     }
+    if let Some(p) = a.priority.filter(|p| !(1..=99).contains(p)) {
+        return usage(&format!(
+            "--priority {p}: must be a SCHED_FIFO priority in 1..=99"
+        ));
+    }
     let mut faults = cfg.sim.faults;
     a.faults.apply(&mut faults);
     let exit_after = match a.exit_after {
@@ -272,31 +277,31 @@ fn run(a: Run) -> ExitCode {
 #[derive(Args)]
 struct Offline {
     /// Paper case: 1 (K = 100, D_pd swept) or 2 (K swept, D_pd ∈ {0, 300, 600, 900}).
-    #[arg(long, value_parser = clap::value_parser!(u8).range(1..=2))]
+    #[arg(allow_negative_numbers = true, long, value_parser = clap::value_parser!(u8).range(1..=2))]
     case: Option<u8>,
     /// Configuration file (defaults are the paper's Tables I and II).
     #[arg(long)]
     config: Option<PathBuf>,
     /// Object stiffness K [N/m].
-    #[arg(long)]
+    #[arg(allow_negative_numbers = true, long)]
     stiffness: Option<f64>,
     /// Deformation suppression gain D_pd [N·s].
-    #[arg(long = "d-pd")]
+    #[arg(allow_negative_numbers = true, long = "d-pd")]
     d_pd: Option<f64>,
     /// Object width W [m].
-    #[arg(long)]
+    #[arg(allow_negative_numbers = true, long)]
     width: Option<f64>,
     /// Object centre x_m [m].
-    #[arg(long)]
+    #[arg(allow_negative_numbers = true, long)]
     center: Option<f64>,
     /// Desired grasp force F_d [N].
-    #[arg(long)]
+    #[arg(allow_negative_numbers = true, long)]
     force: Option<f64>,
     /// Duration [s].
-    #[arg(long)]
+    #[arg(allow_negative_numbers = true, long)]
     duration: Option<f64>,
     /// Keep every N-th step in Case 1's time series.
-    #[arg(long, default_value_t = 10)]
+    #[arg(allow_negative_numbers = true, long, default_value_t = 10)]
     every: usize,
     /// No progress bar.
     #[arg(long)]

@@ -31,7 +31,7 @@ struct Cli {
     #[arg(long, global = true, value_name = "FILE")]
     config: Option<PathBuf>,
     /// Reply timeout [s].
-    #[arg(long, global = true, default_value_t = 5.0, value_parser = positive)]
+    #[arg(allow_negative_numbers = true, long, global = true, default_value_t = 5.0, value_parser = positive)]
     timeout: f64,
     #[command(subcommand)]
     cmd: Cmd,
@@ -48,16 +48,16 @@ enum Cmd {
     /// Start a grasp (from idle).
     Grasp {
         /// Desired grasp force F_d [N].
-        #[arg(long)]
+        #[arg(allow_negative_numbers = true, long)]
         f_d: Option<f64>,
         /// Deformation suppression gain D_pd [N·s].
-        #[arg(long)]
+        #[arg(allow_negative_numbers = true, long)]
         d_pd: Option<f64>,
         /// Wait until holding or fault and print the outcome.
         #[arg(long)]
         wait: bool,
         /// Give up waiting after this long [s].
-        #[arg(long, default_value_t = 15.0, value_parser = positive)]
+        #[arg(allow_negative_numbers = true, long, default_value_t = 15.0, value_parser = positive)]
         wait_timeout: f64,
     },
     /// Open the fingers, then idle.
@@ -71,10 +71,10 @@ enum Cmd {
     /// Change the default F_d / D_pd.
     SetGains {
         /// F_d [N].
-        #[arg(long)]
+        #[arg(allow_negative_numbers = true, long)]
         f_d: Option<f64>,
         /// D_pd [N·s].
-        #[arg(long)]
+        #[arg(allow_negative_numbers = true, long)]
         d_pd: Option<f64>,
     },
     /// Loop timing and frame/error counters.
@@ -86,10 +86,10 @@ enum Cmd {
     /// One live status line at a fixed rate.
     Watch {
         /// Rate [Hz].
-        #[arg(long, default_value_t = 10.0, value_parser = positive)]
+        #[arg(allow_negative_numbers = true, long, default_value_t = 10.0, value_parser = positive)]
         hz: f64,
         /// Stop after this many lines.
-        #[arg(long)]
+        #[arg(allow_negative_numbers = true, long)]
         count: Option<u64>,
     },
     /// Validate a configuration file (no daemon needed).
