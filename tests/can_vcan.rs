@@ -1,39 +1,32 @@
 //! SocketCAN transport on a real (virtual) interface.
 //!
 //! Needs a kernel with CAN and an up interface: `PROXGRIP_IFACE` (default
-//! `vcan0`). Where there is none, every test prints `SKIPPED: …` to stderr
-//! (uncaptured, so it shows in `cargo test` output) and returns; with
-//! `PROXGRIP_REQUIRE_VCAN=1` it fails instead. Each test uses its own base
+//! `vcan0`). Plain `cargo test` lists every test as ignored;
+//! `tests/hil/run-suite` runs them where vcan0 exists (`--include-ignored`),
+//! and run without an interface anyway, a test fails. Each test uses its own base
 //! ID so that the tests can share the bus while running in parallel.
 
 use proxgrip::can::codec::{MotorCommand, SensorSample};
 use proxgrip::can::socket::{monotonic_now_ns, SocketCanTransport};
 use proxgrip::can::{CanTransport, Codec, Finger, Frame, Message, MessageKind, TransportError};
-use std::io::Write;
 use std::time::{Duration, Instant};
 
 fn iface() -> String {
     std::env::var("PROXGRIP_IFACE").unwrap_or_else(|_| "vcan0".into())
 }
 
-/// Open one transport per ID list on `iface()`, or report the skip once
-/// (or fail if vcan is required).
+/// Open one transport per ID list on `iface()`, or fail with the reason.
 fn open<const N: usize>(test: &str, ids: [&[u16]; N]) -> Option<[SocketCanTransport; N]> {
     let mut out = Vec::with_capacity(N);
     for list in ids {
         match SocketCanTransport::open(&iface(), list) {
             Ok(t) => out.push(t),
             Err(e) => {
-                if std::env::var("PROXGRIP_REQUIRE_VCAN").as_deref() == Ok("1") {
-                    panic!("{test}: PROXGRIP_REQUIRE_VCAN=1 but {e}");
-                }
-                let line = format!(
-                    "SKIPPED: {test}: not run, no {} (kernel without CAN?): {e}\n",
+                // Ignored by default: whoever runs it asked for a bus.
+                panic!(
+                    "{test}: needs {} (kernel without CAN?): {e}; run it through tests/hil/run",
                     iface()
                 );
-                // Straight to fd 2 in one write: libtest captures print!/eprint!, not this.
-                let _ = std::io::stderr().lock().write_all(line.as_bytes());
-                return None;
             }
         }
     }
@@ -68,6 +61,7 @@ fn sensor() -> Message {
 }
 
 #[test]
+#[ignore = "needs vcan0 (kernel CAN): tests/hil/run-suite runs it, see docs/hil.md"]
 fn vcan_round_trip_with_monotonic_timestamp() {
     let codec = Codec::new(0x200, 2);
     let daemon_ids = [codec.id(MessageKind::SensorSample(Finger::Right))];
@@ -91,6 +85,7 @@ fn vcan_round_trip_with_monotonic_timestamp() {
 }
 
 #[test]
+#[ignore = "needs vcan0 (kernel CAN): tests/hil/run-suite runs it, see docs/hil.md"]
 fn vcan_kernel_filter_drops_foreign_ids() {
     let codec = Codec::new(0x210, 2);
     let wanted = codec.id(MessageKind::MotorCommand(Finger::Left));
@@ -119,6 +114,7 @@ fn vcan_kernel_filter_drops_foreign_ids() {
 }
 
 #[test]
+#[ignore = "needs vcan0 (kernel CAN): tests/hil/run-suite runs it, see docs/hil.md"]
 fn vcan_non_blocking_and_backpressure() {
     let Some([mut quiet, mut tx]) = open("vcan_nonblock", [&[0x7FF], &[]]) else {
         return;

@@ -4,8 +4,8 @@
 //! `proxgripctl` CLI. The real-process, real-bus counterparts of
 //! `tests/daemon_core.rs`.
 //!
-//! Run: `tests/hil/run-suite` (docs/hil.md). Without vcan0 every test prints
-//! `SKIPPED (no vcan0): …`; with `PROXGRIP_REQUIRE_VCAN=1` it fails.
+//! Run: `tests/hil/run-suite` (docs/hil.md). Plain `cargo test` lists every
+//! test as ignored (needs vcan0); run without vcan0 anyway, a test fails.
 //!
 //! The control API: while `proxgripctl` is the stub of this branch (prints
 //! nothing for `--version`), the steps that need it print
@@ -71,6 +71,7 @@ fn pair(env: &Env, cfg_path: &Path, cfg: &Config, extra_ids: &[u16]) -> (Proc, S
 }
 
 #[test]
+#[ignore = "needs vcan0 (kernel CAN): tests/hil/run-suite runs it, see docs/hil.md"]
 fn hil_grasp_matches_offline() {
     let Some(env) = env("hil_grasp_matches_offline") else {
         return;
@@ -125,6 +126,7 @@ fn hil_grasp_matches_offline() {
 }
 
 #[test]
+#[ignore = "needs vcan0 (kernel CAN): tests/hil/run-suite runs it, see docs/hil.md"]
 fn hil_faults_react_and_recover() {
     let Some(env) = env("hil_faults_react_and_recover") else {
         return;
@@ -182,6 +184,7 @@ impl Api for NoApi {
 }
 
 #[test]
+#[ignore = "needs vcan0 (kernel CAN): tests/hil/run-suite runs it, see docs/hil.md"]
 fn hil_kill9_daemon_drives_zero_torque_then_restart() {
     let Some(env) = env("hil_kill9_daemon_drives_zero_torque_then_restart") else {
         return;
@@ -236,6 +239,7 @@ fn hil_kill9_daemon_drives_zero_torque_then_restart() {
 }
 
 #[test]
+#[ignore = "needs vcan0 (kernel CAN): tests/hil/run-suite runs it, see docs/hil.md"]
 fn hil_candump_log_decodes_to_reported_signals() {
     let Some(env) = env("hil_candump_log_decodes_to_reported_signals") else {
         return;
@@ -339,6 +343,7 @@ fn hil_candump_log_decodes_to_reported_signals() {
 }
 
 #[test]
+#[ignore = "needs vcan0 (kernel CAN): tests/hil/run-suite runs it, see docs/hil.md"]
 fn hil_sim_exit_codes() {
     let Some(env) = env("hil_sim_exit_codes") else {
         return;

@@ -6,8 +6,8 @@
 //! the control API is merged into `proxgripd`. `tests/hil.rs` runs the same
 //! scenarios with proxgripd as a process and `proxgripctl`.
 //!
-//! Run: `tests/hil/run-suite` (docs/hil.md). Without vcan0 every test prints
-//! `SKIPPED (no vcan0): …`; with `PROXGRIP_REQUIRE_VCAN=1` it fails.
+//! Run: `tests/hil/run-suite` (docs/hil.md). Plain `cargo test` lists every
+//! test as ignored (needs vcan0); run without vcan0 anyway, a test fails.
 
 #[path = "hil/support.rs"]
 mod support;
@@ -108,6 +108,7 @@ fn pair(env: &Env, cfg_path: &std::path::Path, cfg: &Config) -> (InProc, Sim, Bu
 /// candump log of it decodes to the signals the daemon reported; end-to-end
 /// latency and frame loss of a clean run.
 #[test]
+#[ignore = "needs vcan0 (kernel CAN): tests/hil/run-suite runs it, see docs/hil.md"]
 fn hil_inproc_grasp_candump_latency_clean_run() {
     let Some(env) = env("hil_inproc_grasp_candump_latency_clean_run") else {
         return;
@@ -279,6 +280,7 @@ fn hil_inproc_grasp_candump_latency_clean_run() {
 /// the drives, the daemon stays up, `clear` works and the next grasp
 /// succeeds.
 #[test]
+#[ignore = "needs vcan0 (kernel CAN): tests/hil/run-suite runs it, see docs/hil.md"]
 fn hil_inproc_faults() {
     let Some(env) = env("hil_inproc_faults") else {
         return;

@@ -260,46 +260,77 @@ fn plot(
     recs: &[proxgrip::daemon::Record],
     start_ns: u64,
 ) -> Result<(), output::OutputError> {
+    use output::{Panel, Series};
     use plotters::prelude::*;
-    let t = |r: &proxgrip::daemon::Record| (r.t_ns as f64 - start_ns as f64) * 1e-9;
-    let pts = |f: &dyn Fn(&proxgrip::daemon::Record) -> f64| {
+    type Rec = proxgrip::daemon::Record;
+    let t = |r: &Rec| (r.t_ns as f64 - start_ns as f64) * 1e-9;
+    let pts = |f: &dyn Fn(&Rec) -> f64| {
         recs.iter()
             .filter(|r| r.t_ns >= start_ns)
             .step_by(5)
             .map(|r| (t(r), f(r)))
             .collect::<Vec<_>>()
     };
-    let series = vec![
-        output::Series {
-            label: "K_i / 100 [N/m]".into(),
-            points: pts(&|r| r.c.k_i / 100.0),
-            color: BLUE.to_rgba(),
-            dashed: false,
+    let line = |label: &str, f: &dyn Fn(&Rec) -> f64, color: RGBColor, dashed: bool| Series {
+        label: label.into(),
+        points: pts(f),
+        color: color.to_rgba(),
+        dashed,
+    };
+    let (one, two) = (RGBColor(200, 40, 40), RGBColor(40, 80, 200));
+    let panels = [
+        Panel {
+            y_label: "force command [N]".into(),
+            series: vec![
+                line("u1 (command, finger 1)", &|r| r.u[0], one, false),
+                line("u2 (command, finger 2)", &|r| r.u[1], two, false),
+            ],
+            log_y: false,
         },
-        output::Series {
-            label: "x1 × 10 [m]".into(),
-            points: pts(&|r| r.x[0] * 10.0),
-            color: RED.to_rgba(),
-            dashed: false,
+        Panel {
+            y_label: "K_i [N/m]".into(),
+            series: vec![line(
+                "K_i (eq. 10)",
+                &|r| r.c.k_i,
+                RGBColor(0, 130, 60),
+                false,
+            )],
+            log_y: false,
         },
-        output::Series {
-            label: "x2 × 10 [m]".into(),
-            points: pts(&|r| r.x[1] * 10.0),
-            color: GREEN.to_rgba(),
-            dashed: false,
+        Panel {
+            y_label: "position [mm]".into(),
+            series: vec![
+                line("x1", &|r| r.x[0] * 1e3, one, false),
+                line("x2", &|r| r.x[1] * 1e3, two, false),
+                line(
+                    "x1 - l1 (sensed surface)",
+                    &|r| (r.x[0] - r.l[0]) * 1e3,
+                    one,
+                    true,
+                ),
+                line(
+                    "x2 + l2 (sensed surface)",
+                    &|r| (r.x[1] + r.l[1]) * 1e3,
+                    two,
+                    true,
+                ),
+            ],
+            log_y: false,
         },
-        output::Series {
-            label: "u1 [N]".into(),
-            points: pts(&|r| r.u[0]),
-            color: BLACK.to_rgba(),
-            dashed: true,
+        Panel {
+            y_label: "O-RLI ξ (log)".into(),
+            series: vec![
+                line("ξ1", &|r| r.xi[0], one, false),
+                line("ξ2", &|r| r.xi[1], two, false),
+            ],
+            log_y: true,
         },
     ];
-    output::plot(
+    output::plot_panels(
         &cli.out.join("grasp"),
         "proxgripd --sim: one grasp (real time, in-memory CAN)",
-        ("time since grasp command [s]", "value"),
-        &series,
+        "time since grasp command [s]",
+        &panels,
     )
 }
 

@@ -143,7 +143,12 @@ pub fn write_case1(dir: &Path, runs: &[Case1Run], every: usize) -> Result<(), Ou
         for j in 0..2 {
             fig6.push(Series {
                 label: format!("x{} (D_pd = {})", j + 1, r.summary.d_pd),
-                points: r.rows.iter().step_by(10).map(|w| (w.t, w.x[j])).collect(),
+                points: r
+                    .rows
+                    .iter()
+                    .step_by(10)
+                    .map(|w| (w.t, w.x[j] * 1e3))
+                    .collect(),
                 color: if i == 0 {
                     BLUE.to_rgba()
                 } else {
@@ -157,7 +162,10 @@ pub fn write_case1(dir: &Path, runs: &[Case1Run], every: usize) -> Result<(), Ou
         let t_end = r.rows.last().map_or(10.0, |w| w.t);
         let (xm, w) = (r.summary.center, r.summary.width);
         // Object surfaces before contact: x_m ± W/2.
-        for (label, y) in [("object surface", xm + 0.5 * w), ("", xm - 0.5 * w)] {
+        for (label, y) in [
+            ("object surface", (xm + 0.5 * w) * 1e3),
+            ("", (xm - 0.5 * w) * 1e3),
+        ] {
             fig6.push(Series {
                 label: label.into(),
                 points: vec![(0.0, y), (t_end, y)],
@@ -169,8 +177,25 @@ pub fn write_case1(dir: &Path, runs: &[Case1Run], every: usize) -> Result<(), Ou
     plot(
         &dir.join("fig6_finger_positions"),
         "Fig. 6: fingertip positions, D_pd = 0 and 900",
-        ("time [s]", "x_j [m]"),
+        ("time [s]", "x_j [mm]"),
         &fig6,
+    )?;
+    // Figs. 4-6 and ξ as stacked panels, each with its own unit.
+    let panel = |y_label: &str, f: &dyn Fn(&Row) -> f64, log_y: bool| Panel {
+        y_label: y_label.into(),
+        series: series(f),
+        log_y,
+    };
+    plot_panels(
+        &dir.join("case1_panels"),
+        &format!("Case 1 (K = {k} N/m): K_i, contact force, finger 1, ξ1 per D_pd"),
+        "time [s]",
+        &[
+            panel("K_i [N/m]", &|w| w.c.k_i, false),
+            panel("contact force [N]", &|w| w.force, false),
+            panel("x1 [mm]", &|w| w.x[0] * 1e3, false),
+            panel("O-RLI ξ1 (log)", &|w| w.xi[0], true),
+        ],
     )
 }
 
@@ -216,8 +241,8 @@ pub fn write_case2(dir: &Path, runs: &[Summary]) -> Result<(), OutputError> {
     plot(
         &dir.join("fig9_sinkage_vs_stiffness"),
         "Fig. 9: steady-state sinkage vs object stiffness",
-        ("object stiffness K [N/m]", "sinkage ΔW [m]"),
-        &series(&|m| m.sinkage_m),
+        ("object stiffness K [N/m]", "sinkage ΔW [mm]"),
+        &series(&|m| m.sinkage_m * 1e3),
     )
 }
 
@@ -238,84 +263,190 @@ fn palette(i: usize, n: usize) -> RGBAColor {
     HSLColor(h, 0.8, 0.45).to_rgba()
 }
 
-/// Draws `series` into `<stem>.png` and `<stem>.svg`.
+/// One panel of a stacked plot: its own quantity, unit and y axis.
+pub struct Panel {
+    /// Y axis description with its unit, e.g. `"force [N]"`.
+    pub y_label: String,
+    /// The lines.
+    pub series: Vec<Series>,
+    /// Logarithmic y axis (for ξ, which spans decades).
+    pub log_y: bool,
+}
+
+/// Draws `series` into `<stem>.png` and `<stem>.svg` (one panel).
 pub fn plot(
     stem: &Path,
     title: &str,
     axes: (&str, &str),
     series: &[Series],
 ) -> Result<(), OutputError> {
+    let panel = Panel {
+        y_label: axes.1.to_string(),
+        series: series
+            .iter()
+            .map(|s| Series {
+                label: s.label.clone(),
+                points: s.points.clone(),
+                color: s.color,
+                dashed: s.dashed,
+            })
+            .collect(),
+        log_y: false,
+    };
+    plot_panels(stem, title, axes.0, &[panel])
+}
+
+/// Draws `panels` stacked (shared x axis, each with its own y axis and
+/// unit) into `<stem>.png` and `<stem>.svg`.
+pub fn plot_panels(
+    stem: &Path,
+    title: &str,
+    x_label: &str,
+    panels: &[Panel],
+) -> Result<(), OutputError> {
     let png = stem.with_extension("png");
     let svg = stem.with_extension("svg");
+    let size = (
+        1000,
+        if panels.len() <= 1 {
+            640
+        } else {
+            120 + 260 * panels.len() as u32
+        },
+    );
     {
-        let root = BitMapBackend::new(&png, (1000, 640)).into_drawing_area();
-        draw(&root, title, axes, series).map_err(|message| OutputError::Plot {
+        let root = BitMapBackend::new(&png, size).into_drawing_area();
+        draw_panels(&root, title, x_label, panels).map_err(|message| OutputError::Plot {
             path: png.clone(),
             message,
         })?;
     }
-    let root = SVGBackend::new(&svg, (1000, 640)).into_drawing_area();
-    draw(&root, title, axes, series).map_err(|message| OutputError::Plot {
+    let root = SVGBackend::new(&svg, size).into_drawing_area();
+    draw_panels(&root, title, x_label, panels).map_err(|message| OutputError::Plot {
         path: svg.clone(),
         message,
     })
 }
 
-fn draw<DB: DrawingBackend>(
+fn draw_panels<DB: DrawingBackend>(
     root: &DrawingArea<DB, Shift>,
     title: &str,
-    axes: (&str, &str),
-    series: &[Series],
+    x_label: &str,
+    panels: &[Panel],
 ) -> Result<(), String> {
     let e = |x: DrawingAreaErrorKind<DB::ErrorType>| x.to_string();
     root.fill(&WHITE).map_err(e)?;
-    let pts = series.iter().flat_map(|s| s.points.iter());
-    let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
-    for &(x, y) in pts {
+    let root = root.titled(title, ("sans-serif", 24)).map_err(e)?;
+    // One x range for all panels.
+    let (mut x0, mut x1) = (f64::MAX, f64::MIN);
+    for &(x, _) in panels
+        .iter()
+        .flat_map(|p| p.series.iter().flat_map(|s| s.points.iter()))
+    {
         x0 = x0.min(x);
         x1 = x1.max(x);
-        y0 = y0.min(y);
-        y1 = y1.max(y);
     }
     if x0 > x1 {
-        (x0, x1, y0, y1) = (0.0, 1.0, 0.0, 1.0);
+        (x0, x1) = (0.0, 1.0);
     }
-    let pad = ((y1 - y0) * 0.05).max(1e-9);
-    let mut chart = ChartBuilder::on(root)
-        .caption(title, ("sans-serif", 24))
-        .margin(12)
-        .x_label_area_size(48)
-        .y_label_area_size(72)
-        .build_cartesian_2d(x0..x1.max(x0 + 1e-9), (y0 - pad)..(y1 + pad))
-        .map_err(e)?;
-    chart
-        .configure_mesh()
-        .x_desc(axes.0)
-        .y_desc(axes.1)
-        .label_style(("sans-serif", 16))
-        .draw()
-        .map_err(e)?;
+    let x1 = x1.max(x0 + 1e-9);
+    let areas = root.split_evenly((panels.len().max(1), 1));
+    let labels = |p: &Panel| p.series.iter().map(|s| s.label.clone()).collect::<Vec<_>>();
+    for (i, (area, p)) in areas.iter().zip(panels).enumerate() {
+        // A legend repeated from the panel above is left out.
+        let legend = i == 0 || labels(p) != labels(&panels[i - 1]);
+        let last = i + 1 == panels.len();
+        let xl = if last { x_label } else { "" };
+        let pts = p.series.iter().flat_map(|s| s.points.iter());
+        let (mut y0, mut y1) = (f64::MAX, f64::MIN);
+        for &(_, y) in pts.filter(|(_, y)| y.is_finite() && (!p.log_y || *y > 0.0)) {
+            y0 = y0.min(y);
+            y1 = y1.max(y);
+        }
+        if y0 > y1 {
+            (y0, y1) = if p.log_y { (0.1, 1.0) } else { (0.0, 1.0) };
+        }
+        if p.log_y {
+            let (lo, hi) = (y0 * 0.8, (y1 * 1.25).max(y0 * 1.01));
+            let mut chart = ChartBuilder::on(area)
+                .margin(10)
+                .x_label_area_size(if last { 44 } else { 24 })
+                .y_label_area_size(80)
+                .build_cartesian_2d(x0..x1, (lo..hi).log_scale())
+                .map_err(e)?;
+            chart
+                .configure_mesh()
+                .x_desc(xl)
+                .y_desc(p.y_label.as_str())
+                // Label the decades only; the minor lines stay unlabelled.
+                .y_label_formatter(&|v| {
+                    let d = v.log10();
+                    if (d - d.round()).abs() < 1e-6 {
+                        format!("{v:.0e}")
+                    } else {
+                        String::new()
+                    }
+                })
+                .label_style(("sans-serif", 15))
+                .draw()
+                .map_err(e)?;
+            draw_lines(&mut chart, &p.series, legend, |y| y > 0.0).map_err(e)?;
+        } else {
+            let pad = ((y1 - y0) * 0.05).max(1e-9);
+            let mut chart = ChartBuilder::on(area)
+                .margin(10)
+                .x_label_area_size(if last { 44 } else { 24 })
+                .y_label_area_size(80)
+                .build_cartesian_2d(x0..x1, (y0 - pad)..(y1 + pad))
+                .map_err(e)?;
+            chart
+                .configure_mesh()
+                .x_desc(xl)
+                .y_desc(p.y_label.as_str())
+                .label_style(("sans-serif", 15))
+                .draw()
+                .map_err(e)?;
+            draw_lines(&mut chart, &p.series, legend, f64::is_finite).map_err(e)?;
+        }
+    }
+    root.present().map_err(e)
+}
+
+/// The lines of one panel and their legend (points failing `keep` are left out).
+fn draw_lines<'a, DB, Y>(
+    chart: &mut ChartContext<'a, DB, Cartesian2d<plotters::coord::types::RangedCoordf64, Y>>,
+    series: &[Series],
+    legend: bool,
+    keep: impl Fn(f64) -> bool,
+) -> Result<(), DrawingAreaErrorKind<DB::ErrorType>>
+where
+    DB: DrawingBackend + 'a,
+    Y: Ranged<ValueType = f64>,
+{
+    let mut labelled = false;
     for s in series {
         let style = ShapeStyle::from(s.color).stroke_width(2);
+        let pts = s.points.iter().copied().filter(|p| keep(p.1));
         let drawn = if s.dashed {
-            chart.draw_series(DashedLineSeries::new(s.points.iter().copied(), 8, 6, style))
+            chart.draw_series(DashedLineSeries::new(pts, 8, 6, style))?
         } else {
-            chart.draw_series(LineSeries::new(s.points.iter().copied(), style))
-        }
-        .map_err(e)?;
-        if !s.label.is_empty() {
+            chart.draw_series(LineSeries::new(pts, style))?
+        };
+        if legend && !s.label.is_empty() {
+            labelled = true;
             let c = s.color;
             drawn.label(s.label.as_str()).legend(move |(x, y)| {
                 PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2))
             });
         }
     }
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.85))
-        .border_style(BLACK)
-        .label_font(("sans-serif", 15))
-        .draw()
-        .map_err(e)?;
-    root.present().map_err(e)
+    if labelled {
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .label_font(("sans-serif", 14))
+            .draw()?;
+    }
+    Ok(())
 }

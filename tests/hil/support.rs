@@ -78,16 +78,12 @@ pub fn note(test: &str, msg: &str) {
     say(&format!("HIL {test}: {msg}"));
 }
 
-/// The vcan gate: `None` (after a loud SKIPPED line) if there is no usable
-/// interface, a panic instead if `PROXGRIP_REQUIRE_VCAN=1`.
+/// The vcan gate. The tests are `#[ignore]`d for plain `cargo test`; whoever
+/// runs one asked for a bus, so a missing interface fails it (never a pass).
 pub fn env(test: &'static str) -> Option<Env> {
     let iface = std::env::var("PROXGRIP_IFACE").unwrap_or_else(|_| "vcan0".into());
     if let Err(e) = SocketCanTransport::open(&iface, &[]) {
-        if std::env::var("PROXGRIP_REQUIRE_VCAN").as_deref() == Ok("1") {
-            panic!("{test}: PROXGRIP_REQUIRE_VCAN=1 but {e}");
-        }
-        say(&format!("SKIPPED (no {iface}): {test}: {e}"));
-        return None;
+        panic!("{test}: needs {iface}: {e}; run it through tests/hil/run (docs/hil.md)");
     }
     let serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
     let at = match std::env::var("PROXGRIP_HIL_WHERE").as_deref() {
