@@ -968,6 +968,37 @@ mod tests {
     }
 
     #[test]
+    fn telemetry_sinks_are_checked() {
+        for (text, key) in [
+            (
+                "[telemetry.live]\nlisten = \"localhost\"\n",
+                "telemetry.live.listen",
+            ),
+            (
+                "[telemetry.live]\nrate_hz = 0.0\n",
+                "telemetry.live.rate_hz",
+            ),
+            (
+                "[telemetry]\nmcap_rotate_mb = 512\nmcap_budget_mb = 600\n",
+                "telemetry.mcap_budget_mb",
+            ),
+            ("[telemetry]\nmcap = \"\"\n", "telemetry.mcap"),
+            (
+                "[telemetry]\ncan_ring_capacity = 8\n",
+                "telemetry.can_ring_capacity",
+            ),
+        ] {
+            let e = Config::from_toml_str(text, "t").unwrap_err();
+            assert!(e.to_string().contains(key), "{text}: {e}");
+        }
+        let ok = "[telemetry]\nmcap = \"/tmp/t.mcap\"\nmcap_rotate_mb = 64\n\
+                  [telemetry.live]\nenabled = true\nlisten = \"[::1]:8765\"\n";
+        let c = Config::from_toml_str(ok, "t").unwrap();
+        assert!(c.telemetry.live.enabled && !Config::default().telemetry.live.enabled);
+        assert_eq!(Config::default().telemetry.live.listen, "127.0.0.1:8765");
+    }
+
+    #[test]
     fn wrong_type_is_a_parse_error() {
         let e = Config::from_toml_str("[sim]\nsubsteps = \"ten\"\n", "t").unwrap_err();
         assert!(matches!(e, ConfigError::Parse { .. }), "{e}");
