@@ -181,3 +181,40 @@ fn proxgrip_sample_log() -> String {
         id = f.raw_id()
     )
 }
+
+#[test]
+fn dashboard_layout_names_only_published_fields() {
+    use proxgrip::telemetry::Topic;
+    let text = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/foxglove/proxgrip-layout.json"),
+    )
+    .unwrap();
+    let layout: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let panels = layout["configById"].as_object().unwrap();
+    let mut paths = 0;
+    for (id, cfg) in panels {
+        for p in cfg["paths"].as_array().into_iter().flatten() {
+            let v = p["value"].as_str().unwrap();
+            let (topic, field) = v.split_once('.').unwrap();
+            let t = Topic::DAEMON
+                .into_iter()
+                .find(|t| t.topic() == topic)
+                .unwrap_or_else(|| panic!("{id}: topic {topic} is not published"));
+            let schema: serde_json::Value = serde_json::from_str(&t.schema()).unwrap();
+            let name = field.split('[').next().unwrap();
+            assert!(
+                schema["properties"][name].is_object(),
+                "{id}: {v}: no field {name} in {}",
+                t.schema_name()
+            );
+            paths += 1;
+        }
+    }
+    // The panels: force, K_i, finger positions, and the 3D scene.
+    for want in ["fingers.u[0]", "controller.k_i", "fingers.x[0]"] {
+        assert!(text.contains(want), "layout lacks {want}");
+    }
+    assert!(panels.keys().any(|k| k.starts_with("3D!")));
+    assert!(layout["configById"]["3D!scene"]["topics"]["/proxgrip/scene"]["visible"] == true);
+    assert!(paths >= 6, "{paths} plotted paths");
+}
