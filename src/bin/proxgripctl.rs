@@ -2,7 +2,8 @@
 //! (`docs/api.md`). Thin: every daemon command is one request on the socket.
 //!
 //! Exit codes: 0 ok; 1 the daemon refused (or a waited-for grasp did not
-//! reach holding); 2 usage or configuration error; 3 cannot talk to the daemon.
+//! reach holding); 2 usage or configuration error; 3 cannot talk to the daemon;
+//! 141 stdout was closed by its reader (`proxgripctl status | head -1`), quietly.
 
 #[macro_use]
 #[path = "common/mod.rs"]
@@ -31,7 +32,7 @@ struct Cli {
     #[arg(long, global = true, value_name = "FILE")]
     config: Option<PathBuf>,
     /// Reply timeout [s].
-    #[arg(allow_negative_numbers = true, long, global = true, default_value_t = 5.0, value_parser = positive)]
+    #[arg(allow_negative_numbers = true, long, global = true, default_value_t = 5.0, value_parser = common::positive)]
     timeout: f64,
     #[command(subcommand)]
     cmd: Cmd,
@@ -57,7 +58,7 @@ enum Cmd {
         #[arg(long)]
         wait: bool,
         /// Give up waiting after this long [s].
-        #[arg(allow_negative_numbers = true, long, default_value_t = 15.0, value_parser = positive)]
+        #[arg(allow_negative_numbers = true, long, default_value_t = 15.0, value_parser = common::positive)]
         wait_timeout: f64,
     },
     /// Open the fingers, then idle.
@@ -86,7 +87,7 @@ enum Cmd {
     /// One live status line at a fixed rate.
     Watch {
         /// Rate [Hz].
-        #[arg(allow_negative_numbers = true, long, default_value_t = 10.0, value_parser = positive)]
+        #[arg(allow_negative_numbers = true, long, default_value_t = 10.0, value_parser = common::positive)]
         hz: f64,
         /// Stop after this many lines.
         #[arg(allow_negative_numbers = true, long)]
@@ -106,13 +107,6 @@ enum Cmd {
         #[arg(long, value_name = "OUT")]
         mcap: Option<PathBuf>,
     },
-}
-
-fn positive(s: &str) -> Result<f64, String> {
-    match s.parse::<f64>() {
-        Ok(v) if v.is_finite() && v > 0.0 => Ok(v),
-        _ => Err(format!("`{s}` is not a positive number")),
-    }
 }
 
 /// How a run failed; each maps to an exit code.

@@ -35,7 +35,7 @@ struct Cli {
     #[arg(long, requires = "sim")]
     grasp: bool,
     /// With --grasp: how long to run the grasp [s].
-    #[arg(long, default_value_t = 10.0, allow_negative_numbers = true, value_parser = positive)]
+    #[arg(long, default_value_t = 10.0, allow_negative_numbers = true, value_parser = common::positive)]
     hold: f64,
     /// With --grasp: output directory for telemetry.csv, grasp.mcap and grasp.png/svg.
     #[arg(long, default_value = "out/sim-grasp")]
@@ -62,13 +62,6 @@ struct Cli {
     /// Log filter (tracing EnvFilter syntax), e.g. `info` or `proxgrip=debug`.
     #[arg(long, default_value = "info")]
     log: String,
-}
-
-fn positive(s: &str) -> Result<f64, String> {
-    match s.parse::<f64>() {
-        Ok(v) if v.is_finite() && v > 0.0 => Ok(v),
-        _ => Err(format!("`{s}` is not a positive number")),
-    }
 }
 
 fn load(cli: &Cli) -> Result<Config, String> {

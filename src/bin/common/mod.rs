@@ -21,6 +21,15 @@ pub fn init_logging(filter: &str) {
         .init();
 }
 
+/// Value parser of flags that must be a positive number (negative values
+/// reach it: `allow_negative_numbers`, and are refused with this message).
+pub fn positive(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if v.is_finite() && v > 0.0 => Ok(v),
+        _ => Err(format!("`{s}` is not a positive number")),
+    }
+}
+
 /// Exit status after stdout was closed by the reader (`| head`): 128 + SIGPIPE,
 /// what a Unix tool killed by SIGPIPE reports.
 pub const EXIT_PIPE: i32 = 141;
