@@ -12,6 +12,7 @@
 //! - [`rt`]: SCHED_FIFO loop, deadlines, latency statistics.
 //! - [`drive`]: drive backends (CiA 402, MIT mode) as sans-IO state machines.
 //! - [`daemon`]: the sans-IO daemon core, safety supervisor and control API.
+//! - [`telemetry`]: MCAP recordings and the Foxglove WebSocket live view.
 #![warn(missing_docs)]
 // Loops over the finger index j mirror the paper's subscripts.
 #![allow(clippy::needless_range_loop)]
@@ -24,3 +25,4 @@ pub mod drive;
 pub mod plant;
 pub mod rt;
 pub mod sim;
+pub mod telemetry;

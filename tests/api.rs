@@ -184,8 +184,17 @@ fn err_of(r: &Reply) -> (ErrorKind, &str) {
     (e.kind, &e.message)
 }
 
+/// The tests of this binary run one at a time: tracing's callsite interest
+/// and max-level caches are process-wide, and a test's thread-local capture
+/// subscriber lost events to servers of other tests running in parallel.
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    LOCK.lock().unwrap_or_else(|p| p.into_inner())
+}
+
 #[test]
 fn ping_echoes_id() {
+    let _serial = serial();
     let rig = Rig::new();
     let mut raw = rig.raw();
     let r = raw.ask(r#"{"id":42,"cmd":"ping"}"#);
@@ -198,6 +207,7 @@ fn ping_echoes_id() {
 
 #[test]
 fn status_has_every_field() {
+    let _serial = serial();
     let rig = Rig::new();
     let mut c = rig.client();
     rig.ready(&mut c);
@@ -248,6 +258,7 @@ fn status_has_every_field() {
 
 #[test]
 fn grasp_approaches_then_holds_then_releases() {
+    let _serial = serial();
     let rig = Rig::new();
     let mut c = rig.client();
     rig.ready(&mut c);
@@ -295,6 +306,7 @@ fn grasp_approaches_then_holds_then_releases() {
 
 #[test]
 fn estop_latches_and_clear_unlatches() {
+    let _serial = serial();
     let rig = Rig::new();
     let mut c = rig.client();
     rig.ready(&mut c);
@@ -321,6 +333,7 @@ fn estop_latches_and_clear_unlatches() {
 
 #[test]
 fn out_of_range_gain_is_refused_with_its_name() {
+    let _serial = serial();
     let rig = Rig::new();
     rig.ready(&mut rig.client());
     let mut raw = rig.raw();
@@ -339,6 +352,7 @@ fn out_of_range_gain_is_refused_with_its_name() {
 
 #[test]
 fn bad_requests_name_the_problem_and_keep_the_connection() {
+    let _serial = serial();
     let rig = Rig::new();
     let mut raw = rig.raw();
     let cases = [
@@ -378,6 +392,7 @@ fn bad_requests_name_the_problem_and_keep_the_connection() {
 
 #[test]
 fn oversize_line_is_refused_and_closed() {
+    let _serial = serial();
     let rig = Rig::with(|a| a.max_request_bytes = 256, ApiTimeouts::default());
     let mut raw = rig.raw();
     // Exactly at the limit is fine.
@@ -398,6 +413,7 @@ fn oversize_line_is_refused_and_closed() {
 
 #[test]
 fn many_clients_at_once() {
+    let _serial = serial();
     let rig = Rig::new();
     let path = rig.path();
     let threads: Vec<_> = (0..8)
@@ -424,6 +440,7 @@ fn many_clients_at_once() {
 
 #[test]
 fn half_request_then_disconnect_is_harmless() {
+    let _serial = serial();
     let rig = Rig::new();
     {
         let mut s = UnixStream::connect(rig.path()).unwrap();
@@ -444,6 +461,7 @@ fn half_request_then_disconnect_is_harmless() {
 
 #[test]
 fn clients_beyond_max_are_refused() {
+    let _serial = serial();
     let rig = Rig::with(|a| a.max_clients = 2, ApiTimeouts::default());
     let mut a = rig.raw();
     let mut b = rig.raw();
@@ -467,6 +485,7 @@ fn clients_beyond_max_are_refused() {
 
 #[test]
 fn idle_clients_are_disconnected() {
+    let _serial = serial();
     let t = ApiTimeouts {
         idle: Duration::from_millis(200),
         ..ApiTimeouts::default()
@@ -481,6 +500,7 @@ fn idle_clients_are_disconnected() {
 
 #[test]
 fn socket_mode_stale_socket_and_shutdown() {
+    let _serial = serial();
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("a/b/api.sock");
     let cfg = ApiConfig {
@@ -534,6 +554,7 @@ impl Backend for Stub {
 
 #[test]
 fn backend_errors_map_to_kinds() {
+    let _serial = serial();
     for (e, kind) in [
         (BackendError::Timeout, ErrorKind::Timeout),
         (BackendError::ShuttingDown, ErrorKind::ShuttingDown),
@@ -571,6 +592,7 @@ fn ctl(args: &[&str]) -> (i32, String, String) {
 
 #[test]
 fn ctl_check_config() {
+    let _serial = serial();
     let dir = tempfile::tempdir().unwrap();
     let good = dir.path().join("good.toml");
     std::fs::write(&good, "[api]\nmax_clients = 4\n").unwrap();
@@ -597,6 +619,7 @@ fn ctl_check_config() {
 
 #[test]
 fn ctl_talks_to_the_daemon() {
+    let _serial = serial();
     let rig = Rig::new();
     let mut c = rig.client();
     rig.ready(&mut c);
@@ -756,6 +779,7 @@ fn field(line: &str, key: &str) -> Option<u64> {
 // who can open the socket is served).
 #[test]
 fn peer_check_refuses_users_not_allowed() {
+    let _serial = serial();
     let not_us = (std::fs::metadata("/proc/self").unwrap().uid() + 4242).to_string();
     let (_d, rec, s) = recorder_server(
         |a| {
@@ -846,6 +870,7 @@ fn peer_check_refuses_users_not_allowed() {
 // Fails on the code before the peer check (no uid/pid in the lines).
 #[test]
 fn command_log_lines_carry_peer_uid_and_pid() {
+    let _serial = serial();
     let cap = Captured::default();
     let _g = cap.install();
     let (_d, _rec, s) = recorder_server(|_| {}, ApiTimeouts::default());
@@ -898,6 +923,7 @@ fn inotify_events(fd: i32) -> Vec<(u32, String)> {
 // name after it appeared, mode 0777 under umask 0 until then; directory 0777).
 #[test]
 fn sockets_appear_with_their_final_mode() {
+    let _serial = serial();
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
     std::fs::create_dir(&run).unwrap();
@@ -985,6 +1011,7 @@ fn sockets_appear_with_their_final_mode() {
 // kept the connection for ever; blank lines reset the idle timer).
 #[test]
 fn trickling_client_is_dropped_at_the_request_deadline() {
+    let _serial = serial();
     let t = ApiTimeouts {
         request: Duration::from_millis(300),
         idle: Duration::from_millis(800),
@@ -1049,6 +1076,7 @@ fn trickling_client_is_dropped_at_the_request_deadline() {
 // Fails on the code before (no per-uid bound).
 #[test]
 fn per_uid_bound_refuses_the_next_connection() {
+    let _serial = serial();
     let (_d, _rec, s) = recorder_server(|a| a.max_clients_per_uid = 2, ApiTimeouts::default());
     let mut a = Raw::new(s.path());
     let mut b = Raw::new(s.path());
@@ -1077,6 +1105,7 @@ fn per_uid_bound_refuses_the_next_connection() {
 // Fails on the code before (one log line per bad request).
 #[test]
 fn bad_request_flood_logs_a_bounded_number_of_lines() {
+    let _serial = serial();
     let cap = Captured::default();
     let _g = cap.install();
     let (_d, _rec, s) = recorder_server(|_| {}, ApiTimeouts::default());
@@ -1123,6 +1152,7 @@ fn bad_request_flood_logs_a_bounded_number_of_lines() {
 // Fails on the code before (estop went through `command`; no e-stop socket).
 #[test]
 fn estop_uses_backend_estop_on_both_sockets() {
+    let _serial = serial();
     let (_d, rec, s) = recorder_server(|_| {}, ApiTimeouts::default());
     let r = Raw::new(s.path()).ask(r#"{"id":3,"cmd":"estop"}"#);
     assert_eq!((r.ok, r.id), (true, Some(3)));
@@ -1152,6 +1182,7 @@ fn estop_uses_backend_estop_on_both_sockets() {
 // e-stop was refused `busy`).
 #[test]
 fn estop_gets_through_sixteen_hostile_clients() {
+    let _serial = serial();
     let t = ApiTimeouts {
         // The worst case for the main socket: hostile clients keep their
         // slots as long as the deadlines let them.
@@ -1216,6 +1247,7 @@ fn estop_gets_through_sixteen_hostile_clients() {
 
 #[test]
 fn ctl_estop_falls_back_to_the_main_socket() {
+    let _serial = serial();
     let (_d, rec, s) = recorder_server(|_| {}, ApiTimeouts::default());
     // The e-stop socket is gone (e.g. removed by hand): the main socket takes it.
     std::fs::remove_file(s.estop_path()).unwrap();
@@ -1230,6 +1262,7 @@ fn ctl_estop_falls_back_to_the_main_socket() {
 
 #[test]
 fn api_config_keys_are_checked_with_their_position() {
+    let _serial = serial();
     let dir = tempfile::tempdir().unwrap();
     let good = dir.path().join("good.toml");
     std::fs::write(

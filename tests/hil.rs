@@ -4,8 +4,8 @@
 //! `proxgripctl` CLI. The real-process, real-bus counterparts of
 //! `tests/daemon_core.rs`.
 //!
-//! Run: `tests/hil/run-suite` (docs/hil.md). Without vcan0 every test prints
-//! `SKIPPED (no vcan0): …`; with `PROXGRIP_REQUIRE_VCAN=1` it fails.
+//! Run: `tests/hil/run-suite` (docs/hil.md). Plain `cargo test` lists every
+//! test as ignored (needs vcan0); run without vcan0 anyway, a test fails.
 //!
 //! The control API: while `proxgripctl` is the stub of this branch (prints
 //! nothing for `--version`), the steps that need it print
@@ -74,6 +74,7 @@ fn pair(env: &Env, cfg_path: &Path, cfg: &Config, extra_ids: &[u16]) -> (Proc, S
 }
 
 #[test]
+#[ignore = "needs vcan0 (kernel CAN): tests/hil/run-suite runs it, see docs/hil.md"]
 fn hil_grasp_matches_offline() {
     let Some(env) = env("hil_grasp_matches_offline") else {
         return;
@@ -128,6 +129,7 @@ fn hil_grasp_matches_offline() {
 }
 
 #[test]
+#[ignore = "needs vcan0 (kernel CAN): tests/hil/run-suite runs it, see docs/hil.md"]
 fn hil_faults_react_and_recover() {
     let Some(env) = env("hil_faults_react_and_recover") else {
         return;
@@ -185,6 +187,7 @@ impl Api for NoApi {
 }
 
 #[test]
+#[ignore = "needs vcan0 (kernel CAN): tests/hil/run-suite runs it, see docs/hil.md"]
 fn hil_kill9_daemon_drives_zero_torque_then_restart() {
     let Some(env) = env("hil_kill9_daemon_drives_zero_torque_then_restart") else {
         return;
@@ -239,6 +242,7 @@ fn hil_kill9_daemon_drives_zero_torque_then_restart() {
 }
 
 #[test]
+#[ignore = "needs vcan0 (kernel CAN): tests/hil/run-suite runs it, see docs/hil.md"]
 fn hil_candump_log_decodes_to_reported_signals() {
     let Some(env) = env("hil_candump_log_decodes_to_reported_signals") else {
         return;
@@ -342,6 +346,7 @@ fn hil_candump_log_decodes_to_reported_signals() {
 }
 
 #[test]
+#[ignore = "needs vcan0 (kernel CAN): tests/hil/run-suite runs it, see docs/hil.md"]
 fn hil_sim_exit_codes() {
     let Some(env) = env("hil_sim_exit_codes") else {
         return;
@@ -410,6 +415,7 @@ fn zero_torque(c: &proxgrip::can::codec::MotorCommand) -> bool {
 /// Issue 9: an e-stop while a `hold_open` fault is latched switches the
 /// drives from HoldOpen to zero torque (before: answered ok, kept HoldOpen).
 #[test]
+#[ignore = "needs vcan0 (kernel CAN): tests/hil/run-suite runs it, see docs/hil.md"]
 fn hil_estop_during_a_hold_open_fault_is_zero_torque() {
     let Some(env) = env("hil_estop_during_a_hold_open_fault_is_zero_torque") else {
         return;
@@ -474,6 +480,7 @@ fn hil_estop_during_a_hold_open_fault_is_zero_torque() {
 /// bus (before: the loop stopped and the drives kept the last force until
 /// their watchdog tripped).
 #[test]
+#[ignore = "needs vcan0 (kernel CAN): tests/hil/run-suite runs it, see docs/hil.md"]
 fn hil_sigterm_sends_zero_torque_before_exit() {
     let Some(env) = env("hil_sigterm_sends_zero_torque_before_exit") else {
         return;
@@ -507,6 +514,7 @@ fn hil_sigterm_sends_zero_torque_before_exit() {
 /// Issue 9: a daemon restarted (even by kill -9) after an e-stop starts
 /// latched at zero torque until `clear` (before: it came up idle, holding).
 #[test]
+#[ignore = "needs vcan0 (kernel CAN): tests/hil/run-suite runs it, see docs/hil.md"]
 fn hil_restart_after_estop_starts_latched() {
     let Some(env) = env("hil_restart_after_estop_starts_latched") else {
         return;
@@ -549,6 +557,7 @@ fn hil_restart_after_estop_starts_latched() {
 /// holding the main socket's slots (slow senders, half-open, flooders) and
 /// squatters on the e-stop socket (before: refused `busy`).
 #[test]
+#[ignore = "needs vcan0 (kernel CAN): tests/hil/run-suite runs it, see docs/hil.md"]
 fn hil_estop_gets_through_hostile_clients() {
     let Some(env) = env("hil_estop_gets_through_hostile_clients") else {
         return;

@@ -1,6 +1,10 @@
 //! `proxgripd`: the gripper daemon. A thin front end over
 //! [`proxgrip::daemon::runtime`]; see `docs/operations.md`.
 
+#[macro_use]
+#[path = "common/mod.rs"]
+mod common;
+
 use clap::Parser;
 use proxgrip::can::codec::DaemonState;
 use proxgrip::can::{ringbus, SocketCanTransport};
@@ -31,14 +35,21 @@ struct Cli {
     #[arg(long, requires = "sim")]
     grasp: bool,
     /// With --grasp: how long to run the grasp [s].
-    #[arg(long, default_value_t = 10.0)]
+    #[arg(long, default_value_t = 10.0, allow_negative_numbers = true, value_parser = common::positive)]
     hold: f64,
-    /// With --grasp: output directory for telemetry.csv and grasp.png/svg.
+    /// With --grasp: output directory for telemetry.csv, grasp.mcap and grasp.png/svg.
     #[arg(long, default_value = "out/sim-grasp")]
     out: PathBuf,
     /// Telemetry CSV of every tick (overrides `telemetry.csv`).
     #[arg(long)]
     telemetry: Option<PathBuf>,
+    /// MCAP recording (overrides `telemetry.mcap`; with --grasp: instead of OUT/grasp.mcap).
+    #[arg(long, value_name = "PATH")]
+    mcap: Option<PathBuf>,
+    /// Serve the Foxglove WebSocket live view on ADDR (e.g. 127.0.0.1:8765;
+    /// enables `[telemetry.live]` and overrides its `listen`).
+    #[arg(long, value_name = "ADDR")]
+    live: Option<String>,
     /// Validate a configuration file and exit (0 valid, 2 invalid).
     #[arg(long, value_name = "FILE")]
     check_config: Option<PathBuf>,
@@ -76,6 +87,10 @@ fn load(cli: &Cli) -> Result<Config, String> {
     if let Some(p) = &cli.api_socket {
         cfg.api.socket = p.clone();
     }
+    if let Some(a) = &cli.live {
+        cfg.telemetry.live.enabled = true;
+        cfg.telemetry.live.listen = a.clone();
+    }
     cfg.validate().map_err(|e| e.to_string())?;
     Ok(cfg)
 }
@@ -99,6 +114,12 @@ fn pct(a: f64, b: f64) -> f64 {
     100.0 * (a - b) / b
 }
 
+fn mcap_path(cli: &Cli) -> PathBuf {
+    cli.mcap
+        .clone()
+        .unwrap_or_else(|| cli.out.join("grasp.mcap"))
+}
+
 /// `--sim --grasp`: one grasp against the in-process simulated gripper.
 fn sim_grasp(cli: &Cli, cfg: &Config) -> Result<bool, Box<dyn std::error::Error>> {
     std::fs::create_dir_all(&cli.out)?;
@@ -112,6 +133,7 @@ fn sim_grasp(cli: &Cli, cfg: &Config) -> Result<bool, Box<dyn std::error::Error>
         notify: false,
         latch_file: None,
         estop_signal: None,
+        mcap: Some(mcap_path(cli)),
     };
     let daemon = Daemon::start(cfg, daemon_end, opts)?;
     if !daemon.wait_ready(Duration::from_secs(2)) {
@@ -147,50 +169,52 @@ fn sim_grasp(cli: &Cli, cfg: &Config) -> Result<bool, Box<dyn std::error::Error>
     let lat = down.loop_stats.latency.summary();
     let comp = down.loop_stats.compute.summary();
 
-    println!(
+    outln!(
         "proxgripd --sim --grasp: K = {} N/m, F_d = {} N, D_pd = {} N·s",
-        cfg.object.stiffness, g.f_d, g.d_pd
+        cfg.object.stiffness,
+        g.f_d,
+        g.d_pd
     );
-    println!(
+    outln!(
         "  state {:?}{}",
         core.state,
         core.fault
             .map_or(String::new(), |f| format!(", fault {}", f.code.name()))
     );
-    println!(
+    outln!(
         "  W measured {:.2} mm, K_i,init {:.2} N/m",
         g.width * 1e3,
         g.k_i_init
     );
-    println!(
+    outln!(
         "  contact (f_pd active) at {} s, holding at {} s",
         secs(g.contact_ns).map_or("-".into(), |t| format!("{t:.3}")),
         secs(g.holding_ns).map_or("-".into(), |t| format!("{t:.3}"))
     );
-    println!("                 in-loop    offline   diff");
-    println!(
+    outln!("                 in-loop    offline   diff");
+    outln!(
         "  K_i [N/m]   {:10.3} {:10.3} {:+6.2} %",
         g.k_i,
         off.k_i_final,
         pct(g.k_i, off.k_i_final)
     );
-    println!(
+    outln!(
         "  force [N]   {:10.4} {:10.4} {:+6.2} %",
         truth.0,
         off.force_n,
         pct(truth.0, off.force_n)
     );
-    println!(
+    outln!(
         "  sinkage [mm]{:10.3} {:10.3} {:+6.2} %",
         truth.1 * 1e3,
         off.sinkage_m * 1e3,
         pct(truth.1, off.sinkage_m)
     );
-    println!(
+    outln!(
         "  (force and sinkage from the simulated plant; the daemon estimates force {:.4} N)",
         g.force
     );
-    println!(
+    outln!(
         "  loop: {} ticks, {} overruns; wake-up latency p50 {:.1} µs p99 {:.1} µs max {:.1} µs; tick compute p50 {:.2} µs p99 {:.2} µs",
         down.loop_stats.ticks,
         down.loop_stats.overruns,
@@ -201,7 +225,7 @@ fn sim_grasp(cli: &Cli, cfg: &Config) -> Result<bool, Box<dyn std::error::Error>
         comp.p99 as f64 / 1e3
     );
     let c = core.counters;
-    println!(
+    outln!(
         "  frames: {} received, {} bad, {} lost; telemetry {} written, {} dropped",
         c.rx_frames,
         c.bad_frames,
@@ -210,9 +234,18 @@ fn sim_grasp(cli: &Cli, cfg: &Config) -> Result<bool, Box<dyn std::error::Error>
         ctl.telemetry_dropped()
     );
     plot(cli, &down.housekeeping.captured, g.start_ns)?;
-    println!(
-        "  wrote {}/telemetry.csv, grasp.png, grasp.svg",
-        cli.out.display()
+    if let Some(m) = down.housekeeping.telemetry.and_then(|t| t.mcap) {
+        outln!(
+            "  MCAP: {} messages, {} dropped, {} write errors",
+            m.messages,
+            m.dropped,
+            m.write_errors
+        );
+    }
+    outln!(
+        "  wrote {}/telemetry.csv, grasp.png, grasp.svg, {}",
+        cli.out.display(),
+        mcap_path(cli).display()
     );
     Ok(holding.is_some_and(|s| s.core.state == DaemonState::Holding) && core.fault.is_none())
 }
@@ -222,46 +255,77 @@ fn plot(
     recs: &[proxgrip::daemon::Record],
     start_ns: u64,
 ) -> Result<(), output::OutputError> {
+    use output::{Panel, Series};
     use plotters::prelude::*;
-    let t = |r: &proxgrip::daemon::Record| (r.t_ns as f64 - start_ns as f64) * 1e-9;
-    let pts = |f: &dyn Fn(&proxgrip::daemon::Record) -> f64| {
+    type Rec = proxgrip::daemon::Record;
+    let t = |r: &Rec| (r.t_ns as f64 - start_ns as f64) * 1e-9;
+    let pts = |f: &dyn Fn(&Rec) -> f64| {
         recs.iter()
             .filter(|r| r.t_ns >= start_ns)
             .step_by(5)
             .map(|r| (t(r), f(r)))
             .collect::<Vec<_>>()
     };
-    let series = vec![
-        output::Series {
-            label: "K_i / 100 [N/m]".into(),
-            points: pts(&|r| r.c.k_i / 100.0),
-            color: BLUE.to_rgba(),
-            dashed: false,
+    let line = |label: &str, f: &dyn Fn(&Rec) -> f64, color: RGBColor, dashed: bool| Series {
+        label: label.into(),
+        points: pts(f),
+        color: color.to_rgba(),
+        dashed,
+    };
+    let (one, two) = (RGBColor(200, 40, 40), RGBColor(40, 80, 200));
+    let panels = [
+        Panel {
+            y_label: "force command [N]".into(),
+            series: vec![
+                line("u1 (command, finger 1)", &|r| r.u[0], one, false),
+                line("u2 (command, finger 2)", &|r| r.u[1], two, false),
+            ],
+            log_y: false,
         },
-        output::Series {
-            label: "x1 × 10 [m]".into(),
-            points: pts(&|r| r.x[0] * 10.0),
-            color: RED.to_rgba(),
-            dashed: false,
+        Panel {
+            y_label: "K_i [N/m]".into(),
+            series: vec![line(
+                "K_i (eq. 10)",
+                &|r| r.c.k_i,
+                RGBColor(0, 130, 60),
+                false,
+            )],
+            log_y: false,
         },
-        output::Series {
-            label: "x2 × 10 [m]".into(),
-            points: pts(&|r| r.x[1] * 10.0),
-            color: GREEN.to_rgba(),
-            dashed: false,
+        Panel {
+            y_label: "position [mm]".into(),
+            series: vec![
+                line("x1", &|r| r.x[0] * 1e3, one, false),
+                line("x2", &|r| r.x[1] * 1e3, two, false),
+                line(
+                    "x1 - l1 (sensed surface)",
+                    &|r| (r.x[0] - r.l[0]) * 1e3,
+                    one,
+                    true,
+                ),
+                line(
+                    "x2 + l2 (sensed surface)",
+                    &|r| (r.x[1] + r.l[1]) * 1e3,
+                    two,
+                    true,
+                ),
+            ],
+            log_y: false,
         },
-        output::Series {
-            label: "u1 [N]".into(),
-            points: pts(&|r| r.u[0]),
-            color: BLACK.to_rgba(),
-            dashed: true,
+        Panel {
+            y_label: "O-RLI ξ (log)".into(),
+            series: vec![
+                line("ξ1", &|r| r.xi[0], one, false),
+                line("ξ2", &|r| r.xi[1], two, false),
+            ],
+            log_y: true,
         },
     ];
-    output::plot(
+    output::plot_panels(
         &cli.out.join("grasp"),
         "proxgripd --sim: one grasp (real time, in-memory CAN)",
-        ("time since grasp command [s]", "value"),
-        &series,
+        "time since grasp command [s]",
+        &panels,
     )
 }
 
@@ -311,6 +375,7 @@ fn serve(cli: &Cli, cfg: &Config) -> Result<(), Box<dyn std::error::Error>> {
         notify: true,
         latch_file: latch_file(cli, cfg),
         estop_signal: Some(estop_signal),
+        mcap: cli.mcap.clone(),
     };
     let mut sim = None;
     let daemon = if cli.sim {
@@ -365,14 +430,11 @@ fn serve(cli: &Cli, cfg: &Config) -> Result<(), Box<dyn std::error::Error>> {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::new(&cli.log))
-        .with_writer(std::io::stderr)
-        .init();
+    common::init_logging(&cli.log);
     if let Some(p) = &cli.check_config {
         return match Config::from_file(p) {
             Ok(_) => {
-                println!("OK: {}", p.display());
+                outln!("OK: {}", p.display());
                 ExitCode::SUCCESS
             }
             Err(e) => {

@@ -7,7 +7,8 @@
 //!   sends its frames. It talks to the rest only through lock-free SPSC rings
 //!   (`rtrb`): commands in, replies / telemetry records / snapshots out. It
 //!   never allocates, locks, blocks or logs (`tests/daemon_no_alloc.rs`).
-//! - `proxgrip-hk` (normal priority): drains telemetry into the CSV file, keeps
+//! - `proxgrip-hk` (normal priority): drains telemetry into the CSV file and
+//!   the MCAP recording / live view ([`crate::telemetry`]), keeps
 //!   the latest snapshot for the API, logs state and fault changes through
 //!   `tracing`, and speaks `sd_notify` (READY, STATUS, WATCHDOG only while the
 //!   loop advances).
@@ -20,6 +21,7 @@ use crate::can::{CanTransport, Codec, Rx, TransportStats};
 use crate::config::Config;
 use crate::rt::stats::StatsCell;
 use crate::rt::{self, LoopControl, LoopHandle, LoopStats, RtError};
+use crate::telemetry::{CanLog, LiveCounters, Telemetry, TelemetryError, TelemetryReport};
 use rtrb::{Consumer, Producer, RingBuffer};
 use std::fs::File;
 use std::io::{BufWriter, Write};
@@ -63,6 +65,9 @@ pub enum RuntimeError {
     /// A thread could not be spawned.
     #[error("cannot spawn thread: {0}")]
     Spawn(std::io::Error),
+    /// The MCAP recording or the live view could not start.
+    #[error("telemetry: {0}")]
+    Sink(#[from] TelemetryError),
 }
 
 /// Why a submitted command got no verdict.
@@ -205,6 +210,9 @@ pub struct RtTask<T: CanTransport> {
     telem_tx: Producer<Record>,
     snap_tx: Producer<LiveSnapshot>,
     telem_dropped: Arc<AtomicU64>,
+    /// Raw CAN frames for the MCAP recording / live view (`None`: not wanted).
+    can_tx: Option<Producer<CanLog>>,
+    can_dropped: Arc<AtomicU64>,
     stop: Arc<AtomicBool>,
     rx_errors: u64,
     estop: Arc<EStopLine>,
@@ -259,7 +267,9 @@ impl<T: CanTransport> RtTask<T> {
             let sync_ns = self.transport.now_ns().max(now_ns);
             if let Some(f) = self.cycle.open(sync_ns) {
                 // Backpressure and bus-off are counted by the transport.
-                let _ = self.transport.try_send(&f);
+                if self.transport.try_send(&f).is_ok() {
+                    self.log_can(f, true, now_ns);
+                }
                 self.transport.flush();
             }
         }
@@ -267,6 +277,8 @@ impl<T: CanTransport> RtTask<T> {
     }
 
     fn read(&mut self, wait: bool) {
+        let now = self.now_ns;
+        let (can_tx, can_dropped) = (&mut self.can_tx, &self.can_dropped);
         let errors = receive(
             &mut self.transport,
             &mut self.core,
@@ -274,6 +286,7 @@ impl<T: CanTransport> RtTask<T> {
             self.now_ns,
             &mut self.rx_left,
             wait,
+            &mut |f| push_can(can_tx, can_dropped, *f, false, now),
         );
         self.rx_errors += errors;
     }
@@ -330,7 +343,9 @@ impl<T: CanTransport> RtTask<T> {
         let (frames, rec) = self.core.tick(now_ns);
         for f in frames.iter() {
             // Backpressure and bus-off are counted by the transport; never retry here.
-            let _ = self.transport.try_send(f);
+            if self.transport.try_send(f).is_ok() {
+                self.log_can(*f, true, now_ns);
+            }
         }
         if !sync {
             // In SYNC mode the commands ride with the next SYNC's wake-up:
@@ -379,7 +394,9 @@ impl<T: CanTransport> RtTask<T> {
     fn safe_stop_tick(&mut self, now_ns: u64) -> LoopControl {
         let (frames, rec) = self.core.safe_stop(now_ns);
         for f in frames.iter() {
-            let _ = self.transport.try_send(f);
+            if self.transport.try_send(f).is_ok() {
+                self.log_can(*f, true, now_ns);
+            }
         }
         if self.telem_tx.push(rec).is_err() {
             self.telem_dropped.fetch_add(1, Ordering::Relaxed);
@@ -409,6 +426,12 @@ impl<T: CanTransport> RtTask<T> {
         self.estop.clone()
     }
 
+    /// Hands a frame to the telemetry ring: push or count the drop, never wait.
+    #[inline]
+    fn log_can(&mut self, frame: crate::can::Frame, tx: bool, tick_ns: u64) {
+        push_can(&mut self.can_tx, &self.can_dropped, frame, tx, tick_ns);
+    }
+
     /// The core (for tests).
     pub fn core(&self) -> &Core {
         &self.core
@@ -428,6 +451,7 @@ impl<T: CanTransport> RtTask<T> {
 /// loop time `now_ns` (and, while waiting, to [`Cycle::note`]). Returns the
 /// receive errors seen. The RT loop and the virtual-time driver
 /// ([`crate::sim::inloop`]) both read through this.
+#[allow(clippy::too_many_arguments)]
 pub fn receive<T: CanTransport>(
     transport: &mut T,
     core: &mut Core,
@@ -435,6 +459,7 @@ pub fn receive<T: CanTransport>(
     now_ns: u64,
     rx_left: &mut usize,
     wait: bool,
+    on_frame: &mut impl FnMut(&crate::can::Frame),
 ) -> u64 {
     let deadline = cycle.deadline_ns();
     let mut waited_out = !wait;
@@ -443,6 +468,7 @@ pub fn receive<T: CanTransport>(
         match transport.recv() {
             Ok(Rx::Data(f)) => {
                 core.handle_frame(now_ns, &f);
+                on_frame(&f);
                 if wait {
                     cycle.note(&f);
                 }
@@ -464,6 +490,22 @@ pub fn receive<T: CanTransport>(
     0
 }
 
+/// Hands a frame to the telemetry ring: push or count the drop, never wait.
+#[inline]
+fn push_can(
+    ring: &mut Option<Producer<CanLog>>,
+    dropped: &AtomicU64,
+    frame: crate::can::Frame,
+    tx: bool,
+    tick_ns: u64,
+) {
+    if let Some(ring) = ring {
+        if ring.push(CanLog { frame, tx, tick_ns }).is_err() {
+            dropped.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+}
+
 /// The non-RT ends of the rings.
 struct Outer {
     cmd_tx: Producer<Request>,
@@ -471,13 +513,17 @@ struct Outer {
     telem_rx: Consumer<Record>,
     snap_rx: Consumer<LiveSnapshot>,
     claim: Arc<AtomicU64>,
+    can_rx: Option<Consumer<CanLog>>,
+    can_dropped: Arc<AtomicU64>,
 }
 
-/// Builds an [`RtTask`] and the other ends of its rings.
+/// Builds an [`RtTask`] and the other ends of its rings (a CAN frame ring
+/// of `can_ring` frames unless 0).
 fn task<T: CanTransport>(
     cfg: &Config,
     transport: T,
     stop: Arc<AtomicBool>,
+    can_ring: usize,
 ) -> (RtTask<T>, Outer, Arc<AtomicU64>) {
     let (cmd_tx, cmd_rx) = RingBuffer::new(COMMAND_RING);
     let (reply_tx, reply_rx) = RingBuffer::new(COMMAND_RING);
@@ -485,6 +531,14 @@ fn task<T: CanTransport>(
     let (snap_tx, snap_rx) = RingBuffer::new(SNAPSHOT_RING);
     let dropped = Arc::new(AtomicU64::new(0));
     let claim = Arc::new(AtomicU64::new(0));
+    let (can_tx, can_rx) = match can_ring {
+        0 => (None, None),
+        n => {
+            let (t, r) = RingBuffer::new(n);
+            (Some(t), Some(r))
+        }
+    };
+    let can_dropped = Arc::new(AtomicU64::new(0));
     (
         RtTask {
             core: Core::new(cfg),
@@ -494,6 +548,8 @@ fn task<T: CanTransport>(
             telem_tx,
             snap_tx,
             telem_dropped: dropped.clone(),
+            can_tx,
+            can_dropped: can_dropped.clone(),
             stop,
             rx_errors: 0,
             estop: Arc::new(EStopLine::default()),
@@ -511,6 +567,8 @@ fn task<T: CanTransport>(
             telem_rx,
             snap_rx,
             claim,
+            can_rx,
+            can_dropped,
         },
         dropped,
     )
@@ -520,7 +578,9 @@ fn task<T: CanTransport>(
 /// For tests that drive [`RtTask::tick`] themselves.
 pub fn test_task<T: CanTransport>(cfg: &Config, transport: T) -> (RtTask<T>, TestEnds) {
     let stop = Arc::new(AtomicBool::new(false));
-    let (t, o, _) = task(cfg, transport, stop.clone());
+    // With the CAN frame ring, so tests cover the loop's busiest configuration.
+    let ring = cfg.telemetry.can_ring_capacity;
+    let (t, o, _) = task(cfg, transport, stop.clone(), ring);
     (
         t,
         TestEnds {
@@ -531,6 +591,8 @@ pub fn test_task<T: CanTransport>(cfg: &Config, transport: T) -> (RtTask<T>, Tes
             stop,
             claim: o.claim,
             seq: 0,
+            can_rx: o.can_rx,
+            can_dropped: o.can_dropped,
         },
     )
 }
@@ -544,6 +606,8 @@ pub struct TestEnds {
     stop: Arc<AtomicBool>,
     claim: Arc<AtomicU64>,
     seq: u64,
+    can_rx: Option<Consumer<CanLog>>,
+    can_dropped: Arc<AtomicU64>,
 }
 
 impl TestEnds {
@@ -609,6 +673,24 @@ impl TestEnds {
         while self.reply_rx.pop().is_ok() {}
         n
     }
+
+    /// Drains the CAN frame ring: `(tx, rx)` frames drained.
+    pub fn drain_can(&mut self) -> (usize, usize) {
+        let mut n = (0, 0);
+        while let Some(Ok(f)) = self.can_rx.as_mut().map(|r| r.pop()) {
+            if f.tx {
+                n.0 += 1;
+            } else {
+                n.1 += 1;
+            }
+        }
+        n
+    }
+
+    /// CAN frames the loop could not hand out (ring full).
+    pub fn can_dropped(&self) -> u64 {
+        self.can_dropped.load(Ordering::Relaxed)
+    }
 }
 
 /// How API threads reach the loop.
@@ -620,6 +702,8 @@ pub struct ControlHandle {
     applied: rt::RtApplied,
     stats: Arc<StatsCell>,
     telem_dropped: Arc<AtomicU64>,
+    can_dropped: Arc<AtomicU64>,
+    live: Option<Arc<LiveCounters>>,
     stopping: Arc<AtomicBool>,
     started: Instant,
     estop: Arc<EStopLine>,
@@ -781,6 +865,13 @@ impl ControlHandle {
                 })
             }),
             "telemetry_dropped": self.telemetry_dropped(),
+            "can_frames_dropped": self.can_dropped.load(Ordering::Relaxed),
+            "live": self.live.as_ref().map(|l| {
+                let n = |a: &AtomicU64| a.load(Ordering::Relaxed);
+                serde_json::json!({"clients": n(&l.clients), "connected": n(&l.connected),
+                    "slow_dropped": n(&l.slow_dropped), "refused": n(&l.refused),
+                    "sent": n(&l.sent), "queue_full": n(&l.queue_full)})
+            }),
         })
     }
 }
@@ -836,6 +927,8 @@ pub struct StartOptions {
     /// daemon starts (`signal_hook::flag::register(SIGUSR1, …)`); a signal
     /// that came before the loop existed latches on its first tick.
     pub estop_signal: Option<Arc<AtomicBool>>,
+    /// Record MCAP here; overrides `telemetry.mcap`.
+    pub mcap: Option<PathBuf>,
 }
 
 /// Header of the telemetry CSV.
@@ -860,12 +953,16 @@ pub struct HousekeepingReport {
     pub written: u64,
     /// Records kept in memory (with `capture`).
     pub captured: Vec<Record>,
+    /// The MCAP recording / live view, if any.
+    pub telemetry: Option<TelemetryReport>,
 }
 
 struct Housekeeping {
     telem_rx: Consumer<Record>,
     snap_rx: Consumer<LiveSnapshot>,
     csv: Option<BufWriter<File>>,
+    can_rx: Option<Consumer<CanLog>>,
+    sink: Option<Telemetry>,
     capture: bool,
     notify: bool,
     heartbeat: rt::runner::Heartbeat,
@@ -994,6 +1091,9 @@ impl Housekeeping {
                         rep.written += 1;
                     }
                 }
+                if let Some(t) = &mut self.sink {
+                    t.record(&r);
+                }
                 if self.capture {
                     rep.captured.push(r);
                 }
@@ -1019,6 +1119,14 @@ impl Housekeeping {
                 } else if l.present() {
                     l.remove();
                 }
+            }
+            while let Some(Ok(f)) = self.can_rx.as_mut().map(|c| c.pop()) {
+                if let Some(t) = &mut self.sink {
+                    t.can(&f);
+                }
+            }
+            if let Some(t) = &mut self.sink {
+                t.maintain();
             }
             let mut newest = None;
             while let Ok(s) = self.snap_rx.pop() {
@@ -1059,6 +1167,7 @@ impl Housekeeping {
         if let Some(w) = &mut self.csv {
             let _ = w.flush();
         }
+        rep.telemetry = self.sink.take().map(Telemetry::finish);
         rep
     }
 }
@@ -1150,8 +1259,19 @@ impl Daemon {
             }
             None => None,
         };
+        let mut rtc = cfg.rt;
+        rtc.period_ns = (cfg.control.period * 1e9).round() as u64;
+        let period = Duration::from_nanos(rtc.period_ns);
+        let sink = Telemetry::start(&cfg.telemetry, opts.mcap.clone(), period)?;
+        let wants_can = cfg.telemetry.can_frames && sink.is_some();
+        let can_ring = if wants_can {
+            cfg.telemetry.can_ring_capacity
+        } else {
+            0
+        };
+        let live = sink.as_ref().and_then(|s| s.live()).map(|l| l.1);
         let stop = Arc::new(AtomicBool::new(false));
-        let (mut task, outer, dropped) = task(cfg, transport, stop.clone());
+        let (mut task, outer, dropped) = task(cfg, transport, stop.clone(), can_ring);
         if let Some(flag) = &opts.estop_signal {
             task.estop = Arc::new(EStopLine::with_signal(flag.clone()));
         }
@@ -1163,8 +1283,6 @@ impl Daemon {
         }
         let estop = task.estop_line();
         let hk_stop = Arc::new(AtomicBool::new(false));
-        let mut rtc = cfg.rt;
-        rtc.period_ns = (cfg.control.period * 1e9).round() as u64;
         let loop_handle = rt::spawn_phased(rt::runner::THREAD_NAME, &rtc, move |t| {
             let c = task.tick(t.tick, t.wake_ns);
             (c, task.inputs_ns())
@@ -1177,6 +1295,8 @@ impl Daemon {
             applied: loop_handle.applied(),
             stats: loop_handle.stats_cell(),
             telem_dropped: dropped,
+            can_dropped: outer.can_dropped.clone(),
+            live,
             stopping: stop.clone(),
             started: Instant::now(),
             estop: estop.clone(),
@@ -1187,6 +1307,8 @@ impl Daemon {
             telem_rx: outer.telem_rx,
             snap_rx: outer.snap_rx,
             csv,
+            can_rx: outer.can_rx,
+            sink,
             capture: opts.capture,
             notify: opts.notify,
             heartbeat: loop_handle.heartbeat(),

@@ -84,6 +84,7 @@ impl InLoop {
                 now,
                 &mut budget,
                 false,
+                &mut |_| {},
             );
             if let Some(f) = self.cycle.open(self.bus.now()) {
                 let _ = self.daemon_ep.try_send(&f);
@@ -109,6 +110,7 @@ impl InLoop {
             now,
             &mut budget,
             sync,
+            &mut |_| {},
         );
         let t = if sync {
             self.cycle.close();
