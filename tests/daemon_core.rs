@@ -156,8 +156,7 @@ fn assert_latched_then_cleared(l: &mut InLoop) {
     assert_eq!(l.core.state(), DaemonState::Idle);
     l.run_until(50, |_, _| false);
     assert!(l.core.fault().is_none());
-    // Open first: a grasp cannot start with the fingertips on the object
-    // (O-ToF below its minimum range: W cannot be measured).
+    // Open, then grasp again from the open position.
     l.command(Command::Release).unwrap();
     let n = l.run_until(5000, |l, _| l.core.state() == DaemonState::Idle);
     assert!(n < 5000, "never reopened after clear");

@@ -87,15 +87,6 @@ pub enum CommandError {
         /// The configured minimum [m].
         min: f64,
     },
-    /// A sensor reading cannot measure W now (ξ saturated, or the O-ToF
-    /// below its minimum range: the object is already at the fingertip).
-    #[error("cannot start grasp: finger {finger} {what}")]
-    CannotMeasure {
-        /// Finger number, 1 or 2.
-        finger: u8,
-        /// Which reading.
-        what: &'static str,
-    },
 }
 
 /// Name of a state, as the API reports it.
@@ -799,20 +790,10 @@ impl Core {
                 }
                 let g = self.resolve_gains(f_d, d_pd)?;
                 let s = self.sample().ok_or(CommandError::NotReady)?;
-                for (j, sensor) in self.sensors.iter().enumerate() {
-                    let Some(sensor) = sensor else { continue };
-                    let what = if sensor.msg.tof_below_min {
-                        "O-ToF is below its minimum range: the object is already at the fingertip, W cannot be measured"
-                    } else if sensor.msg.rli_saturated {
-                        "O-RLI is saturated: the fingertip already presses on the object"
-                    } else {
-                        continue;
-                    };
-                    return Err(CommandError::CannotMeasure {
-                        finger: j as u8 + 1,
-                        what,
-                    });
-                }
+                // A reading below the O-ToF's minimum range is at most that
+                // range: W comes out too wide, K_i,init = 2·F_d/W too low, the
+                // grasp softer (the safe direction); so it may start, e.g.
+                // to take over an object a restarted daemon holds.
                 let width = self.ctrl.start(&s, g).map_err(CommandError::Start)?;
                 if width < self.safety.min_object_width {
                     self.ctrl.stop();

@@ -894,11 +894,13 @@ impl super::api::Backend for ControlHandle {
     }
 
     fn estop(&self) -> Result<(), super::api::BackendError> {
-        // Runs on the e-stop socket's only thread: a short wait for the
-        // loop's confirmation (normally one period). On timeout the e-stop
-        // stays posted and persisted; the loop takes it when it runs.
+        // Runs on the e-stop socket's only thread; waiting there is harmless
+        // (the e-stop is posted and persisted before the wait, and a second
+        // e-stop has nothing to add), so wait for the loop's confirmation
+        // (normally one period) up to just under the client's 500 ms. On a
+        // timeout the e-stop stays posted; the loop takes it when it runs.
         // Not refused while shutting down: the stop is zero torque anyway.
-        Ok(ControlHandle::estop(self, Duration::from_millis(50))?)
+        Ok(ControlHandle::estop(self, Duration::from_millis(400))?)
     }
 
     fn snapshot(&self) -> Snapshot {

@@ -163,9 +163,7 @@ impl From<&CommandError> for ErrorKind {
             CommandError::NotReady => ErrorKind::NotReady,
             CommandError::WrongState { .. } => ErrorKind::WrongState,
             CommandError::OutOfRange { .. } => ErrorKind::OutOfRange,
-            CommandError::Start(_)
-            | CommandError::NarrowObject { .. }
-            | CommandError::CannotMeasure { .. } => ErrorKind::StartFailed,
+            CommandError::Start(_) | CommandError::NarrowObject { .. } => ErrorKind::StartFailed,
             CommandError::FaultPersists(_) => ErrorKind::FaultPersists,
         }
     }
