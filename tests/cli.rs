@@ -302,8 +302,16 @@ const NOT_NUMERIC: &[&str] = &[
     "socket",
 ];
 
+/// One real-time `proxgripd --sim` at a time (two SCHED_FIFO loops each on a
+/// 2-core machine starve each other otherwise).
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    LOCK.lock().unwrap_or_else(|p| p.into_inner())
+}
+
 #[test]
 fn every_numeric_flag_takes_a_negative_value() {
+    let _serial = serial();
     let out = tempfile::tempdir().unwrap();
     let sock = out.path().join("absent.sock");
     // The table covers every value flag of every (sub)command's --help.
@@ -363,6 +371,7 @@ fn short_grasp(out: &Path) -> Command {
 
 #[test]
 fn no_ansi_colour_when_stderr_is_not_a_terminal() {
+    let _serial = serial();
     let out = tempfile::tempdir().unwrap();
     let o = short_grasp(out.path()).output().unwrap();
     let err = String::from_utf8_lossy(&o.stderr);
@@ -387,6 +396,7 @@ fn on_tty(cmd: &str, no_color: bool) -> String {
 
 #[test]
 fn colour_on_a_terminal_unless_no_color() {
+    let _serial = serial();
     let out = tempfile::tempdir().unwrap();
     let cmd = format!(
         "{} --sim --grasp --hold 0.3 --no-api --out {}",
@@ -436,6 +446,7 @@ impl Backend for Stub {
 
 #[test]
 fn a_closed_stdout_pipe_ends_every_binary_quietly() {
+    let _serial = serial();
     let dir = tempfile::tempdir().unwrap();
     let sock: PathBuf = dir.path().join("api.sock");
     let cfg = ApiConfig {

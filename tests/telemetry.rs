@@ -51,8 +51,17 @@ fn grasp(out: &Path, extra: &[&str]) -> Output {
         .expect("run proxgripd")
 }
 
+/// One real-time `proxgripd --sim` at a time: several at once (each with two
+/// SCHED_FIFO loops) on a 2-core machine starve each other into sensor
+/// timeouts, which is not what these tests are about.
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    LOCK.lock().unwrap_or_else(|p| p.into_inner())
+}
+
 #[test]
 fn sim_grasp_mcap_matches_csv_in_python_mcap() {
+    let _serial = serial();
     let _g = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
     let dir = tempfile::tempdir().unwrap();
     let d = grasp(dir.path(), &[]);
@@ -71,6 +80,7 @@ fn sim_grasp_mcap_matches_csv_in_python_mcap() {
 
 #[test]
 fn live_view_serves_python_websockets_during_a_grasp() {
+    let _serial = serial();
     let _g = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
     for proto in ["foxglove.websocket.v1", "foxglove.sdk.v1"] {
         let dir = tempfile::tempdir().unwrap();
@@ -85,6 +95,7 @@ fn live_view_serves_python_websockets_during_a_grasp() {
 
 #[test]
 fn a_full_disk_is_counted_and_the_grasp_goes_on() {
+    let _serial = serial();
     let _g = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
     if !Path::new("/dev/full").exists() {
         panic!("/dev/full missing: cannot simulate a full disk");
@@ -112,6 +123,7 @@ fn a_full_disk_is_counted_and_the_grasp_goes_on() {
 
 #[test]
 fn candump_log_to_mcap_with_proxgripctl_decode() {
+    let _serial = serial();
     let dir = tempfile::tempdir().unwrap();
     let log = dir.path().join("candump.log");
     let out = dir.path().join("bus.mcap");
@@ -184,6 +196,7 @@ fn proxgrip_sample_log() -> String {
 
 #[test]
 fn dashboard_layout_names_only_published_fields() {
+    let _serial = serial();
     use proxgrip::telemetry::Topic;
     let text = std::fs::read_to_string(
         Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/foxglove/proxgrip-layout.json"),
