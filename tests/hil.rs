@@ -568,14 +568,15 @@ fn hil_estop_gets_through_hostile_clients() {
         return;
     };
     grasp_to_holding(&env, &bus, &mut api, "grasp");
-    let h = hostile::Hostile::start(
-        &cfg.api.socket,
-        &cfg.api.estop_socket_path(),
-        hostile::Mix::sixteen(),
-    );
-    std::thread::sleep(env.patient(Duration::from_millis(500)));
     let mut lat_ms = Vec::new();
+    let mut dropped = 0;
     for round in 0..3 {
+        let h = hostile::Hostile::start(
+            &cfg.api.socket,
+            &cfg.api.estop_socket_path(),
+            hostile::Mix::sixteen(),
+        );
+        std::thread::sleep(env.patient(Duration::from_millis(500)));
         let t0 = monotonic_now_ns();
         let o = Command::new(env!("CARGO_BIN_EXE_proxgripctl"))
             .arg("--socket")
@@ -598,19 +599,19 @@ fn hil_estop_gets_through_hostile_clients() {
         lat_ms.push((first - t0) as f64 * 1e-6);
         bus.wait_status(t0, env.patient(Duration::from_secs(2)), |_, f| f == 9)
             .expect("estop on the bus");
-        // clear through the hostile load too (a fresh connection may be
-        // refused while all slots are held: retry within the patience).
+        dropped += h
+            .counts()
+            .dropped
+            .load(std::sync::atomic::Ordering::Relaxed);
+        // The hostile clients (all of our uid) hold every main-socket slot
+        // and the per-uid bound by design; the operator's clear comes after.
+        h.stop();
         wait_for(env.patient(Duration::from_secs(10)), || {
             api.command(Cmd::Clear).ok()
         })
-        .unwrap_or_else(|| panic!("round {round}: clear never got a slot"));
+        .unwrap_or_else(|| panic!("round {round}: clear refused after the hostile clients left"));
         wait_idle(&env, &bus, monotonic_now_ns(), "after clear");
     }
-    let dropped = h
-        .counts()
-        .dropped
-        .load(std::sync::atomic::Ordering::Relaxed);
-    h.stop();
     note(
         env.test,
         &format!(

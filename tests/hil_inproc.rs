@@ -182,7 +182,11 @@ fn hil_inproc_grasp_candump_latency_clean_run() {
             bad as f64 / minutes
         ),
     );
-    assert_eq!(end.state, "holding");
+    assert_eq!(
+        end.state, "holding",
+        "fault {:?} during the clean run; lost {lost}, rejected {bad}",
+        end.fault
+    );
     assert_eq!((lost, bad), (0, 0), "frames lost/rejected in a clean run");
 
     // The log decodes back into what the daemon reported.
