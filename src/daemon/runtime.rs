@@ -785,12 +785,9 @@ impl ControlHandle {
     /// waits up to `timeout` for the loop to confirm it acted. A timeout
     /// leaves the request posted: the loop acts on it when it next runs.
     pub fn estop(&self, timeout: Duration) -> Result<(), SubmitError> {
-        let seq = self.estop.post();
         // Persisted before the answer: an acknowledged e-stop survives a hung
         // loop (watchdog restart) or a crash right after.
-        if let Some(l) = &self.latch {
-            l.ensure("requested through the API");
-        }
+        let seq = self.post_estop();
         let t0 = Instant::now();
         while !self.estop.taken(seq) {
             if t0.elapsed() > timeout {
@@ -799,6 +796,16 @@ impl ControlHandle {
             std::thread::sleep(Duration::from_micros(50));
         }
         Ok(())
+    }
+
+    /// Posts an e-stop and persists it; returns without waiting for the
+    /// loop (which takes it at the top of its next tick's output).
+    pub fn post_estop(&self) -> u64 {
+        let seq = self.estop.post();
+        if let Some(l) = &self.latch {
+            l.ensure("requested through the API");
+        }
+        seq
     }
 
     /// The e-stop line (for a signal handler: [`EStopLine::signal_flag`]).
@@ -894,13 +901,13 @@ impl super::api::Backend for ControlHandle {
     }
 
     fn estop(&self) -> Result<(), super::api::BackendError> {
-        // Runs on the e-stop socket's only thread; waiting there is harmless
-        // (the e-stop is posted and persisted before the wait, and a second
-        // e-stop has nothing to add), so wait for the loop's confirmation
-        // (normally one period) up to just under the client's 500 ms. On a
-        // timeout the e-stop stays posted; the loop takes it when it runs.
+        // Runs on the e-stop socket's only thread: answers once the e-stop is
+        // posted on the lock-free line and persisted; the loop acts on it at
+        // its next tick (seen on the bus, not waited for here, so a stalled
+        // loop cannot delay the answer or the next client).
         // Not refused while shutting down: the stop is zero torque anyway.
-        Ok(ControlHandle::estop(self, Duration::from_millis(400))?)
+        self.post_estop();
+        Ok(())
     }
 
     fn snapshot(&self) -> Snapshot {

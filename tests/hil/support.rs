@@ -105,7 +105,11 @@ pub fn env(test: &'static str) -> Option<Env> {
             // when the host is busy; 300 ms keeps 1.5 T within the 500 ms
             // delay queue of the fault injector.
             stream_timeout_ms: 300.0,
-            watchdog_ms: 450.0,
+            // 450 ms tripped the simulated drives in clean guest runs on a
+            // loaded host (a drive_fault in hil_inproc's clean run; the
+            // systemd scenario measured the same): 1000 ms, the largest
+            // drive watchdog the simulator accepts.
+            watchdog_ms: 1000.0,
             slack_ms: 250.0,
             patience: 4.0,
         },
