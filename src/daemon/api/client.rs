@@ -15,7 +15,7 @@ pub const MAX_REPLY_BYTES: usize = 1 << 20;
 
 /// How long [`ApiClient::estop`] gives the e-stop socket before it tries
 /// the main socket (the daemon answers there at once or not at all).
-pub const ESTOP_SOCKET_TIMEOUT: Duration = Duration::from_millis(500);
+pub const ESTOP_SOCKET_TIMEOUT: Duration = Duration::from_secs(2);
 
 /// Why a request did not produce a result.
 #[derive(Debug, thiserror::Error)]
