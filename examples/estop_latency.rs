@@ -12,7 +12,6 @@
 //! transport (a wrapper around it), on CLOCK_MONOTONIC like the request's.
 
 use clap::Parser;
-use proxgrip::can::codec::{DriveMode, MotorCommand};
 use proxgrip::can::{
     ringbus, CanTransport, Codec, Frame, Message, MessageKind, Rx, SocketCanTransport,
     TransportError, TransportStats,
@@ -67,16 +66,8 @@ impl<T: CanTransport> CanTransport for Tap<T> {
             if let Ok(d) = self.codec.decode(frame) {
                 // The e-stop's frame: Disabled, not an enable-low tick of the
                 // watchdog handshake.
-                if let Message::MotorCommand(
-                    _,
-                    MotorCommand {
-                        enable: false,
-                        force,
-                        mode: DriveMode::Disabled,
-                    },
-                ) = d.message
-                {
-                    if force == 0.0 {
+                if let Message::MotorCommand(_, c) = d.message {
+                    if c.is_disabled_zero() {
                         self.seen_at.store(now_ns(), Ordering::Release);
                     }
                 }

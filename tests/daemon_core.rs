@@ -500,11 +500,6 @@ impl Monitor {
     }
 }
 
-fn is_zero_torque(c: &proxgrip::can::codec::MotorCommand) -> bool {
-    use proxgrip::can::codec::DriveMode;
-    !c.enable && c.force == 0.0 && c.mode == DriveMode::Disabled
-}
-
 /// Failed before the fault set: with `hold_open`, an e-stop while another
 /// fault was latched answered ok but kept the drives in HoldOpen and did not
 /// count `faults.estop`.
@@ -531,7 +526,7 @@ fn estop_wins_over_a_latched_fault_with_hold_open() {
     let r = l.step();
     let cmds = mon.commands();
     assert_eq!(cmds.len(), 2, "one command per drive in the e-stop tick");
-    assert!(cmds.iter().all(|(_, c)| is_zero_torque(c)), "{cmds:?}");
+    assert!(cmds.iter().all(|(_, c)| c.is_disabled_zero()), "{cmds:?}");
     assert_eq!(
         r.fault,
         FaultCode::EStop.code(),
@@ -543,7 +538,7 @@ fn estop_wins_over_a_latched_fault_with_hold_open() {
     // The first fault and its time stay in the report.
     assert_eq!(l.core.fault().unwrap().code, FaultCode::SensorTimeout);
     l.run_until(20, |_, _| false);
-    assert!(mon.commands().iter().all(|(_, c)| is_zero_torque(c)));
+    assert!(mon.commands().iter().all(|(_, c)| c.is_disabled_zero()));
 
     // Clear while the sensor is still silent: refused, the e-stop stays, zero torque on.
     assert_eq!(
@@ -552,7 +547,7 @@ fn estop_wins_over_a_latched_fault_with_hold_open() {
     );
     assert!(l.core.causes().contains(FaultCode::EStop));
     l.run_until(10, |_, _| false);
-    assert!(mon.commands().iter().all(|(_, c)| is_zero_torque(c)));
+    assert!(mon.commands().iter().all(|(_, c)| c.is_disabled_zero()));
     // Cause gone: the clear ends both.
     l.gripper.set_faults(SimFaults::default());
     l.run_until(5, |_, _| false);
@@ -600,7 +595,7 @@ fn restart_after_estop_starts_latched_at_zero_torque() {
     assert_eq!(l.core.state(), DaemonState::Fault);
     assert!(l.core.causes().contains(FaultCode::EStop));
     let cmds = mon.commands();
-    assert!(!cmds.is_empty() && cmds.iter().all(|(_, c)| is_zero_torque(c)));
+    assert!(!cmds.is_empty() && cmds.iter().all(|(_, c)| c.is_disabled_zero()));
     assert!(matches!(
         l.command(grasp()),
         Err(CommandError::WrongState { .. })
@@ -621,7 +616,7 @@ fn start_policy_disabled_keeps_zero_torque_until_a_command() {
     assert!(l.core.ready(), "not ready");
     assert_eq!(l.core.fault(), None);
     let cmds = mon.commands();
-    assert!(cmds.len() > 100 && cmds.iter().all(|(_, c)| is_zero_torque(c)));
+    assert!(cmds.len() > 100 && cmds.iter().all(|(_, c)| c.is_disabled_zero()));
     l.command(Command::Stop).unwrap(); // "hold where you are"
     l.run_until(5, |_, _| false);
     let cmds = mon.commands();
@@ -689,7 +684,7 @@ fn start_policy_disabled_outlives_a_clear() {
     mon.commands();
     l.run_until(50, |_, _| false);
     let cmds = mon.commands();
-    assert!(cmds.iter().all(|(_, c)| is_zero_torque(c)), "{cmds:?}");
+    assert!(cmds.iter().all(|(_, c)| c.is_disabled_zero()), "{cmds:?}");
     l.command(Command::Stop).unwrap();
     l.run_until(5, |_, _| false);
     assert!(mon.commands().iter().all(|(_, c)| c.enable));

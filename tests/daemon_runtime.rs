@@ -31,7 +31,7 @@ fn startup_backlog_is_drained_before_timeouts_apply() {
     assert_eq!(task.core().counters().rx_frames, 1004);
 }
 
-use proxgrip::can::codec::{DriveMode, MotorCommand};
+use proxgrip::can::codec::MotorCommand;
 use proxgrip::can::{Codec, ErrorFrame, MemBus, MemEndpoint, Message};
 use proxgrip::daemon::runtime::{RtTask, TestEnds, SAFE_STOP_TICKS};
 use proxgrip::daemon::{Command, FaultCode};
@@ -102,10 +102,6 @@ impl Rig {
     }
 }
 
-fn zero_torque(c: &MotorCommand) -> bool {
-    !c.enable && c.force == 0.0 && c.mode == DriveMode::Disabled
-}
-
 /// Failed before request deadlines: a request the API had given up on (its
 /// client was told "timeout") was still executed when the loop got to it.
 #[test]
@@ -155,7 +151,7 @@ fn an_orderly_stop_sends_zero_torque_for_three_periods() {
     assert_eq!(ticks + 1, SAFE_STOP_TICKS as usize);
     let cmds = r.commands();
     assert_eq!(cmds.len(), 2 * SAFE_STOP_TICKS as usize, "{cmds:?}");
-    assert!(cmds.iter().all(zero_torque), "{cmds:?}");
+    assert!(cmds.iter().all(MotorCommand::is_disabled_zero), "{cmds:?}");
 }
 
 /// Failed before every read counted against the budget: after 16 error
@@ -202,7 +198,7 @@ fn the_estop_line_is_taken_at_the_top_of_the_next_tick() {
     assert!(r.task.core().causes().contains(FaultCode::EStop));
     let cmds = r.commands();
     assert_eq!(cmds.len(), 2);
-    assert!(cmds.iter().all(zero_torque));
+    assert!(cmds.iter().all(MotorCommand::is_disabled_zero));
     // The signal flag (SIGUSR1) takes the same path.
     r.ends.command(Command::ClearFault);
     r.run(2);
@@ -227,7 +223,10 @@ fn a_clear_in_the_same_tick_cannot_undo_an_estop() {
     assert!(r.task.estop_line().taken(seq));
     assert!(r.task.core().causes().contains(FaultCode::EStop));
     let cmds = r.commands();
-    assert!(!cmds.is_empty() && cmds.iter().all(zero_torque), "{cmds:?}");
+    assert!(
+        !cmds.is_empty() && cmds.iter().all(MotorCommand::is_disabled_zero),
+        "{cmds:?}"
+    );
 }
 
 /// Review finding: the loop compared the deadline with its wake time, so a

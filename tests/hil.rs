@@ -408,10 +408,6 @@ fn last_per_finger(
     last
 }
 
-fn zero_torque(c: &proxgrip::can::codec::MotorCommand) -> bool {
-    !c.enable && c.force == 0.0 && c.mode == proxgrip::can::codec::DriveMode::Disabled
-}
-
 /// Issue 9: an e-stop while a `hold_open` fault is latched switches the
 /// drives from HoldOpen to zero torque (before: answered ok, kept HoldOpen).
 #[test]
@@ -452,14 +448,14 @@ fn hil_estop_during_a_hold_open_fault_is_zero_torque() {
     let after = bus.commands(t_seen);
     assert!(!after.is_empty());
     assert!(
-        after.iter().all(|(_, _, c)| zero_torque(c)),
+        after.iter().all(|(_, _, c)| c.is_disabled_zero()),
         "commands after the e-stop: {:?}",
         &after[..after.len().min(6)]
     );
     let first_zero = bus
         .commands(t_estop)
         .iter()
-        .find(|(_, _, c)| zero_torque(c))
+        .find(|(_, _, c)| c.is_disabled_zero())
         .map(|(t, _, _)| *t)
         .unwrap();
     note(
@@ -498,12 +494,12 @@ fn hil_sigterm_sends_zero_torque_before_exit() {
     let last = last_per_finger(&cmds);
     for (j, c) in last.iter().enumerate() {
         let c = c.unwrap_or_else(|| panic!("no command of finger {j} after SIGTERM"));
-        assert!(zero_torque(&c), "finger {j}'s last command {c:?}");
+        assert!(c.is_disabled_zero(), "finger {j}'s last command {c:?}");
     }
     let tail_zero = cmds
         .iter()
         .rev()
-        .take_while(|(_, _, c)| zero_torque(c))
+        .take_while(|(_, _, c)| c.is_disabled_zero())
         .count();
     assert!(
         tail_zero >= 6,
@@ -539,7 +535,7 @@ fn hil_restart_after_estop_starts_latched() {
         .unwrap_or_else(|| panic!("restarted daemon not latched in estop\n{}", d2.tail()));
     std::thread::sleep(env.patient(Duration::from_millis(200)));
     let cmds = bus.commands(t1);
-    assert!(!cmds.is_empty() && cmds.iter().all(|(_, _, c)| zero_torque(c)));
+    assert!(!cmds.is_empty() && cmds.iter().all(|(_, _, c)| c.is_disabled_zero()));
     wait_for(env.patient(Duration::from_secs(5)), || {
         cfg.api.socket.exists().then_some(())
     });
@@ -606,7 +602,7 @@ fn hil_estop_gets_through_hostile_clients() {
         let first = wait_for(env.patient(Duration::from_secs(2)), || {
             bus.commands(t0)
                 .iter()
-                .find(|(_, _, c)| zero_torque(c))
+                .find(|(_, _, c)| c.is_disabled_zero())
                 .map(|(t, _, _)| *t)
         })
         .unwrap_or_else(|| panic!("round {round}: no zero-torque frame\n{}", d.tail()));

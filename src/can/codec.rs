@@ -92,6 +92,14 @@ pub struct MotorCommand {
     pub mode: DriveMode,
 }
 
+impl MotorCommand {
+    /// The daemon's zero-torque command: Disabled, Enable 0, 0 N (e-stop,
+    /// safe stop, not ready).
+    pub fn is_disabled_zero(&self) -> bool {
+        !self.enable && self.force == 0.0 && self.mode == DriveMode::Disabled
+    }
+}
+
 /// Drive status bits (`MotorFeedbackN`).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct DriveStatus {
