@@ -184,13 +184,9 @@ fn err_of(r: &Reply) -> (ErrorKind, &str) {
     (e.kind, &e.message)
 }
 
-/// The tests of this binary run one at a time: tracing's callsite interest
-/// and max-level caches are process-wide, and a test's thread-local capture
-/// subscriber lost events to servers of other tests running in parallel.
-fn serial() -> std::sync::MutexGuard<'static, ()> {
-    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
-    LOCK.lock().unwrap_or_else(|p| p.into_inner())
-}
+#[path = "support/serial.rs"]
+mod serial;
+use serial::serial;
 
 #[test]
 fn ping_echoes_id() {

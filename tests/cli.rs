@@ -302,12 +302,9 @@ const NOT_NUMERIC: &[&str] = &[
     "socket",
 ];
 
-/// One real-time `proxgripd --sim` at a time (two SCHED_FIFO loops each on a
-/// 2-core machine starve each other otherwise).
-fn serial() -> std::sync::MutexGuard<'static, ()> {
-    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
-    LOCK.lock().unwrap_or_else(|p| p.into_inner())
-}
+#[path = "support/serial.rs"]
+mod serial;
+use serial::serial;
 
 #[test]
 fn every_numeric_flag_takes_a_negative_value() {

@@ -51,13 +51,9 @@ fn grasp(out: &Path, extra: &[&str]) -> Output {
         .expect("run proxgripd")
 }
 
-/// One real-time `proxgripd --sim` at a time: several at once (each with two
-/// SCHED_FIFO loops) on a 2-core machine starve each other into sensor
-/// timeouts, which is not what these tests are about.
-fn serial() -> std::sync::MutexGuard<'static, ()> {
-    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
-    LOCK.lock().unwrap_or_else(|p| p.into_inner())
-}
+#[path = "support/serial.rs"]
+mod serial;
+use serial::serial;
 
 #[test]
 fn sim_grasp_mcap_matches_csv_in_python_mcap() {
