@@ -679,6 +679,8 @@ struct Recorder {
     estops: Mutex<Vec<Instant>>,
     commands: Mutex<Vec<Command>>,
     snapshot: Snapshot,
+    /// How long `estop()` takes (a slow disk under the latch file).
+    estop_delay: Mutex<Duration>,
 }
 
 impl Recorder {
@@ -687,6 +689,7 @@ impl Recorder {
             estops: Mutex::new(Vec::new()),
             commands: Mutex::new(Vec::new()),
             snapshot: proxgrip::daemon::Core::new(&Config::default()).snapshot(),
+            estop_delay: Mutex::new(Duration::ZERO),
         })
     }
     fn estops(&self) -> Vec<Instant> {
@@ -701,6 +704,7 @@ impl Backend for Recorder {
     }
     fn estop(&self) -> Result<(), BackendError> {
         self.estops.lock().unwrap().push(Instant::now());
+        std::thread::sleep(*self.estop_delay.lock().unwrap());
         Ok(())
     }
     fn snapshot(&self) -> Snapshot {
@@ -1239,6 +1243,76 @@ fn estop_gets_through_sixteen_hostile_clients() {
     assert!(h.counts().reply_bytes.load(Ordering::Relaxed) > 0);
     h.stop();
     assert!(rec.commands.lock().unwrap().is_empty());
+}
+
+// Fails on the code before: the e-stop thread expired connections before
+// reading what they had sent, so a line that arrived while the thread was
+// busy (here: a slow `Backend::estop`; in the TCG guest: a stall) was
+// dropped unread, and proxgripctl fell back to the (full) main socket.
+#[test]
+fn an_estop_line_that_arrived_while_the_thread_was_busy_is_served() {
+    let _serial = serial();
+    let t = ApiTimeouts {
+        estop: Duration::from_millis(100),
+        ..ApiTimeouts::default()
+    };
+    let (_d, rec, s) = recorder_server(|_| {}, t);
+    *rec.estop_delay.lock().unwrap() = Duration::from_millis(400);
+    // B is accepted and pending (nothing sent yet)...
+    let mut b = Raw::new(s.estop_path());
+    std::thread::sleep(Duration::from_millis(30));
+    // ...A's e-stop keeps the thread busy for 400 ms, and B sends its line
+    // meanwhile, well within B's deadline.
+    let a = std::thread::spawn({
+        let p = s.estop_path().to_path_buf();
+        move || Raw::new(&p).ask(r#"{"id":1,"cmd":"estop"}"#)
+    });
+    std::thread::sleep(Duration::from_millis(30));
+    b.send(b"{\"id\":2,\"cmd\":\"estop\"}\n");
+    assert!(a.join().unwrap().ok);
+    let r = b.reply();
+    assert_eq!((r.ok, r.id), (true, Some(2)), "{r:?}");
+    assert_eq!(rec.estops().len(), 2);
+    assert_eq!(s.stats().estop_socket_dropped, 0);
+}
+
+// Fails on the code before: one try on each socket, so a full main socket
+// behind an unreachable e-stop socket ended in `busy` at once.
+#[test]
+fn estop_client_tries_both_sockets_again_until_its_timeout() {
+    let _serial = serial();
+    let (_d, rec, s) = recorder_server(
+        |a| {
+            a.max_clients = 1;
+            a.max_clients_per_uid = 1;
+        },
+        ApiTimeouts::default(),
+    );
+    std::fs::remove_file(s.estop_path()).unwrap();
+    let mut holder = Raw::new(s.path());
+    assert!(holder.ask(r#"{"cmd":"ping"}"#).ok);
+    let t0 = Instant::now();
+    let release = std::thread::spawn(move || {
+        std::thread::sleep(Duration::from_millis(300));
+        drop(holder);
+    });
+    let via = ApiClient::estop(s.estop_path(), s.path(), TIMEOUT).unwrap();
+    assert_eq!(via, s.path());
+    assert!(t0.elapsed() >= Duration::from_millis(300));
+    assert_eq!(rec.estops().len(), 1);
+    release.join().unwrap();
+
+    // Still full at the timeout: both sockets' failures are reported.
+    let mut holder = Raw::new(s.path());
+    assert!(holder.ask(r#"{"cmd":"ping"}"#).ok);
+    let e = ApiClient::estop(s.estop_path(), s.path(), Duration::from_millis(200)).unwrap_err();
+    let msg = e.to_string();
+    assert!(matches!(e, ClientError::EStopNotDelivered { .. }), "{msg}");
+    assert!(
+        msg.contains("e-stop socket") && msg.contains("busy"),
+        "{msg}"
+    );
+    assert_eq!(rec.estops().len(), 1);
 }
 
 #[test]

@@ -4,7 +4,7 @@
 use std::io::{self, BufReader, Write};
 use std::os::unix::net::UnixStream;
 use std::path::{Path, PathBuf};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use serde_json::Value;
 
@@ -16,6 +16,9 @@ pub const MAX_REPLY_BYTES: usize = 1 << 20;
 /// How long [`ApiClient::estop`] gives the e-stop socket before it tries
 /// the main socket (the daemon answers there at once or not at all).
 pub const ESTOP_SOCKET_TIMEOUT: Duration = Duration::from_secs(2);
+
+/// Pause of [`ApiClient::estop`] before it tries both sockets again.
+const ESTOP_RETRY: Duration = Duration::from_millis(20);
 
 /// Why a request did not produce a result.
 #[derive(Debug, thiserror::Error)]
@@ -57,6 +60,14 @@ pub enum ClientError {
         path: PathBuf,
         /// What is wrong.
         message: String,
+    },
+    /// Neither socket took the e-stop within the timeout.
+    #[error("e-stop not delivered: e-stop socket: {estop_socket}; main socket: {main_socket}")]
+    EStopNotDelivered {
+        /// The last failure on the e-stop socket.
+        estop_socket: Box<ClientError>,
+        /// The last failure on the main socket.
+        main_socket: Box<ClientError>,
     },
     /// The daemon refused the request.
     #[error("{kind}: {message}")]
@@ -109,27 +120,56 @@ impl ApiClient {
     /// thread in the daemon; hostile clients on the main socket cannot
     /// block it), then, if that cannot be reached or does not answer
     /// within [`ESTOP_SOCKET_TIMEOUT`], on the main socket `main_path`.
-    /// Returns the socket that accepted it. A `forbidden` refusal is final
-    /// (the main socket applies the same check).
+    /// While neither took it and `timeout` has not passed, both are tried
+    /// again (a stalled host, a full main socket). Returns the socket that
+    /// accepted it. A `forbidden` refusal is final (the main socket applies
+    /// the same check), and so is finding neither socket listening.
     pub fn estop(
         estop_path: &Path,
         main_path: &Path,
         timeout: Duration,
     ) -> Result<PathBuf, ClientError> {
-        let first = ApiClient::connect(estop_path, timeout.min(ESTOP_SOCKET_TIMEOUT))
-            .and_then(|mut c| c.request(&Request::Estop {}));
-        match first {
-            Ok(_) => return Ok(estop_path.to_path_buf()),
-            Err(
-                e @ ClientError::Refused {
+        let end = Instant::now() + timeout;
+        let left = || end.saturating_duration_since(Instant::now());
+        let attempt = |path: &Path, t: Duration| {
+            ApiClient::connect(path, t.max(Duration::from_millis(1)))
+                .and_then(|mut c| c.request(&Request::Estop {}))
+        };
+        let forbidden = |e: &ClientError| {
+            matches!(
+                e,
+                ClientError::Refused {
                     kind: ErrorKind::Forbidden,
                     ..
-                },
-            ) => return Err(e),
-            Err(e) => tracing::debug!(error = %e, "e-stop socket failed; trying the main socket"),
+                }
+            )
+        };
+        loop {
+            let on_estop = match attempt(estop_path, left().min(ESTOP_SOCKET_TIMEOUT)) {
+                Ok(_) => return Ok(estop_path.to_path_buf()),
+                Err(e) if forbidden(&e) => return Err(e),
+                Err(e) => e,
+            };
+            tracing::debug!(error = %on_estop, "e-stop socket failed; trying the main socket");
+            let on_main = match attempt(main_path, left().min(ESTOP_SOCKET_TIMEOUT)) {
+                Ok(_) => return Ok(main_path.to_path_buf()),
+                Err(e) if forbidden(&e) => return Err(e),
+                Err(e) => e,
+            };
+            let nobody = matches!(on_estop, ClientError::Connect { .. })
+                && matches!(on_main, ClientError::Connect { .. });
+            if nobody {
+                return Err(on_main); // nothing listens: retrying will not help
+            }
+            if left() <= ESTOP_RETRY {
+                return Err(ClientError::EStopNotDelivered {
+                    estop_socket: Box::new(on_estop),
+                    main_socket: Box::new(on_main),
+                });
+            }
+            tracing::debug!(error = %on_main, "main socket failed too; trying both again");
+            std::thread::sleep(ESTOP_RETRY);
         }
-        ApiClient::connect(main_path, timeout)?.request(&Request::Estop {})?;
-        Ok(main_path.to_path_buf())
     }
 
     /// Sends `req` and returns its `result`; a refusal is [`ClientError::Refused`].

@@ -66,7 +66,9 @@ impl From<&ApiConfig> for ApiTimeouts {
             idle: Duration::from_millis(c.idle_timeout_ms),
             request: Duration::from_millis(c.request_timeout_ms),
             write: Duration::from_secs(5),
-            estop: Duration::from_millis(100),
+            // Generous next to a client that writes right after connecting:
+            // a loaded or emulated host stalls a client for 100s of ms.
+            estop: Duration::from_millis(500),
         }
     }
 }
@@ -1034,12 +1036,6 @@ impl Shared {
         let mut next_conn = 0u64;
         while !self.stop.load(Ordering::SeqCst) {
             let now = Instant::now();
-            // Counted before the close, so a peer that sees EOF sees the count.
-            let expired = pending.iter().filter(|c| c.deadline <= now).count();
-            self.counters
-                .estop_socket_dropped
-                .fetch_add(expired as u64, Ordering::Relaxed);
-            pending.retain(|c| c.deadline > now);
             let pollfd = |fd| libc::pollfd {
                 fd,
                 events: libc::POLLIN,
@@ -1097,6 +1093,17 @@ impl Shared {
                     }
                 }
             }
+            // Expired only after a last read: a line that arrived while this
+            // thread was busy (another e-stop, a stall) is served, not dropped.
+            let now = Instant::now();
+            pending.retain_mut(|c| {
+                if c.deadline > now || !self.estop_read(c) {
+                    return c.deadline > now;
+                }
+                // Counted before the close, so a peer that sees EOF sees the count.
+                bump(&self.counters.estop_socket_dropped);
+                false
+            });
         }
         debug!("API e-stop thread ends");
     }
