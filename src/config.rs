@@ -30,7 +30,9 @@ pub enum ConfigError {
         message: String,
     },
     /// A value parsed but lies outside its allowed range.
-    #[error("{origin}:{line}:{column}: `{key}` = {value} is invalid: must be {allowed}")]
+    #[error("{origin}{}: `{key}` = {value}{} is invalid: must be {allowed}",
+        position(*.line, *.column),
+        if *.line == 0 && .origin != OVERRIDE { " (not in the file: the default)" } else { "" })]
     Invalid {
         /// File name or `<string>`.
         origin: String,
@@ -45,6 +47,18 @@ pub enum ConfigError {
         /// Human-readable allowed range.
         allowed: &'static str,
     },
+}
+
+/// [`ConfigError::Invalid::origin`] of [`Config::validate`].
+const OVERRIDE: &str = "<override>";
+
+/// `:line:column`, or nothing for a value not in the file (line 0).
+fn position(line: usize, column: usize) -> String {
+    if line == 0 {
+        String::new()
+    } else {
+        format!(":{line}:{column}")
+    }
 }
 
 /// Physical quantities of the gripper (Table I).
@@ -758,7 +772,7 @@ impl Config {
         match self.violations().into_iter().next() {
             None => Ok(()),
             Some(v) => Err(ConfigError::Invalid {
-                origin: "<override>".into(),
+                origin: OVERRIDE.into(),
                 line: 0,
                 column: 0,
                 key: v.key,
@@ -1243,6 +1257,16 @@ mod tests {
         assert_eq!(
             msg,
             "bad.toml:2:8: `control.deformation.zeta` = 0 is invalid: must be a finite number > 0"
+        );
+        // A default made invalid by another key has no position: say so.
+        let msg = Config::from_toml_str("[can]\ncommand_watchdog_ms = 1000.0\n", "bad.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            msg.starts_with(
+                "bad.toml: `safety.drive_enable_timeout_ms` = 100 (not in the file: the default) is invalid"
+            ),
+            "{msg}"
         );
     }
 
