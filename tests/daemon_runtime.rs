@@ -229,6 +229,52 @@ fn a_clear_in_the_same_tick_cannot_undo_an_estop() {
     );
 }
 
+/// Issue 9: the e-stop gets through a full command queue (the API keeps
+/// one request in flight, so only a test fills it): it is taken in the
+/// tick after the queue, whatever the queue held.
+#[test]
+fn an_estop_gets_through_a_full_command_queue() {
+    let cfg = Config::default();
+    let mut r = Rig::new(&cfg);
+    r.run(100);
+    r.ends.command(Command::Grasp {
+        f_d: None,
+        d_pd: None,
+    });
+    r.run(300);
+    r.commands();
+    let mut queued = 0;
+    while r.ends.try_command_until(
+        if queued % 2 == 0 {
+            Command::ClearFault
+        } else {
+            Command::Grasp {
+                f_d: None,
+                d_pd: None,
+            }
+        },
+        u64::MAX,
+    ) {
+        queued += 1;
+        assert!(queued < 1000, "the command ring never filled");
+    }
+    assert!(queued >= 2, "{queued}");
+    let seq = r.task.estop_line().post();
+    r.step();
+    assert!(r.task.estop_line().taken(seq));
+    assert!(r.task.core().causes().contains(FaultCode::EStop));
+    assert_eq!(r.task.core().counters().faults[FaultCode::EStop.index()], 1);
+    let cmds = r.commands();
+    assert!(
+        !cmds.is_empty() && cmds.iter().all(MotorCommand::is_disabled_zero),
+        "{cmds:?}"
+    );
+    // What the queue held afterwards cannot undo it.
+    r.run(20);
+    assert!(r.task.core().causes().contains(FaultCode::EStop));
+    assert!(r.commands().iter().all(MotorCommand::is_disabled_zero));
+}
+
 /// Review finding: the loop compared the deadline with its wake time, so a
 /// request the client had given up on could still run after a preemption.
 /// A request its client abandoned is never executed.

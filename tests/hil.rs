@@ -563,14 +563,14 @@ fn hil_estop_gets_through_hostile_clients() {
     let Some(mut api) = api_or_pending(&env, &cfg, "e-stop with hostile clients") else {
         return;
     };
-    grasp_to_holding(&env, &bus, &mut api, "grasp");
     let mut lat_ms = Vec::new();
     let mut dropped = 0;
-    // One round: in the TCG guest a second e-stop/clear round under a fresh
-    // hostile mix fell back from the e-stop socket to the full main socket
-    // (3 of 3 runs) — an open defect (closing note of issue 9), not covered
-    // up here: the first round's e-stop must get through.
-    for round in 0..1 {
+    // Two rounds, each under a fresh hostile mix: before the e-stop
+    // socket read a connection's line before expiring it, the second round
+    // in the TCG guest fell back to the full main socket and failed `busy`.
+    for round in 0..2 {
+        // Holding, so the e-stop's zero-torque frame is a change on the bus.
+        grasp_to_holding(&env, &bus, &mut api, "grasp");
         let h = hostile::Hostile::start(
             &cfg.api.socket,
             &cfg.api.estop_socket_path(),
@@ -584,21 +584,16 @@ fn hil_estop_gets_through_hostile_clients() {
             .arg("estop")
             .output()
             .expect("proxgripctl estop");
-        // What must hold is on the bus: the drives at zero torque. The
-        // client's own answer is noted, not asserted: in the TCG guest it
-        // sometimes gave up on the e-stop socket and reported the full main
-        // socket's `busy` although the e-stop had been delivered (an open
-        // defect, closing note of issue 9; in-process it never happened).
-        if !o.status.success() {
-            note(
-                env.test,
-                &format!(
-                    "round {round}: proxgripctl estop exit {:?}: {}",
-                    o.status.code(),
-                    String::from_utf8_lossy(&o.stderr).trim()
-                ),
-            );
-        }
+        let out = String::from_utf8_lossy(&o.stdout);
+        assert!(
+            o.status.success(),
+            "round {round}: proxgripctl estop exit {:?}: {}{}",
+            o.status.code(),
+            out,
+            String::from_utf8_lossy(&o.stderr).trim()
+        );
+        // The e-stop socket took it, not the (full) main socket.
+        assert!(out.contains("estop.sock"), "round {round}: {out}");
         let first = wait_for(env.patient(Duration::from_secs(2)), || {
             bus.commands(t0)
                 .iter()

@@ -618,13 +618,20 @@ impl TestEnds {
 
     /// Queues a command the loop must take by loop time `deadline_ns`.
     pub fn command_until(&mut self, cmd: Command, deadline_ns: u64) {
+        let _ = self.try_command_until(cmd, deadline_ns);
+    }
+
+    /// As [`Self::command_until`]; false if the command ring was full.
+    pub fn try_command_until(&mut self, cmd: Command, deadline_ns: u64) -> bool {
         self.seq += 1;
         self.claim.store(self.seq, Ordering::Release);
-        let _ = self.cmd_tx.push(Request {
-            seq: self.seq,
-            cmd,
-            deadline_ns,
-        });
+        self.cmd_tx
+            .push(Request {
+                seq: self.seq,
+                cmd,
+                deadline_ns,
+            })
+            .is_ok()
     }
 
     /// Gives up on the last command, as a client whose wait timed out does;
