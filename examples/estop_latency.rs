@@ -194,15 +194,35 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let period_us = cfg.control.period * 1e6;
     let mut lat_us = Vec::with_capacity(args.cycles);
     let mut failures = 0usize;
+    let mut other_faults = 0usize;
     for _ in 0..args.cycles {
         // Idle, enabled, no fault.
         let t_wait = Instant::now();
+        let mut other = false;
         while !ctl
             .snapshot()
             .is_some_and(|s| s.core.causes.is_empty() && s.core.record.fault == 0 && s.core.ready)
         {
+            // A fault other than ours (a starved simulator's sensor timeout
+            // on a loaded host): counted, cleared, and the cycle goes on.
+            let latched = ctl.snapshot().is_some_and(|s| {
+                !s.core.causes.is_empty() && !s.core.causes.contains(FaultCode::EStop)
+            });
+            if latched {
+                if !other {
+                    other_faults += 1;
+                    other = true;
+                }
+                let _ = ctl.submit(Command::ClearFault, Duration::from_millis(200));
+            }
             if t_wait.elapsed() > Duration::from_secs(5) {
-                return Err("daemon did not return to idle after clear".into());
+                let s = ctl.snapshot().map(|s| s.core);
+                return Err(format!(
+                    "daemon did not return to idle after clear (cycle {}): {:?}",
+                    lat_us.len() + failures,
+                    s.map(|c| (c.state, c.causes, c.record.fault, c.ready))
+                )
+                .into());
             }
             std::thread::sleep(Duration::from_millis(1));
         }
@@ -210,9 +230,20 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         seen_at.store(0, Ordering::Release);
         let t0 = now_ns();
         armed_at.store(t0, Ordering::Release);
-        if let Err(e) = send_estop(&estop_sock, &sock) {
-            failures += 1;
-            eprintln!("estop request failed: {e}");
+        let t_req = Instant::now();
+        match send_estop(&estop_sock, &sock) {
+            Err(e) => {
+                failures += 1;
+                eprintln!("estop request failed: {e}");
+            }
+            Ok(via) if via != estop_sock || t_req.elapsed() > Duration::from_millis(100) => {
+                eprintln!(
+                    "estop answered after {:?} via {}",
+                    t_req.elapsed(),
+                    via.display()
+                );
+            }
+            Ok(_) => {}
         }
         let t_wait = Instant::now();
         while seen_at.load(Ordering::Acquire) == 0 && t_wait.elapsed() < Duration::from_secs(2) {
@@ -225,9 +256,15 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         } else {
             lat_us.push(t1.saturating_sub(t0) as f64 * 1e-3);
         }
-        let estopped = ctl
-            .snapshot()
-            .is_some_and(|s| s.core.causes.contains(FaultCode::EStop));
+        // The snapshot is published every 10 ticks: it may lag the frame.
+        let t_wait = Instant::now();
+        let mut estopped = false;
+        while !estopped && t_wait.elapsed() < Duration::from_secs(1) {
+            estopped = ctl
+                .snapshot()
+                .is_some_and(|s| s.core.causes.contains(FaultCode::EStop));
+            std::thread::sleep(Duration::from_millis(1));
+        }
         if !estopped {
             continue; // the request never got through: counted as a failure above
         }
@@ -271,7 +308,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         lat_us.len()
     );
     println!(
-        "  p50 {p50:.0} µs ({:.2} periods), p99 {p99:.0} µs ({:.2} periods), max {max:.0} µs ({:.2} periods); failures {failures}",
+        "  p50 {p50:.0} µs ({:.2} periods), p99 {p99:.0} µs ({:.2} periods), max {max:.0} µs ({:.2} periods); failures {failures}; other faults cleared {other_faults}",
         p50 / period_us,
         p99 / period_us,
         max / period_us
@@ -281,7 +318,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         down.loop_stats.ticks, down.loop_stats.overruns
     );
     println!(
-        "RESULT transport={transport} hostile={} busy={} cycles={} p50_us={p50:.1} p99_us={p99:.1} max_us={max:.1} p99_periods={:.3} failures={failures}",
+        "RESULT transport={transport} hostile={} busy={} cycles={} p50_us={p50:.1} p99_us={p99:.1} max_us={max:.1} p99_periods={:.3} failures={failures} other_faults={other_faults}",
         args.hostile,
         args.busy,
         lat_us.len(),
@@ -301,8 +338,10 @@ fn tempfile_dir() -> std::io::Result<std::path::PathBuf> {
 mod hostile;
 
 /// What `proxgripctl estop` does: the e-stop socket first, then the main socket.
-fn send_estop(estop: &std::path::Path, main: &std::path::Path) -> Result<(), String> {
+fn send_estop(
+    estop: &std::path::Path,
+    main: &std::path::Path,
+) -> Result<std::path::PathBuf, String> {
     proxgrip::daemon::api::ApiClient::estop(estop, main, Duration::from_secs(1))
-        .map(|_| ())
         .map_err(|e| e.to_string())
 }
