@@ -269,12 +269,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             continue; // the request never got through: counted as a failure above
         }
         let t_wait = Instant::now();
-        while ctl
-            .submit(Command::ClearFault, Duration::from_millis(200))
-            .is_err()
-        {
+        while let Err(e) = ctl.submit(Command::ClearFault, Duration::from_millis(200)) {
             if t_wait.elapsed() > Duration::from_secs(5) {
-                return Err(format!("clear refused after e-stop (latched: {estopped})").into());
+                let s = ctl.snapshot().map(|s| (s.core.state, s.core.causes));
+                return Err(format!("clear refused after e-stop for 5 s: {e} ({s:?})").into());
             }
             std::thread::sleep(Duration::from_millis(5));
         }
