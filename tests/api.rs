@@ -679,8 +679,8 @@ struct Recorder {
     estops: Mutex<Vec<Instant>>,
     commands: Mutex<Vec<Command>>,
     snapshot: Snapshot,
-    /// How long `estop()` takes (a slow disk under the latch file).
-    estop_delay: Mutex<Duration>,
+    /// While set, `estop()` does not return (a slow disk under the latch file).
+    estop_hold: AtomicBool,
 }
 
 impl Recorder {
@@ -689,7 +689,7 @@ impl Recorder {
             estops: Mutex::new(Vec::new()),
             commands: Mutex::new(Vec::new()),
             snapshot: proxgrip::daemon::Core::new(&Config::default()).snapshot(),
-            estop_delay: Mutex::new(Duration::ZERO),
+            estop_hold: AtomicBool::new(false),
         })
     }
     fn estops(&self) -> Vec<Instant> {
@@ -704,7 +704,10 @@ impl Backend for Recorder {
     }
     fn estop(&self) -> Result<(), BackendError> {
         self.estops.lock().unwrap().push(Instant::now());
-        std::thread::sleep(*self.estop_delay.lock().unwrap());
+        let end = Instant::now() + TIMEOUT;
+        while self.estop_hold.load(Ordering::Acquire) && Instant::now() < end {
+            std::thread::sleep(Duration::from_millis(1));
+        }
         Ok(())
     }
     fn snapshot(&self) -> Snapshot {
@@ -1257,18 +1260,24 @@ fn an_estop_line_that_arrived_while_the_thread_was_busy_is_served() {
         ..ApiTimeouts::default()
     };
     let (_d, rec, s) = recorder_server(|_| {}, t);
-    *rec.estop_delay.lock().unwrap() = Duration::from_millis(400);
-    // B is accepted and pending (nothing sent yet)...
+    rec.estop_hold.store(true, Ordering::Release);
+    // B is accepted first and pending (nothing sent yet)...
     let mut b = Raw::new(s.estop_path());
-    std::thread::sleep(Duration::from_millis(30));
-    // ...A's e-stop keeps the thread busy for 400 ms, and B sends its line
-    // meanwhile, well within B's deadline.
+    // ...A's e-stop holds the thread inside `Backend::estop`...
     let a = std::thread::spawn({
         let p = s.estop_path().to_path_buf();
         move || Raw::new(&p).ask(r#"{"id":1,"cmd":"estop"}"#)
     });
-    std::thread::sleep(Duration::from_millis(30));
+    let end = Instant::now() + TIMEOUT;
+    while rec.estops().is_empty() {
+        assert!(Instant::now() < end, "A's e-stop never reached the backend");
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    // ...B sends its line meanwhile, and the thread is released only after
+    // B's deadline has passed.
     b.send(b"{\"id\":2,\"cmd\":\"estop\"}\n");
+    std::thread::sleep(Duration::from_millis(300));
+    rec.estop_hold.store(false, Ordering::Release);
     assert!(a.join().unwrap().ok);
     let r = b.reply();
     assert_eq!((r.ok, r.id), (true, Some(2)), "{r:?}");
@@ -1303,15 +1312,18 @@ fn estop_client_tries_both_sockets_again_until_its_timeout() {
     release.join().unwrap();
 
     // Still full at the timeout: both sockets' failures are reported.
+    let end = Instant::now() + TIMEOUT;
+    while s.clients() > 0 {
+        assert!(Instant::now() < end, "the slot was never freed");
+        std::thread::sleep(Duration::from_millis(5));
+    }
     let mut holder = Raw::new(s.path());
     assert!(holder.ask(r#"{"cmd":"ping"}"#).ok);
     let e = ApiClient::estop(s.estop_path(), s.path(), Duration::from_millis(200)).unwrap_err();
     let msg = e.to_string();
-    assert!(matches!(e, ClientError::EStopNotDelivered { .. }), "{msg}");
-    assert!(
-        msg.contains("e-stop socket") && msg.contains("busy"),
-        "{msg}"
-    );
+    assert!(matches!(e, ClientError::EStopNotConfirmed { .. }), "{msg}");
+    let gone = format!("cannot connect to {}", s.estop_path().display());
+    assert!(msg.contains(&gone) && msg.contains("busy"), "{msg}");
     assert_eq!(rec.estops().len(), 1);
 }
 

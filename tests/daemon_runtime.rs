@@ -231,7 +231,8 @@ fn a_clear_in_the_same_tick_cannot_undo_an_estop() {
 
 /// Issue 9: the e-stop gets through a full command queue (the API keeps
 /// one request in flight, so only a test fills it): it is taken in the
-/// tick after the queue, whatever the queue held.
+/// tick that drains the queue, after it, so the `clear` the queue ends with
+/// (the one request a client still waits for, executed) cannot undo it.
 #[test]
 fn an_estop_gets_through_a_full_command_queue() {
     let cfg = Config::default();
@@ -243,24 +244,25 @@ fn an_estop_gets_through_a_full_command_queue() {
     });
     r.run(300);
     r.commands();
+    assert_eq!(r.ends.replies(), [Ok(())]);
     let mut queued = 0;
-    while r.ends.try_command_until(
-        if queued % 2 == 0 {
-            Command::ClearFault
-        } else {
-            Command::Grasp {
-                f_d: None,
-                d_pd: None,
-            }
-        },
-        u64::MAX,
-    ) {
+    while r.ends.try_command_until(Command::ClearFault, u64::MAX) {
         queued += 1;
         assert!(queued < 1000, "the command ring never filled");
     }
     assert!(queued >= 2, "{queued}");
     let seq = r.task.estop_line().post();
     r.step();
+    // The last clear reached the core (refused there: no fault yet), the
+    // others were given up by their clients (`expired`)...
+    let replies = r.ends.replies();
+    assert_eq!(replies.len(), queued, "{replies:?}");
+    assert!(matches!(replies.last(), Some(Err(Some(_)))), "{replies:?}");
+    assert!(
+        replies[..queued - 1].iter().all(|r| *r == Err(None)),
+        "{replies:?}"
+    );
+    // ...and the e-stop is taken in the same tick, after it.
     assert!(r.task.estop_line().taken(seq));
     assert!(r.task.core().causes().contains(FaultCode::EStop));
     assert_eq!(r.task.core().counters().faults[FaultCode::EStop.index()], 1);
@@ -269,10 +271,6 @@ fn an_estop_gets_through_a_full_command_queue() {
         !cmds.is_empty() && cmds.iter().all(MotorCommand::is_disabled_zero),
         "{cmds:?}"
     );
-    // What the queue held afterwards cannot undo it.
-    r.run(20);
-    assert!(r.task.core().causes().contains(FaultCode::EStop));
-    assert!(r.commands().iter().all(MotorCommand::is_disabled_zero));
 }
 
 /// Review finding: the loop compared the deadline with its wake time, so a

@@ -621,8 +621,12 @@ impl TestEnds {
         let _ = self.try_command_until(cmd, deadline_ns);
     }
 
-    /// As [`Self::command_until`]; false if the command ring was full.
+    /// As [`Self::command_until`]; false if the command ring was full (the
+    /// last queued command stays the one the loop may execute).
     pub fn try_command_until(&mut self, cmd: Command, deadline_ns: u64) -> bool {
+        if self.cmd_tx.is_full() {
+            return false;
+        }
         self.seq += 1;
         self.claim.store(self.seq, Ordering::Release);
         self.cmd_tx

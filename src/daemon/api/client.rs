@@ -61,9 +61,10 @@ pub enum ClientError {
         /// What is wrong.
         message: String,
     },
-    /// Neither socket took the e-stop within the timeout.
-    #[error("e-stop not delivered: e-stop socket: {estop_socket}; main socket: {main_socket}")]
-    EStopNotDelivered {
+    /// Neither socket confirmed the e-stop within the timeout. One that was
+    /// sent may still be taken late: check `status` before a `clear`.
+    #[error("e-stop not confirmed (a request that was sent may still be taken: check `status` before `clear`); e-stop socket: {estop_socket}; main socket: {main_socket}")]
+    EStopNotConfirmed {
         /// The last failure on the e-stop socket.
         estop_socket: Box<ClientError>,
         /// The last failure on the main socket.
@@ -118,12 +119,17 @@ impl ApiClient {
 
     /// Emergency stop: on the e-stop socket `estop_path` first (its own
     /// thread in the daemon; hostile clients on the main socket cannot
-    /// block it), then, if that cannot be reached or does not answer
-    /// within [`ESTOP_SOCKET_TIMEOUT`], on the main socket `main_path`.
-    /// While neither took it and `timeout` has not passed, both are tried
-    /// again (a stalled host, a full main socket). Returns the socket that
-    /// accepted it. A `forbidden` refusal is final (the main socket applies
-    /// the same check), and so is finding neither socket listening.
+    /// block it), then, if that cannot be reached or does not answer within
+    /// [`ESTOP_SOCKET_TIMEOUT`] (and half of what is left of `timeout`), on
+    /// the main socket `main_path`. While neither confirmed it and `timeout`
+    /// has not passed, both are tried again (a stalled host, a full main
+    /// socket). Returns the socket that confirmed it. A `forbidden` refusal
+    /// is final (the main socket applies the same check), and so is finding
+    /// neither socket listening.
+    ///
+    /// An e-stop has no deadline: a request that was sent but not answered
+    /// may still be taken later (the safe direction), also after another
+    /// attempt succeeded or after a `clear`.
     pub fn estop(
         estop_path: &Path,
         main_path: &Path,
@@ -145,13 +151,14 @@ impl ApiClient {
             )
         };
         loop {
-            let on_estop = match attempt(estop_path, left().min(ESTOP_SOCKET_TIMEOUT)) {
+            // Half of what is left at most: the main socket gets its turn.
+            let on_estop = match attempt(estop_path, (left() / 2).min(ESTOP_SOCKET_TIMEOUT)) {
                 Ok(_) => return Ok(estop_path.to_path_buf()),
                 Err(e) if forbidden(&e) => return Err(e),
                 Err(e) => e,
             };
             tracing::debug!(error = %on_estop, "e-stop socket failed; trying the main socket");
-            let on_main = match attempt(main_path, left().min(ESTOP_SOCKET_TIMEOUT)) {
+            let on_main = match attempt(main_path, left()) {
                 Ok(_) => return Ok(main_path.to_path_buf()),
                 Err(e) if forbidden(&e) => return Err(e),
                 Err(e) => e,
@@ -162,7 +169,7 @@ impl ApiClient {
                 return Err(on_main); // nothing listens: retrying will not help
             }
             if left() <= ESTOP_RETRY {
-                return Err(ClientError::EStopNotDelivered {
+                return Err(ClientError::EStopNotConfirmed {
                     estop_socket: Box::new(on_estop),
                     main_socket: Box::new(on_main),
                 });

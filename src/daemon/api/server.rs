@@ -270,6 +270,8 @@ impl LogLimiter {
 const ESTOP_MAX_PENDING: usize = 64;
 /// Longest line on the e-stop socket [bytes].
 const ESTOP_MAX_LINE: usize = 256;
+/// Connections the e-stop thread accepts before it reads again.
+const ESTOP_ACCEPTS_PER_ROUND: usize = 16;
 
 /// A socket file this server created: removed at shutdown only if the
 /// path still holds that file.
@@ -1074,7 +1076,9 @@ impl Shared {
                 !r || self.estop_read(c)
             });
             if fds[0].revents != 0 {
-                loop {
+                // Bounded per round, so a connect flood cannot keep this
+                // thread from reading the lines that already arrived.
+                for _ in 0..ESTOP_ACCEPTS_PER_ROUND {
                     match listener.accept() {
                         Ok((s, _)) => {
                             next_conn += 1;
@@ -1116,9 +1120,12 @@ impl Shared {
             return;
         }
         if pending.len() >= ESTOP_MAX_PENDING {
-            // The oldest has had the longest to send its line.
-            bump(&self.counters.estop_socket_dropped);
-            pending.remove(0);
+            // The oldest has had the longest to send its line; what it sent
+            // meanwhile is served first (a last read, as at its deadline).
+            let mut oldest = pending.remove(0);
+            if self.estop_read(&mut oldest) {
+                bump(&self.counters.estop_socket_dropped);
+            }
         }
         let mut c = EstopConn {
             id,
