@@ -39,9 +39,13 @@ pub struct SimOptions {
     pub feedback_divider: u32,
     /// Faults active from the first tick.
     pub faults: SimFaults,
-    /// CPU of the gripper's thread. `None`: any CPU but the daemon's loop CPU
-    /// (`rt.cpu`) if one is configured, so the simulated boards never compete
-    /// with the loop they stand in for hardware for (`docs/performance.md`).
+    /// CPU of the gripper's thread. `None`: free-running, any CPU but the
+    /// daemon's loop CPU (`rt.cpu`) if one is configured, so the simulated
+    /// boards' own timer never competes with the loop; SYNC-driven, the loop's
+    /// CPU itself, at a lower priority: the boards run only while the loop
+    /// waits for their answers, and the SYNC and the answers wake a thread on
+    /// the same CPU instead of sending an inter-processor interrupt each way
+    /// (`docs/performance.md`).
     pub cpu: Option<usize>,
 }
 
@@ -219,18 +223,27 @@ pub fn spawn_with<T>(
 where
     T: CanTransport + Send + 'static,
 {
-    let cpu = opts
-        .cpu
-        .or_else(|| cfg.rt.cpu.and_then(rt::sched::other_cpu));
+    let mut node = SimGripper::new(cfg);
+    let sync = node.sync_cob_id().is_some();
+    let cpu = opts.cpu.or(if sync {
+        cfg.rt.cpu
+    } else {
+        cfg.rt.cpu.and_then(rt::sched::other_cpu)
+    });
+    // On the loop's CPU always below the loop, so it can never delay a tick.
+    let priority = if sync && cpu.is_some() && cpu == cfg.rt.cpu {
+        opts.priority.min(cfg.rt.priority - 1).max(1)
+    } else {
+        opts.priority
+    };
     let rtc = RtConfig {
-        priority: opts.priority,
+        priority,
         cpu,
         period_ns: (cfg.control.period * 1e9).round() as u64,
         require_realtime: false,
         lock_memory: false,
         ..cfg.rt
     };
-    let mut node = SimGripper::new(cfg);
     node.set_feedback_divider(opts.feedback_divider);
     node.set_faults(opts.faults);
     let gripper = Arc::new(Mutex::new(node));
@@ -246,11 +259,6 @@ where
         rx: 0,
     }));
     let (g, b) = (gripper.clone(), bus.clone());
-    let sync = g
-        .lock()
-        .unwrap_or_else(|p| p.into_inner())
-        .sync_cob_id()
-        .is_some();
     let handle = if sync {
         let idle_ns = 2 * rtc.period_ns;
         let mut last_tick = 0u64;

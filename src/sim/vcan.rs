@@ -136,7 +136,9 @@ pub fn run(cfg: &Config, opts: &RunOptions, stop: &AtomicBool) -> Result<SimRepo
             priority: opts.priority,
             feedback_divider: opts.feedback_divider,
             faults: opts.faults,
-            cpu: None,
+            // A separate process standing in for hardware: never on the
+            // daemon's loop CPU, in either cycle mode.
+            cpu: cfg.rt.cpu.and_then(crate::rt::sched::other_cpu),
         },
     )?);
     let server = match &opts.control_socket {
