@@ -32,7 +32,7 @@
 //! impulse cut off by a bound is paid back by the opposite one before K_i
 //! moves again. No filter is applied.
 
-use super::plausibility::{PlausibilityParams, SampleGate, HELD_ENCODER};
+use super::plausibility::{ln_or_neg_inf, PlausibilityParams, SampleGate, HELD_ENCODER};
 use super::vdyn::{VParams, VState};
 use crate::config::Config;
 
@@ -254,13 +254,38 @@ pub struct Mvdc {
     run: Option<Running>,
 }
 
+/// Whether every value of `s` is finite. v − v is +0 for a finite v and NaN
+/// for ±∞ or NaN, so one sum of those differences decides it without a
+/// branch per value (this runs every step).
+#[inline]
+#[allow(clippy::eq_op)] // v − v is the test itself
 fn finite_sample(s: &Sample) -> bool {
-    s.t.is_finite()
-        && s.t_xi.iter().all(|v| v.is_finite())
-        && s.x.iter().all(|v| v.is_finite())
-        && s.v.iter().all(|v| v.is_finite())
-        && s.xi.iter().all(|v| v.is_finite())
-        && s.l.iter().all(|v| v.is_finite())
+    let z = |a: [f64; 2]| (a[0] - a[0]) + (a[1] - a[1]);
+    (s.t - s.t) + z(s.t_xi) + z(s.x) + z(s.v) + z(s.xi) + z(s.l) == 0.0
+}
+
+/// `a` bounded above by `b`: f64::min without its NaN handling (one
+/// `minsd`). The step's values are finite here; a NaN bound leaves `a`, as
+/// with f64::min.
+#[inline]
+fn min(a: f64, b: f64) -> f64 {
+    if b < a {
+        b
+    } else {
+        a
+    }
+}
+
+/// `a` bounded below by `b`: f64::max without its NaN handling (one
+/// `maxsd`). The step's values are finite or −∞ here; a NaN bound leaves
+/// `a`, as with f64::max.
+#[inline]
+fn max(a: f64, b: f64) -> f64 {
+    if b > a {
+        b
+    } else {
+        a
+    }
 }
 
 /// tanh with one `exp`: tanh x = sign(x)·(1 − e^{−2|x|})/(1 + e^{−2|x|}).
@@ -566,26 +591,28 @@ impl Mvdc {
         let Some(r) = self.run.as_mut() else {
             return Output::default();
         };
+        // ln ξ_j once per step, for the gate and the rates (the gate inlines here).
+        let ln_raw = [ln_or_neg_inf(s.xi[0]), ln_or_neg_inf(s.xi[1])];
         // 0. Plausibility: held values arrive with their old sample time.
-        let Some(verdict) = r.plaus.filter(&p.plaus, s) else {
+        let Some(verdict) = r.plaus.filter_ln(&p.plaus, s, ln_raw) else {
             return Output {
                 u: [0.0; 2],
                 internals: r.idle_internals(p, HELD_ENCODER),
             };
         };
         let s = &verdict.sample;
-        let xi = [s.xi[0].max(p.xi_floor), s.xi[1].max(p.xi_floor)];
+        let xi = [max(s.xi[0], p.xi_floor), max(s.xi[1], p.xi_floor)];
         // ln(max(ξ, floor)) = max(ln ξ, ln floor): the gate's logarithm, reused.
         let ln_xi = [
-            verdict.ln_xi[0].max(r.ln_xi_floor),
-            verdict.ln_xi[1].max(r.ln_xi_floor),
+            max(verdict.ln_xi[0], r.ln_xi_floor),
+            max(verdict.ln_xi[1], r.ln_xi_floor),
         ];
 
         // The interval the virtual dynamics advance over; a longer gap than
         // `max_sample_gap` advances them by that much only (time dilation).
         let dt = s.t - r.last_t;
         let dt = if dt > 1e-7 {
-            dt.min(p.max_sample_gap)
+            min(dt, p.max_sample_gap)
         } else {
             0.0
         };
@@ -633,6 +660,57 @@ impl Mvdc {
 
 #[cfg(test)]
 mod tests {
+    use super::Sample;
+
+    #[test]
+    fn finite_sample_rejects_every_non_finite_field_and_nothing_else() {
+        let s = Sample {
+            t: 1.0,
+            t_xi: [1.0; 2],
+            x: [0.01, -0.01],
+            v: [0.0; 2],
+            xi: [0.5, 0.4],
+            l: [0.01; 2],
+            l_valid: [true; 2],
+        };
+        assert!(super::finite_sample(&s));
+        // Extreme finite values must pass (a sum of the values would overflow).
+        for v in [f64::MAX, f64::MIN, f64::MIN_POSITIVE, 5e-324, -0.0] {
+            let mut e = s;
+            e.t = v;
+            e.t_xi = [v; 2];
+            e.x = [v; 2];
+            e.v = [v; 2];
+            e.xi = [v; 2];
+            e.l = [v; 2];
+            assert!(super::finite_sample(&e), "{v}");
+        }
+        for bad in [f64::NAN, f64::INFINITY, f64::NEG_INFINITY] {
+            for field in 0..11 {
+                let mut e = s;
+                match field {
+                    0 => e.t = bad,
+                    1 | 2 => e.t_xi[field - 1] = bad,
+                    3 | 4 => e.x[field - 3] = bad,
+                    5 | 6 => e.v[field - 5] = bad,
+                    7 | 8 => e.xi[field - 7] = bad,
+                    _ => e.l[field - 9] = bad,
+                }
+                assert!(!super::finite_sample(&e), "field {field} = {bad}");
+            }
+        }
+    }
+
+    #[test]
+    fn min_max_match_std_where_the_step_uses_them() {
+        let vals = [-1e300, -2.5, -1e-300, 0.0, 1e-300, 1.0, 3.5, 1e300];
+        for a in vals.into_iter().chain([f64::NEG_INFINITY]) {
+            for b in vals.into_iter().chain([f64::NAN]) {
+                assert_eq!(super::max(a, b).to_bits(), a.max(b).to_bits(), "{a} {b}");
+                assert_eq!(super::min(a, b).to_bits(), a.min(b).to_bits(), "{a} {b}");
+            }
+        }
+    }
     #[test]
     fn one_exp_tanh_matches_std() {
         for i in -2000..=2000 {

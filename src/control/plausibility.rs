@@ -115,7 +115,7 @@ pub struct Verdict {
 
 /// ln ξ, or −∞ for ξ ≤ 0.
 #[inline]
-fn ln_or_neg_inf(xi: f64) -> f64 {
+pub(crate) fn ln_or_neg_inf(xi: f64) -> f64 {
     if xi > 0.0 {
         xi.ln()
     } else {
@@ -152,9 +152,13 @@ impl Default for SampleGate {
 }
 
 /// Whether the encoder values are physically possible.
+#[inline]
 pub fn encoder_plausible(p: &PlausibilityParams, s: &Sample) -> bool {
-    (0..2)
-        .all(|j| s.x[j] >= p.x_range[j][0] && s.x[j] <= p.x_range[j][1] && s.v[j].abs() <= p.v_max)
+    // `&`, not `&&`: six comparisons and no branch (this runs every step).
+    let ok = |j: usize| {
+        (s.x[j] >= p.x_range[j][0]) & (s.x[j] <= p.x_range[j][1]) & (s.v[j].abs() <= p.v_max)
+    };
+    ok(0) & ok(1)
 }
 
 impl SampleGate {
@@ -177,10 +181,14 @@ impl SampleGate {
 
     /// Takes `s` (finite, encoder already checked) as the reference.
     pub fn reset(&mut self, s: &Sample) {
+        self.reset_ln(s, [ln_or_neg_inf(s.xi[0]), ln_or_neg_inf(s.xi[1])]);
+    }
+
+    fn reset_ln(&mut self, s: &Sample, ln_xi: [f64; 2]) {
         for j in 0..2 {
             self.good[j] = Good {
                 xi: s.xi[j],
-                ln_xi: ln_or_neg_inf(s.xi[j]),
+                ln_xi: ln_xi[j],
                 l: s.l[j],
                 l_valid: s.l_valid[j],
                 t_xi: s.t_xi[j],
@@ -206,34 +214,47 @@ impl SampleGate {
     /// Filters one finite sample (see the module header). An implausible
     /// encoder reading returns `None` and leaves the gate untouched.
     pub fn filter(&mut self, p: &PlausibilityParams, s: &Sample) -> Option<Verdict> {
+        self.filter_ln(p, s, [ln_or_neg_inf(s.xi[0]), ln_or_neg_inf(s.xi[1])])
+    }
+
+    /// [`SampleGate::filter`] with ln ξ_j of `s` (−∞ for ξ_j ≤ 0) already
+    /// taken, so the controller takes each logarithm once per step; inlined
+    /// into [`super::Mvdc::step`] so the verdict is never built in memory.
+    #[inline(always)]
+    pub(crate) fn filter_ln(
+        &mut self,
+        p: &PlausibilityParams,
+        s: &Sample,
+        ln_xi: [f64; 2],
+    ) -> Option<Verdict> {
         if !p.enabled {
             return Some(Verdict {
                 sample: *s,
                 held: 0,
-                ln_xi: [ln_or_neg_inf(s.xi[0]), ln_or_neg_inf(s.xi[1])],
+                ln_xi,
             });
         }
         if !encoder_plausible(p, s) {
             return None;
         }
         if !self.init {
-            self.reset(s);
+            self.reset_ln(s, ln_xi);
             return Some(Verdict {
                 sample: *s,
                 held: 0,
-                ln_xi: [self.good[0].ln_xi, self.good[1].ln_xi],
+                ln_xi,
             });
         }
         let mut out = *s;
         let mut held = 0;
-        let mut out_ln = [0.0; 2];
+        let mut out_ln = ln_xi;
         // The object surface moves relative to finger j at most as fast as
         // both fingers plus what the encoders cannot see.
         let speed = s.v[0].abs() + s.v[1].abs() + p.surface_speed;
         for j in 0..2 {
             let g = &mut self.good[j];
             let t = s.t_xi[j];
-            let ln_xi = ln_or_neg_inf(s.xi[j]);
+            let ln_xi = ln_xi[j];
             let dt = (t - g.t_xi).max(0.0);
             // No valid reference (ξ ≤ 0 so far): the first valid ξ is taken.
             let no_ref = g.ln_xi == f64::NEG_INFINITY;
@@ -242,7 +263,6 @@ impl SampleGate {
                 g.ln_xi = ln_xi;
                 g.t_xi = t;
                 g.xi_held_since = None;
-                out_ln[j] = ln_xi;
             } else {
                 // Held: the old value with its old sample time, so the
                 // controller forms no rate from it (the sample "did not arrive").
