@@ -244,6 +244,17 @@ struct Running {
     plaus: SampleGate,
     /// ln of `xi_floor` (computed once per grasp).
     ln_xi_floor: f64,
+    /// 1/M of the virtual objects (computed once per grasp).
+    inv_m: InvMass,
+}
+
+/// 1/M of virtual dynamics 2, 1 and A: the same divisions
+/// [`VParams::step`] would make every step, made once per grasp.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct InvMass {
+    vd2: f64,
+    vd1: f64,
+    vda: f64,
 }
 
 /// The controller. Create once; [`Mvdc::start`] begins a grasp, [`Mvdc::step`]
@@ -334,7 +345,7 @@ impl Running {
                 pos: self.x_v2.pos - x_d,
                 vel: self.x_v2.vel,
             };
-            let rel = p.vd2.step(rel, f_s, dt); // eq. 2
+            let rel = p.vd2.step_im(rel, f_s, dt, self.inv_m.vd2); // eq. 2
             self.x_v2 = VState {
                 pos: x_d + rel.pos,
                 vel: rel.vel,
@@ -349,7 +360,8 @@ impl Running {
         let f_p = [p.d_p[0] * rate[0], p.d_p[1] * rate[1]];
         if dt > 0.0 {
             for j in 0..2 {
-                self.e1[j] = p.vd1.step(self.e1[j], f_p[j], dt); // eq. 4
+                self.e1[j] = p.vd1.step_im(self.e1[j], f_p[j], dt, self.inv_m.vd1);
+                // eq. 4
             }
         }
         f_p
@@ -388,7 +400,7 @@ impl Running {
             0.0
         };
         if dt > 0.0 {
-            self.k = p.vda.step(self.k, f_pd, dt); // eq. 10
+            self.k = p.vda.step_im(self.k, f_pd, dt, self.inv_m.vda); // eq. 10
             self.impulse_pd += f_pd * dt;
         }
         f_pd
@@ -521,6 +533,11 @@ impl Mvdc {
             impulse_pd: 0.0,
             plaus,
             ln_xi_floor: self.p.xi_floor.ln(),
+            inv_m: InvMass {
+                vd2: 1.0 / self.p.vd2.m,
+                vd1: 1.0 / self.p.vd1.m,
+                vda: 1.0 / self.p.vda.m,
+            },
         });
         Ok(width)
     }

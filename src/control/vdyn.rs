@@ -46,7 +46,14 @@ impl VParams {
     #[inline]
     pub fn step(&self, s: VState, f: f64, dt: f64) -> VState {
         // One division per step instead of one per stage.
-        let (im, d, k) = (1.0 / self.m, self.d, self.k);
+        self.step_im(s, f, dt, 1.0 / self.m)
+    }
+
+    /// [`VParams::step`] with `im` = 1/M computed by the caller (the
+    /// controller divides once per grasp, not once per object and step).
+    #[inline]
+    pub fn step_im(&self, s: VState, f: f64, dt: f64, im: f64) -> VState {
+        let (d, k) = (self.d, self.k);
         let accel = |x: f64, v: f64| (f - d * v - k * x) * im;
         let (x, v) = (s.pos, s.vel);
         let h = 0.5 * dt;
