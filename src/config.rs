@@ -671,6 +671,8 @@ pub struct Config {
     pub rt: crate::rt::RtConfig,
     /// Control cycle: free-running or SYNC-driven.
     pub cycle: crate::daemon::cycle::CycleConfig,
+    /// Finger drives: protocol, transmission, CiA 402 / MIT settings (`docs/drives.md`).
+    pub drive: crate::drive::DriveConfig,
 }
 
 /// A rule a value must satisfy.
@@ -1150,6 +1152,22 @@ impl Config {
                 allowed: e.allowed,
             });
         }
+        let drive_ctx = crate::drive::DriveContext {
+            period_s: k.period,
+            force_limit: k.force_limit,
+            cycle_sync: self.cycle.mode == crate::daemon::cycle::CycleMode::Sync,
+            sync_cob_id: self.cycle.sync_cob_id,
+            base_id: self.can.base_id,
+            id_span: crate::can::spec::ID_SPAN,
+            hold_open: self.safety.safe_state == SafeState::HoldOpen,
+        };
+        if let Err(e) = self.drive.validate(&drive_ctx) {
+            c.errors.push(Violation {
+                key: format!("drive.{}", e.key),
+                value: e.value,
+                allowed: e.allowed,
+            });
+        }
         if let Err(e) = self.can.validate() {
             c.errors.push(Violation {
                 key: format!("can.{}", e.key),
@@ -1280,6 +1298,56 @@ mod tests {
             e.to_string().contains("control.impact_reduction.d_p"),
             "{e}"
         );
+    }
+
+    #[test]
+    fn drive_section_errors_name_the_key_and_its_position() {
+        let cia = "[cycle]\nmode = \"sync\"\n[drive]\nprotocol = \"cia402\"\n\
+            [drive.transmission]\npinion_radius_m = 0.01\ngear_ratio = 1.0\nefficiency = 0.8\n\
+            direction = 1\nopen_position_m = 0.0\ncounts_per_rev = 4096\nvelocity_unit = \"rpm\"\n\
+            [drive.cia402]\nnode_ids = [5, 6]\nmaster_node_id = 126\ncycle_us = 1000\n\
+            sdo_timeout_ms = 50\nboot_timeout_ms = 2000\nheartbeat_ms = 10\n\
+            heartbeat_timeout_ms = 35\nfeedback_timeout_ms = 10\nrpdo_timeout_ms = 20\n\
+            transition_timeout_ms = 50\nrated_torque_min_nm = 0.05\nrated_torque_max_nm = 2.0\n\
+            max_torque_permille = 32000\nretry_ms = 1000\n";
+        let cfg = Config::from_toml_str(cia, "f.toml").unwrap();
+        assert_eq!(cfg.drive.protocol, crate::drive::DriveProtocol::Cia402);
+        assert_eq!(
+            Config::default().drive.protocol,
+            crate::drive::DriveProtocol::Proxgrip
+        );
+        let cases = [
+            (
+                cia.replace("node_ids = [5, 6]", "node_ids = [5, 5]"),
+                "drive.cia402.node_ids[1]",
+                14,
+            ),
+            (
+                cia.replace("mode = \"sync\"", "mode = \"free\""),
+                "drive.protocol",
+                4,
+            ),
+            (
+                cia.replace("efficiency = 0.8", "efficiency = 0.0"),
+                "drive.transmission.efficiency",
+                8,
+            ),
+            (
+                cia.replace("cycle_us = 1000", "cycle_us = 500"),
+                "drive.cia402.cycle_us",
+                16,
+            ),
+        ];
+        for (text, key, line) in cases {
+            match Config::from_toml_str(&text, "f.toml") {
+                Err(ConfigError::Invalid {
+                    key: k, line: l, ..
+                }) => assert_eq!((k.as_str(), l), (key, line), "{text}"),
+                other => panic!("{text}: expected {key} rejected, got {other:?}"),
+            }
+        }
+        let e = Config::from_toml_str("[drive]\nprotocol = \"cia402\"\n", "f.toml").unwrap_err();
+        assert!(e.to_string().contains("drive.transmission"), "{e}");
     }
 
     /// Failed before the cross-checks: each of these configs was accepted.

@@ -30,11 +30,11 @@ use super::{
 };
 use crate::can::Frame;
 use embedded_can::{Frame as _, Id};
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 /// The ranges an actuator model maps its fields onto (symmetric for
 /// position, velocity and torque; gains from zero).
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct MitRanges {
     /// Position range ± [rad].
@@ -89,7 +89,7 @@ impl MitRanges {
 }
 
 /// A named actuator model with preset ranges.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub enum MitModel {
     /// CubeMars AK80-9.
     #[serde(rename = "ak80-9")]
@@ -100,7 +100,7 @@ pub enum MitModel {
 }
 
 /// `[drive.mit]`: one actuator family for both fingers.
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct MitConfig {
     /// CAN IDs of the left and right finger actuators (1..=255, distinct,

@@ -39,9 +39,11 @@
 //! See `docs/drives.md`.
 
 pub mod cia402;
+pub mod config;
 pub mod mit;
 pub mod transmission;
 
+pub use config::{DriveConfig, DriveConfigError, DriveContext, DriveProtocol};
 pub use transmission::{DriveTransmission, TransmissionError, VelocityUnit};
 
 use crate::can::Frame;

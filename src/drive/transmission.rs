@@ -18,11 +18,11 @@
 //! CiA 402 target torque (0x6071) and actual torque (0x6077) are in
 //! per-mille of the rated torque 0x6076 (read from the drive, in mN·m).
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 use std::f64::consts::TAU;
 
 /// Unit of the drive's velocity actual value (0x606C).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum VelocityUnit {
     /// Encoder counts per second.
@@ -32,7 +32,7 @@ pub enum VelocityUnit {
 }
 
 /// `[drive.transmission]`: the mechanics of one finger (both fingers alike).
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DriveTransmission {
     /// Pinion pitch radius [m] (rack and pinion). Exactly one of this and

@@ -32,11 +32,11 @@ use nmt::{HeartbeatConsumer, HeartbeatStatus, NmtState};
 use pdo::Mapping;
 use power::{PowerMachine, PowerState, PowerTarget};
 use sdo::{SdoClient, SdoDone, SdoError};
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 use startup::{Progress, Startup, StartupError, StartupEvent, StartupResult};
 
 /// `[drive.cia402]`: bus parameters shared by both fingers' drives.
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Cia402Config {
     /// Node IDs of the left and right finger drives (1..=127, distinct).
