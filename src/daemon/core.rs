@@ -11,6 +11,16 @@
 //!    frames to send plus one telemetry record.
 //!
 //! No clock, socket, lock or allocation inside: `now_ns` is passed in.
+//!
+//! The finger drives: with `[drive] protocol = "proxgrip"` the core speaks
+//! the proxgrip `MotorCommand`/`MotorFeedback` frames itself (the watchdog
+//! handshake and the drive-side hold-open belong to that firmware). With
+//! any other protocol it holds one [`DriveBackend`] per finger
+//! ([`DriveSet`]): it asks for "force F, enabled / disabled / quick stop"
+//! and reads position, velocity, state and faults; the protocol lives in
+//! `crate::drive`. A drive that is not ready (configuring, STO low, DC bus
+//! off) is no fault: the backend keeps trying, a grasp is refused with the
+//! reason, and [`Snapshot::drives`] shows it.
 
 use super::fault::{Fault, FaultCode, FaultSet};
 use crate::can::codec::{
@@ -20,6 +30,10 @@ use crate::can::{BusState, Codec, DecodeError, DecodeStats, E2eMonitor, Finger, 
 use crate::config::{Config, SafeState, SafetyConfig, StartPolicy};
 use crate::control::{
     GraspGains, Internals, Mvdc, Params, Phase, Sample, StartError, StuckMonitor,
+};
+use crate::drive::{
+    DriveCommand, DriveEvent, DriveFault, DriveRequest, DriveSet, DriveState, FaultCause,
+    TxFrames as DriveTx, TX_CAP,
 };
 
 /// A client command.
@@ -79,6 +93,15 @@ pub enum CommandError {
     /// The fault's cause is still present.
     #[error("fault {0:?} persists")]
     FaultPersists(FaultCode),
+    /// A finger drive cannot take a grasp now (configuring, power stage off,
+    /// faulted); the backend keeps trying.
+    #[error("drive of finger {finger} not ready: {reason}")]
+    DriveNotReady {
+        /// Finger index.
+        finger: u8,
+        /// Why (the drive's state text).
+        reason: &'static str,
+    },
     /// The measured object width is below `safety.min_object_width`.
     #[error("cannot start grasp: measured object width W = {width} m is below safety.min_object_width = {min} m")]
     NarrowObject {
@@ -171,10 +194,23 @@ pub struct Record {
     pub c: Internals,
 }
 
-/// Frames to send this tick (at most three: two commands and a status).
-#[derive(Debug, Clone, Copy, Default)]
+/// Most frames one tick sends: a status and, per finger, two proxgrip
+/// commands or what a drive backend queues.
+pub const TX_FRAMES_MAX: usize = 1 + 2 * TX_CAP;
+
+/// Frames to send this tick (two commands and a status, or the drive
+/// backends' frames and a status).
+#[derive(Debug, Clone, Copy)]
 pub struct TxFrames {
-    frames: [Option<Frame>; 3],
+    frames: [Option<Frame>; TX_FRAMES_MAX],
+}
+
+impl Default for TxFrames {
+    fn default() -> Self {
+        Self {
+            frames: [None; TX_FRAMES_MAX],
+        }
+    }
 }
 
 impl TxFrames {
@@ -215,6 +251,27 @@ pub struct GraspReport {
     pub force: f64,
 }
 
+/// One finger drive as the API reports it (drive backends only).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct DriveView {
+    /// The backend's state now; `None` with the proxgrip protocol.
+    pub state: Option<DriveState>,
+    /// The drive fault latched with the daemon's `drive_fault` (cause and
+    /// code: 0x603F or the EMCY code), kept until `clear`.
+    pub latched: Option<DriveFault>,
+}
+
+impl DriveView {
+    /// "drive not ready: …", the fault text, or `None` when all is well.
+    pub fn text(&self) -> Option<&'static str> {
+        match (self.latched, self.state) {
+            (Some(f), _) | (None, Some(DriveState::Fault(f))) => Some(f.text()),
+            (None, Some(DriveState::NotReady(n))) => Some(n.text()),
+            _ => None,
+        }
+    }
+}
+
 /// What the API reports; published by the runtime at a low rate.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Snapshot {
@@ -238,6 +295,8 @@ pub struct Snapshot {
     pub grasp: Option<GraspReport>,
     /// Counters.
     pub counters: Counters,
+    /// The finger drives (drive backends; empty views with proxgrip frames).
+    pub drives: [DriveView; 2],
 }
 
 /// Maps a sensor's wrapping 16-bit µs sample time into the loop's ns time base.
@@ -385,6 +444,18 @@ pub struct Core {
     status_period_ns: u64,
     e2e_window_ns: u64,
     drive_enable_timeout_ns: u64,
+    /// One backend per finger (`[drive] protocol` other than proxgrip).
+    drives: Option<DriveSet>,
+    /// Backend states as of the last frame or tick.
+    drive_state: [Option<DriveState>; 2],
+    /// Drive fault details latched with `drive_fault`, until clear.
+    drive_latched: [Option<DriveFault>; 2],
+    /// A fault-reset pulse for the backends at the next tick (`clear`).
+    drive_reset: bool,
+    /// Since when backend faults are given time to clear after a reset.
+    drive_reset_since: Option<u64>,
+    /// Which finger's events [`Core::pop_drive_event`] looks at first.
+    event_turn: usize,
 
     state: DaemonState,
     fault: Option<Fault>,
@@ -430,6 +501,12 @@ impl Core {
             status_period_ns: ms(cfg.can.status_period_ms),
             e2e_window_ns: ms(cfg.safety.e2e_window_ms),
             drive_enable_timeout_ns: ms(cfg.safety.drive_enable_timeout_ms),
+            drives: DriveSet::from_config(&cfg.drive),
+            drive_state: [None; 2],
+            drive_latched: [None; 2],
+            drive_reset: false,
+            drive_reset_since: None,
+            event_turn: 0,
             state: DaemonState::Idle,
             fault: None,
             causes: FaultSet::EMPTY,
@@ -507,7 +584,15 @@ impl Core {
     pub fn safe_stop(&mut self, now_ns: u64) -> (TxFrames, Record) {
         self.ctrl.stop();
         let mut out = TxFrames::default();
-        for f in Finger::ALL {
+        if let Some(d) = &mut self.drives {
+            for j in 0..2 {
+                let mut tx = DriveTx::new();
+                d.poll(j, now_ns, &DriveRequest::DISABLED, &mut tx);
+                tx.iter().for_each(|f| out.push(*f));
+            }
+        }
+        let proxgrip = self.drives.is_none();
+        for f in Finger::ALL.into_iter().filter(|_| proxgrip) {
             let m = Message::MotorCommand(
                 f,
                 MotorCommand {
@@ -555,12 +640,83 @@ impl Core {
             gains: self.gains,
             grasp: self.grasp,
             counters: self.counters,
+            drives: [0, 1].map(|j| DriveView {
+                state: self.drive_state[j],
+                latched: self.drive_latched[j],
+            }),
+        }
+    }
+
+    /// Whether the drives are backends that need the cycle's SYNC (CiA 402)
+    /// also while the loop stops (their commands act at the SYNC).
+    pub fn drives_need_sync(&self) -> bool {
+        self.drives
+            .as_ref()
+            .is_some_and(|d| matches!(d.drive(0), crate::drive::AnyDrive::Cia402(_)))
+    }
+
+    /// The drive backends, if the protocol is not proxgrip.
+    pub fn drive_set(&self) -> Option<&DriveSet> {
+        self.drives.as_ref()
+    }
+
+    /// The oldest queued event of a drive backend, with its finger: the RT
+    /// loop moves them to a ring, a non-RT thread logs them
+    /// ([`DriveEvent::log`]). Copies only.
+    pub fn pop_drive_event(&mut self) -> Option<(usize, DriveEvent)> {
+        let d = self.drives.as_mut()?;
+        for k in 0..2 {
+            let j = (self.event_turn + k) % 2;
+            if let Some(e) = d.pop_event(j) {
+                self.event_turn = (j + 1) % 2;
+                return Some((j, e));
+            }
+        }
+        None
+    }
+
+    /// Takes the backends' feedback into the core's view of finger j: no
+    /// feedback (yet, or after a re-configuration) is no sample.
+    fn refresh_drive(&mut self, j: usize) {
+        let Some(d) = &self.drives else { return };
+        let fb = d.feedback(j);
+        self.drive_state[j] = Some(fb.state);
+        self.feedback[j] = (fb.stamp_ns != 0).then_some(FeedbackIn {
+            msg: MotorFeedback {
+                position: fb.position,
+                velocity: fb.velocity,
+                status: crate::can::codec::DriveStatus {
+                    enabled: fb.state == DriveState::Enabled,
+                    ..Default::default()
+                },
+            },
+            rx_ns: fb.stamp_ns,
+        });
+    }
+
+    /// All four streams have arrived: ready from now on.
+    fn check_ready(&mut self, now_ns: u64) {
+        if self.ready_since_ns.is_none()
+            && self.sensors.iter().all(Option::is_some)
+            && self.feedback.iter().all(Option::is_some)
+        {
+            self.ready_since_ns = Some(now_ns);
+            // Hold where the fingers are: a daemon restarted mid-grasp
+            // must not open them and drop the object. `release` opens.
+            self.hold_target = self.positions().unwrap_or(self.x_open);
         }
     }
 
     /// Takes one received frame (its timestamp is the receive time).
     pub fn handle_frame(&mut self, now_ns: u64, frame: &Frame) {
         self.counters.rx_frames += 1;
+        if let Some(d) = &mut self.drives {
+            if let Some(j) = d.on_frame(now_ns, frame) {
+                self.refresh_drive(j);
+                self.check_ready(now_ns);
+                return;
+            }
+        }
         let result = self.codec.decode_checked(frame, &mut self.e2e);
         self.counters.decode.record(&result);
         let rx_ns = match frame.timestamp_ns() {
@@ -587,6 +743,11 @@ impl Core {
                             None => self.counters.stale_samples += 1,
                         }
                     }
+                    Message::MotorFeedback(_, _) if self.drives.is_some() => {
+                        // proxgrip feedback while the drives speak another
+                        // protocol: a misconfigured node; never a sample.
+                        self.counters.bad_frames += 1;
+                    }
                     Message::MotorFeedback(f, m) => {
                         self.feedback[f.index()] = Some(FeedbackIn { msg: m, rx_ns });
                     }
@@ -596,15 +757,7 @@ impl Core {
                         self.e2e_error(now_ns);
                     }
                 }
-                if self.ready_since_ns.is_none()
-                    && self.sensors.iter().all(Option::is_some)
-                    && self.feedback.iter().all(Option::is_some)
-                {
-                    self.ready_since_ns = Some(now_ns);
-                    // Hold where the fingers are: a daemon restarted mid-grasp
-                    // must not open them and drop the object. `release` opens.
-                    self.hold_target = self.positions().unwrap_or(self.x_open);
-                }
+                self.check_ready(now_ns);
             }
             Err(DecodeError::UnknownId { .. }) => {} // another device on a shared bus
             Err(_) => {
@@ -722,6 +875,13 @@ impl Core {
                 if self.fault.is_none() {
                     return Err(wrong(self.state));
                 }
+                if self.drives.is_some() {
+                    // The backends' fault reset (CiA 402: controlword bit 7
+                    // edge; a lost drive is configured again), and time for
+                    // it to act before their faults count again.
+                    self.drive_reset = true;
+                    self.drive_reset_since = Some(now_ns);
+                }
                 // A drive that tripped its watchdog resets only on the Enable
                 // 0 → 1 edge the daemon sends after the clear, so the clear
                 // restarts the re-enable grace; the fault re-latches if the
@@ -763,6 +923,7 @@ impl Core {
                 self.e2e_window_errors = 0;
                 self.fault = None;
                 self.causes = FaultSet::EMPTY;
+                self.drive_latched = [None; 2];
                 // The start policy "disabled" outlives a clear: the drives
                 // stay at zero torque until a motion command.
                 self.state = DaemonState::Idle;
@@ -787,6 +948,25 @@ impl Core {
                 }
                 if !self.ready() {
                     return Err(CommandError::NotReady);
+                }
+                if self.drives.is_some() {
+                    for (j, st) in self.drive_state.iter().enumerate() {
+                        match st {
+                            Some(DriveState::Ready | DriveState::Enabled) => {}
+                            Some(s) => {
+                                return Err(CommandError::DriveNotReady {
+                                    finger: j as u8,
+                                    reason: DriveView {
+                                        state: Some(*s),
+                                        latched: None,
+                                    }
+                                    .text()
+                                    .unwrap_or("quick stop active"),
+                                })
+                            }
+                            None => return Err(CommandError::NotReady),
+                        }
+                    }
                 }
                 let g = self.resolve_gains(f_d, d_pd)?;
                 let s = self.sample().ok_or(CommandError::NotReady)?;
@@ -880,6 +1060,10 @@ impl Core {
                     d.add(FaultCode::SensorFault, Some(j));
                 }
             }
+            if self.drives.is_some() {
+                self.detect_backend(now_ns, j, &mut d);
+                continue;
+            }
             let Some(f) = self.feedback[j] else { continue };
             if now_ns.saturating_sub(f.rx_ns) > self.feedback_timeout_ns {
                 d.add(FaultCode::FeedbackTimeout, Some(j));
@@ -907,6 +1091,86 @@ impl Core {
             d.add(FaultCode::SensorImplausible, Some(j));
         }
         d
+    }
+
+    /// Finger j's drive backend: its faults (not its "not ready"), the
+    /// feedback age and the travel range. After a `clear` the backend gets
+    /// `safety.drive_enable_timeout_ms` to leave its fault (the fault reset
+    /// is an edge the drive acts on a few cycles later); still faulted
+    /// then, it latches again.
+    fn detect_backend(&self, now_ns: u64, j: usize, d: &mut Detected) {
+        let grace = self
+            .drive_reset_since
+            .is_some_and(|t| now_ns.saturating_sub(t) <= self.drive_enable_timeout_ns);
+        if let (Some(DriveState::Fault(f)), false) = (self.drive_state[j], grace) {
+            let code = match f.cause {
+                FaultCause::FeedbackTimeout => FaultCode::FeedbackTimeout,
+                _ => FaultCode::DriveFault,
+            };
+            d.add(code, Some(j));
+        }
+        let Some(f) = self.feedback[j] else { return };
+        if !grace && now_ns.saturating_sub(f.rx_ns) > self.feedback_timeout_ns {
+            d.add(FaultCode::FeedbackTimeout, Some(j));
+        }
+        let x = f.msg.position;
+        if x < self.travel.0[j] || x > self.travel.1[j] {
+            d.add(FaultCode::TravelLimit, Some(j));
+        }
+    }
+
+    /// Keeps each faulted backend's cause and code with the latched fault
+    /// (a DriveReported code arrives by SDO a few cycles after the fault).
+    fn latch_drive_details(&mut self) {
+        for j in 0..2 {
+            if let Some(DriveState::Fault(f)) = self.drive_state[j] {
+                let keep = self.drive_latched[j]
+                    .is_some_and(|l| !(l.cause == f.cause && l.code == 0 && f.code != 0));
+                if self.state == DaemonState::Fault && !keep {
+                    self.drive_latched[j] = Some(f);
+                }
+            }
+        }
+    }
+
+    /// Asks each backend for this tick's command and collects its frames;
+    /// returns the forces requested. E-stop → quick stop; any other fault
+    /// or no sample → disabled (zero torque).
+    fn poll_drives(
+        &mut self,
+        now_ns: u64,
+        enable: bool,
+        u: [f64; 2],
+        out: &mut TxFrames,
+    ) -> [f64; 2] {
+        let quick_stop = self.state == DaemonState::Fault && self.causes.contains(FaultCode::EStop);
+        let fault_reset = std::mem::take(&mut self.drive_reset);
+        let mut sent = [0.0; 2];
+        let Some(d) = &mut self.drives else {
+            return sent;
+        };
+        for j in 0..2 {
+            let command = match (quick_stop, enable) {
+                (true, _) => DriveCommand::QuickStop,
+                (false, true) => {
+                    sent[j] = u[j];
+                    DriveCommand::Force(u[j])
+                }
+                (false, false) => DriveCommand::Disabled,
+            };
+            let mut tx = DriveTx::new();
+            d.poll(
+                j,
+                now_ns,
+                &DriveRequest {
+                    command,
+                    fault_reset,
+                },
+                &mut tx,
+            );
+            tx.iter().for_each(|f| out.push(*f));
+        }
+        sent
     }
 
     fn latch(&mut self, now_ns: u64, code: FaultCode, finger: Option<u8>) {
@@ -969,6 +1233,9 @@ impl Core {
     /// One period: supervise, control, and the frames to send.
     pub fn tick(&mut self, now_ns: u64) -> (TxFrames, Record) {
         self.counters.ticks += 1;
+        for j in 0..2 {
+            self.refresh_drive(j);
+        }
         // Every cause is latched as it appears, also while another is latched.
         let found = self.detect(now_ns);
         for code in found.set.iter() {
@@ -976,6 +1243,7 @@ impl Core {
                 self.latch(now_ns, code, found.finger[code.index()]);
             }
         }
+        self.latch_drive_details();
         let sample = self.sample();
         if let Some(s) = &sample {
             // Stuck-sensor cross-checks over the grasp (found at the next detect()).
@@ -1038,7 +1306,11 @@ impl Core {
         rec.causes = self.causes.bits();
 
         let mut out = TxFrames::default();
-        for f in Finger::ALL {
+        if self.drives.is_some() {
+            rec.u = self.poll_drives(now_ns, cmd.1, cmd.2, &mut out);
+        }
+        let proxgrip = self.drives.is_none();
+        for f in Finger::ALL.into_iter().filter(|_| proxgrip) {
             let j = f.index();
             // Re-enable handshake: a tripped drive resumes on an Enable 0 → 1
             // edge only, so alternate while it reports the trip.

@@ -156,7 +156,20 @@ const INPUTS: [MessageKind; 4] = [
     MessageKind::MotorFeedback(Finger::Right),
     MessageKind::MotorFeedback(Finger::Left),
 ];
-const ALL_IN: u8 = 0b1111;
+/// Most input frames per cycle: two sensors and two frames per drive (a
+/// CiA 402 drive answers a SYNC with TPDO1 and TPDO2).
+const MAX_INPUTS: usize = 6;
+
+/// How an input frame is recognised.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Input {
+    /// Not used.
+    None,
+    /// A proxgrip frame: this ID, DLC and a valid CRC byte.
+    Proxgrip { id: u16, dlc: u8 },
+    /// A CANopen PDO on this COB-ID (its drive backend checks the content).
+    Pdo { id: u16 },
+}
 
 /// The cycle state of one gripper.
 #[derive(Debug, Clone, Copy)]
@@ -165,8 +178,10 @@ pub struct Cycle {
     /// `None` only for an unvalidated configuration: then no SYNC goes out
     /// and every cycle waits to its deadline.
     producer: Option<SyncProducer>,
-    ids: [u16; 4],
-    dlc: [u8; 4],
+    inputs: [Input; MAX_INPUTS],
+    /// Reported stream (sensor 0, sensor 1, drive 0, drive 1) of each input.
+    stream: [usize; MAX_INPUTS],
+    all_in: u8,
     deadline_after_ns: u64,
     sync_ns: u64,
     counter: Option<u8>,
@@ -179,11 +194,19 @@ pub struct Cycle {
 impl Cycle {
     /// The cycle of a validated configuration.
     pub fn new(cfg: &CycleConfig, codec: &Codec) -> Self {
+        let mut inputs = [Input::None; MAX_INPUTS];
+        for (i, k) in INPUTS.iter().enumerate() {
+            inputs[i] = Input::Proxgrip {
+                id: codec.id(*k),
+                dlc: k.spec().dlc,
+            };
+        }
         Self {
             mode: cfg.mode,
             producer: cfg.producer().ok(),
-            ids: INPUTS.map(|k| codec.id(k)),
-            dlc: INPUTS.map(|k| k.spec().dlc),
+            inputs,
+            stream: [0, 1, 2, 3, 2, 3],
+            all_in: 0b1111,
             deadline_after_ns: (cfg.input_deadline_ms * 1e6).round() as u64,
             sync_ns: 0,
             counter: None,
@@ -192,6 +215,27 @@ impl Cycle {
             open: false,
             counters: CycleCounters::default(),
         }
+    }
+
+    /// The cycle of a whole validated configuration: with `[drive] protocol
+    /// = "cia402"` a drive's inputs are its two TPDOs (0x180 + node, 0x280 +
+    /// node) instead of the proxgrip `MotorFeedback`.
+    pub fn for_config(cfg: &crate::config::Config) -> Self {
+        let mut c = Self::new(&cfg.cycle, &Codec::from_config(&cfg.can));
+        if let (crate::drive::DriveProtocol::Cia402, Some(k)) =
+            (cfg.drive.protocol, cfg.drive.cia402)
+        {
+            for (j, n) in k.node_ids.iter().enumerate() {
+                c.inputs[2 + j] = Input::Pdo {
+                    id: 0x180 + u16::from(*n),
+                };
+                c.inputs[4 + j] = Input::Pdo {
+                    id: 0x280 + u16::from(*n),
+                };
+            }
+            c.all_in = 0b11_1111;
+        }
+        c
     }
 
     /// The mode.
@@ -226,25 +270,26 @@ impl Cycle {
     /// cycle. Only a frame of an input stream with the right DLC and CRC,
     /// received at or after the SYNC, counts (the core decodes it fully).
     pub fn note(&mut self, frame: &Frame) -> bool {
-        if !self.open || self.arrived == ALL_IN || frame.timestamp_ns() < self.sync_ns {
+        if !self.open || self.arrived == self.all_in || frame.timestamp_ns() < self.sync_ns {
             return false;
         }
-        let Some(i) = self
-            .ids
-            .iter()
-            .position(|&id| u32::from(id) == frame.raw_id())
-        else {
+        if frame.is_remote_frame() || frame.is_extended() {
+            return false;
+        }
+        let raw = frame.raw_id();
+        let Some(i) = self.inputs.iter().position(|inp| match *inp {
+            Input::None => false,
+            Input::Proxgrip { id, dlc } => {
+                u32::from(id) == raw
+                    && frame.dlc() as u8 == dlc
+                    && frame.data()[0] == checksum(id, frame.data())
+            }
+            Input::Pdo { id } => u32::from(id) == raw,
+        }) else {
             return false;
         };
-        if frame.is_remote_frame()
-            || frame.is_extended()
-            || frame.dlc() as u8 != self.dlc[i]
-            || frame.data()[0] != checksum(self.ids[i], frame.data())
-        {
-            return false;
-        }
         self.arrived |= 1 << i;
-        if self.arrived == ALL_IN {
+        if self.arrived == self.all_in {
             let t = frame.timestamp_ns();
             self.complete_ns = Some(t);
             return true;
@@ -254,7 +299,7 @@ impl Cycle {
 
     /// All four inputs of this cycle are in.
     pub fn complete(&self) -> bool {
-        self.arrived == ALL_IN
+        self.arrived == self.all_in
     }
 
     /// When the tick runs at the latest [ns].
@@ -285,8 +330,15 @@ impl Cycle {
             }
             None => {
                 c.incomplete += 1;
-                for (i, m) in c.missed.iter_mut().enumerate() {
-                    *m += u64::from(self.arrived & (1 << i) == 0);
+                let mut missed = [false; 4];
+                for i in 0..MAX_INPUTS {
+                    let bit = 1 << i;
+                    if self.all_in & bit != 0 && self.arrived & bit == 0 {
+                        missed[self.stream[i]] = true;
+                    }
+                }
+                for (m, x) in c.missed.iter_mut().zip(missed) {
+                    *m += u64::from(x);
                 }
             }
         }

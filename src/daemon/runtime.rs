@@ -17,8 +17,9 @@
 use super::core::{state_name, Command, CommandError, Core, Record, Snapshot};
 use super::cycle::{Cycle, CycleCounters, CycleMode};
 use super::fault::{FaultCode, FaultSet};
-use crate::can::{CanTransport, Codec, Rx, TransportStats};
+use crate::can::{CanTransport, Rx, TransportStats};
 use crate::config::Config;
+use crate::drive::DriveEvent;
 use crate::rt::stats::StatsCell;
 use crate::rt::{self, LoopControl, LoopHandle, LoopStats, RtError};
 use crate::telemetry::{CanLog, LiveCounters, Telemetry, TelemetryError, TelemetryReport};
@@ -47,6 +48,11 @@ const COMMAND_RING: usize = 16;
 /// (MCL_FUTURE) makes every mapped stack resident, so they are kept small.
 pub const SERVICE_STACK: usize = 256 << 10;
 const SNAPSHOT_RING: usize = 64;
+/// Drive backend events (start-up steps, faults, EMCYs) on their way to the
+/// housekeeping thread's log.
+const DRIVE_EVENT_RING: usize = 256;
+/// Drive events moved from the core to the ring per tick at most.
+const DRIVE_EVENTS_PER_TICK: usize = 16;
 
 /// Why the daemon could not start.
 #[derive(Debug, thiserror::Error)]
@@ -230,6 +236,9 @@ pub struct RtTask<T: CanTransport> {
     rx_left: usize,
     /// When this tick's compute began (its inputs were in) [ns].
     inputs_ns: u64,
+    /// Drive backend events for the housekeeping log.
+    drive_events_tx: Producer<(usize, DriveEvent)>,
+    drive_events_dropped: Arc<AtomicU64>,
 }
 
 impl<T: CanTransport> RtTask<T> {
@@ -356,6 +365,7 @@ impl<T: CanTransport> RtTask<T> {
         if self.telem_tx.push(rec).is_err() {
             self.telem_dropped.fetch_add(1, Ordering::Relaxed);
         }
+        self.move_drive_events();
         self.ack_estop(taken);
         if tick.is_multiple_of(SNAPSHOT_EVERY) {
             let _ = self.snap_tx.push(LiveSnapshot {
@@ -366,6 +376,19 @@ impl<T: CanTransport> RtTask<T> {
             });
         }
         LoopControl::Continue
+    }
+
+    /// Moves the drive backends' queued events to the housekeeping ring
+    /// (copies; a full ring counts the loss). Bounded per tick.
+    fn move_drive_events(&mut self) {
+        for _ in 0..DRIVE_EVENTS_PER_TICK {
+            let Some(e) = self.core.pop_drive_event() else {
+                break;
+            };
+            if self.drive_events_tx.push(e).is_err() {
+                self.drive_events_dropped.fetch_add(1, Ordering::Relaxed);
+            }
+        }
     }
 
     /// Latches an e-stop posted on the line (API) or signalled (SIGUSR1);
@@ -396,6 +419,16 @@ impl<T: CanTransport> RtTask<T> {
         for f in frames.iter() {
             if self.transport.try_send(f).is_ok() {
                 self.log_can(*f, true, now_ns);
+            }
+        }
+        if self.core.drives_need_sync() && self.cycle.mode() == CycleMode::Sync {
+            // A CiA 402 drive acts on its RPDO at the next SYNC: without it
+            // the disable would wait for the drive's own RPDO timeout.
+            self.cycle.close();
+            if let Some(f) = self.cycle.open(now_ns) {
+                if self.transport.try_send(&f).is_ok() {
+                    self.log_can(f, true, now_ns);
+                }
             }
         }
         if self.telem_tx.push(rec).is_err() {
@@ -515,6 +548,8 @@ struct Outer {
     claim: Arc<AtomicU64>,
     can_rx: Option<Consumer<CanLog>>,
     can_dropped: Arc<AtomicU64>,
+    drive_events_rx: Consumer<(usize, DriveEvent)>,
+    drive_events_dropped: Arc<AtomicU64>,
 }
 
 /// Builds an [`RtTask`] and the other ends of its rings (a CAN frame ring
@@ -539,6 +574,8 @@ fn task<T: CanTransport>(
         }
     };
     let can_dropped = Arc::new(AtomicU64::new(0));
+    let (drive_events_tx, drive_events_rx) = RingBuffer::new(DRIVE_EVENT_RING);
+    let drive_events_dropped = Arc::new(AtomicU64::new(0));
     (
         RtTask {
             core: Core::new(cfg),
@@ -556,10 +593,12 @@ fn task<T: CanTransport>(
             estop_seen: 0,
             stopping: 0,
             claim: claim.clone(),
-            cycle: Cycle::new(&cfg.cycle, &Codec::from_config(&cfg.can)),
+            cycle: Cycle::for_config(cfg),
             now_ns: 0,
             rx_left: 0,
             inputs_ns: 0,
+            drive_events_tx,
+            drive_events_dropped: drive_events_dropped.clone(),
         },
         Outer {
             cmd_tx,
@@ -569,6 +608,8 @@ fn task<T: CanTransport>(
             claim,
             can_rx,
             can_dropped,
+            drive_events_rx,
+            drive_events_dropped,
         },
         dropped,
     )
@@ -980,6 +1021,8 @@ struct Housekeeping {
     stop: Arc<AtomicBool>,
     latch: Option<Arc<LatchFile>>,
     estop: Arc<EStopLine>,
+    drive_events_rx: Consumer<(usize, DriveEvent)>,
+    drive_events_dropped: Arc<AtomicU64>,
 }
 
 /// The persisted e-stop latch. Created by the API thread before it answers
@@ -1082,8 +1125,22 @@ impl Housekeeping {
             None
         };
         let mut last_watchdog = Instant::now();
+        let mut drive_text: [Option<&'static str>; 2] = [None; 2];
+        let mut drive_events_lost = 0;
         loop {
             let stopping = self.stop.load(Ordering::Acquire);
+            // Drive configuration steps, faults, EMCYs: one line each, here.
+            while let Ok((finger, e)) = self.drive_events_rx.pop() {
+                e.log(finger);
+            }
+            let lost = self.drive_events_dropped.load(Ordering::Relaxed);
+            if lost != drive_events_lost {
+                tracing::warn!(
+                    dropped = lost - drive_events_lost,
+                    "drive events dropped (ring to housekeeping full)"
+                );
+                drive_events_lost = lost;
+            }
             let mut newest_causes = None;
             while let Ok(r) = self.telem_rx.pop() {
                 newest_causes = Some(r.causes);
@@ -1153,6 +1210,29 @@ impl Housekeeping {
                     tracing::info!("bus up and first valid frames received: ready");
                     if self.notify {
                         let _ = sd_notify::notify(false, &[sd_notify::NotifyState::Ready]);
+                    }
+                }
+                for (j, view) in s.core.drives.iter().enumerate() {
+                    let text = view.text();
+                    if text != drive_text[j] {
+                        match text {
+                            Some(t) => tracing::warn!(finger = j, state = ?view.state, "{t}"),
+                            None if drive_text[j].is_some() => {
+                                tracing::info!(finger = j, state = ?view.state, "drive ready")
+                            }
+                            None => {}
+                        }
+                        drive_text[j] = text;
+                        if self.notify {
+                            let status = match text {
+                                Some(t) => format!("finger {j}: {t}"),
+                                None => "drives ready".to_string(),
+                            };
+                            let _ = sd_notify::notify(
+                                false,
+                                &[sd_notify::NotifyState::Status(&status)],
+                            );
+                        }
                     }
                 }
                 *self.latest.latest.lock().unwrap_or_else(|p| p.into_inner()) = Some(s);
@@ -1325,6 +1405,8 @@ impl Daemon {
             stop: hk_stop.clone(),
             latch,
             estop,
+            drive_events_rx: outer.drive_events_rx,
+            drive_events_dropped: outer.drive_events_dropped,
         };
         let housekeeping = std::thread::Builder::new()
             .name("proxgrip-hk".into())

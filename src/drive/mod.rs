@@ -41,9 +41,11 @@
 pub mod cia402;
 pub mod config;
 pub mod mit;
+pub mod set;
 pub mod transmission;
 
 pub use config::{DriveConfig, DriveConfigError, DriveContext, DriveProtocol};
+pub use set::{AnyDrive, DriveEvent, DriveSet};
 pub use transmission::{DriveTransmission, TransmissionError, VelocityUnit};
 
 use crate::can::Frame;

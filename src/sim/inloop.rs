@@ -53,7 +53,7 @@ impl InLoop {
             gripper_ep,
             core: Core::new(cfg),
             gripper: SimGripper::new(cfg),
-            cycle: Cycle::new(&cfg.cycle, &crate::can::Codec::from_config(&cfg.can)),
+            cycle: Cycle::for_config(cfg),
             now_ns: 1_000_000_000,
             period_ns: (cfg.control.period * 1e9).round() as u64,
         }

@@ -160,7 +160,7 @@ impl std::fmt::Display for ErrorKind {
 impl From<&CommandError> for ErrorKind {
     fn from(e: &CommandError) -> Self {
         match e {
-            CommandError::NotReady => ErrorKind::NotReady,
+            CommandError::NotReady | CommandError::DriveNotReady { .. } => ErrorKind::NotReady,
             CommandError::WrongState { .. } => ErrorKind::WrongState,
             CommandError::OutOfRange { .. } => ErrorKind::OutOfRange,
             CommandError::Start(_) | CommandError::NarrowObject { .. } => ErrorKind::StartFailed,

@@ -207,6 +207,7 @@ mod tests {
             },
             grasp: Some(g),
             counters: Counters::default(),
+            drives: Default::default(),
         };
         let v = serde_json::to_value(StatusView::from(&s)).unwrap();
         assert_eq!(v["state"], "contact");

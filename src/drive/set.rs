@@ -1,0 +1,244 @@
+//! The two finger drives of one gripper behind [`DriveBackend`], as the
+//! daemon core holds them.
+//!
+//! [`DriveSet::from_config`] builds one backend per finger for
+//! `[drive] protocol = "cia402" | "mit"` (`None` for `"proxgrip"`, whose
+//! frames the core speaks itself). The backends are held by value in an
+//! enum (static dispatch, no `Box`, no allocation after construction), so
+//! the core, the virtual-time harness and the RT loop run them alike.
+//!
+//! Events the backends queue (start-up steps with their object index,
+//! refusals and fallbacks, faults, EMCYs) are moved out with
+//! [`DriveSet::pop_event`] on the RT path (a copy, nothing else) and logged
+//! by a non-RT thread with [`DriveEvent::log`].
+
+use super::cia402::{Cia402Drive, Cia402Event};
+use super::config::{DriveConfig, DriveProtocol};
+use super::mit::{MitDrive, MitEvent};
+use super::{DriveBackend, DriveFeedback, DriveRequest, TxFrames};
+use crate::can::Frame;
+
+/// One finger's backend, whichever protocol.
+// Held by value on purpose: a restart of the CiA 402 start-up runs on the
+// RT thread and must not allocate.
+#[allow(clippy::large_enum_variant)]
+#[derive(Debug, Clone)]
+pub enum AnyDrive {
+    /// CiA 402 CST.
+    Cia402(Cia402Drive),
+    /// MIT mode, torque.
+    Mit(MitDrive),
+}
+
+impl DriveBackend for AnyDrive {
+    fn on_frame(&mut self, now_ns: u64, frame: &Frame) -> bool {
+        match self {
+            AnyDrive::Cia402(d) => d.on_frame(now_ns, frame),
+            AnyDrive::Mit(d) => d.on_frame(now_ns, frame),
+        }
+    }
+
+    fn poll(&mut self, now_ns: u64, request: &DriveRequest, tx: &mut TxFrames) {
+        match self {
+            AnyDrive::Cia402(d) => d.poll(now_ns, request, tx),
+            AnyDrive::Mit(d) => d.poll(now_ns, request, tx),
+        }
+    }
+
+    fn feedback(&self) -> DriveFeedback {
+        match self {
+            AnyDrive::Cia402(d) => d.feedback(),
+            AnyDrive::Mit(d) => d.feedback(),
+        }
+    }
+}
+
+/// An event of one finger's backend.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum DriveEvent {
+    /// From a CiA 402 backend.
+    Cia402(Cia402Event),
+    /// From a MIT backend.
+    Mit(MitEvent),
+    /// Events dropped because the ring was full (the count since the last report).
+    Dropped(u64),
+}
+
+impl DriveEvent {
+    /// One log line through `tracing` (non-RT threads only: it formats).
+    pub fn log(&self, finger: usize) {
+        use super::cia402::startup::{object_name, StartupEvent as S};
+        match self {
+            DriveEvent::Cia402(e) => match e {
+                Cia402Event::Startup(S::Done { step, value }) => {
+                    let (index, sub) = step.object();
+                    tracing::info!(
+                        finger,
+                        step = step.name(),
+                        object = format_args!("{index:#06x}:{sub} {}", object_name(index)),
+                        value = format_args!("{value:#x}"),
+                        "drive start-up step done"
+                    );
+                }
+                Cia402Event::Startup(S::Refused {
+                    step,
+                    code,
+                    fallback,
+                }) => {
+                    let (index, sub) = step.object();
+                    tracing::warn!(
+                        finger,
+                        step = step.name(),
+                        object = format_args!("{index:#06x}:{sub} {}", object_name(index)),
+                        abort = %code,
+                        fallback,
+                        "drive refused an optional object"
+                    );
+                }
+                Cia402Event::Startup(S::FixedMapping { pdo }) => tracing::warn!(
+                    finger,
+                    pdo = format_args!("{pdo:#06x}"),
+                    "drive has a fixed PDO mapping: using the drive's own"
+                ),
+                Cia402Event::StartupFailed(err) => {
+                    tracing::error!(finger, error = %err, "drive start-up failed; retrying")
+                }
+                Cia402Event::Operational(r) => tracing::info!(
+                    finger,
+                    rated_torque_nm = r.rated_torque_nm,
+                    heartbeat = r.heartbeat,
+                    master_heartbeat = r.needs_master_heartbeat,
+                    "drive operational"
+                ),
+                Cia402Event::Fault(f) => tracing::error!(
+                    finger,
+                    cause = ?f.cause,
+                    code = format_args!("{:#06x}", f.code),
+                    text = f.text(),
+                    "drive fault"
+                ),
+                Cia402Event::Emergency(m) => tracing::warn!(
+                    finger,
+                    code = format_args!("{:#06x}", m.code),
+                    register = format_args!("{:#04x}", m.register),
+                    text = super::cia402::emcy::error_code_text(m.code),
+                    "drive EMCY"
+                ),
+                Cia402Event::PowerStageStuck(s) => tracing::warn!(
+                    finger,
+                    state = ?s,
+                    "drive not ready: power stage does not enable (STO low or DC bus off?); retrying"
+                ),
+                Cia402Event::ErrorCode(c) => tracing::error!(
+                    finger,
+                    code = format_args!("{c:#06x}"),
+                    text = super::cia402::emcy::error_code_text(*c),
+                    "drive error code 0x603F"
+                ),
+                Cia402Event::BadFrame { cob } => tracing::warn!(
+                    finger,
+                    cob = format_args!("{cob:#05x}"),
+                    "unusable frame on a drive COB-ID (counted)"
+                ),
+            },
+            DriveEvent::Mit(e) => match e {
+                MitEvent::Fault(f) => tracing::error!(
+                    finger,
+                    cause = ?f.cause,
+                    code = f.code,
+                    text = f.text(),
+                    "drive fault"
+                ),
+                MitEvent::BadReply(err) => {
+                    tracing::warn!(finger, error = %err, "bad actuator reply (counted)")
+                }
+                other => tracing::info!(finger, event = ?other, "actuator"),
+            },
+            DriveEvent::Dropped(n) => {
+                tracing::warn!(finger, dropped = n, "drive events dropped (log ring full)")
+            }
+        }
+    }
+}
+
+/// The two drives, finger j = 0 (right) and j = 1 (left).
+#[derive(Debug, Clone)]
+pub struct DriveSet {
+    drives: [AnyDrive; 2],
+    /// Dropped-event counts already reported, per finger.
+    dropped_seen: [u64; 2],
+}
+
+impl DriveSet {
+    /// The backends of a validated `[drive]` section; `None` for `proxgrip`.
+    pub fn from_config(cfg: &DriveConfig) -> Option<Self> {
+        let t = cfg.transmission?;
+        let drives = match cfg.protocol {
+            DriveProtocol::Proxgrip => return None,
+            DriveProtocol::Cia402 => {
+                let c = cfg.cia402?;
+                c.node_ids
+                    .map(|n| AnyDrive::Cia402(Cia402Drive::new(n, c, t)))
+            }
+            DriveProtocol::Mit => {
+                let m = cfg.mit?;
+                let ranges = m.ranges().ok()?;
+                m.node_ids
+                    .map(|n| AnyDrive::Mit(MitDrive::new(n, &m, ranges, t)))
+            }
+        };
+        Some(Self {
+            drives,
+            dropped_seen: [0; 2],
+        })
+    }
+
+    /// Finger j's backend.
+    pub fn drive(&self, j: usize) -> &AnyDrive {
+        &self.drives[j]
+    }
+
+    /// Offers a received frame to both backends; `Some(j)` if finger j's took it.
+    pub fn on_frame(&mut self, now_ns: u64, frame: &Frame) -> Option<usize> {
+        (0..2).find(|&j| self.drives[j].on_frame(now_ns, frame))
+    }
+
+    /// One cycle of finger j's backend.
+    pub fn poll(&mut self, j: usize, now_ns: u64, request: &DriveRequest, tx: &mut TxFrames) {
+        self.drives[j].poll(now_ns, request, tx);
+    }
+
+    /// Finger j's feedback.
+    pub fn feedback(&self, j: usize) -> DriveFeedback {
+        self.drives[j].feedback()
+    }
+
+    /// Frames on the backends' IDs that could not be used, both fingers.
+    pub fn bad_frames(&self) -> u64 {
+        self.drives
+            .iter()
+            .map(|d| match d {
+                AnyDrive::Cia402(d) => d.bad_frames,
+                AnyDrive::Mit(d) => d.bad_replies,
+            })
+            .sum()
+    }
+
+    /// The oldest queued event of finger j (a drop report first, if events
+    /// were lost). Copies only: fine on the RT path.
+    pub fn pop_event(&mut self, j: usize) -> Option<DriveEvent> {
+        let dropped = match &self.drives[j] {
+            AnyDrive::Cia402(d) => d.events.dropped(),
+            AnyDrive::Mit(d) => d.events.dropped(),
+        };
+        if dropped != self.dropped_seen[j] {
+            let n = dropped - self.dropped_seen[j];
+            self.dropped_seen[j] = dropped;
+            return Some(DriveEvent::Dropped(n));
+        }
+        match &mut self.drives[j] {
+            AnyDrive::Cia402(d) => d.events.pop().map(DriveEvent::Cia402),
+            AnyDrive::Mit(d) => d.events.pop().map(DriveEvent::Mit),
+        }
+    }
+}
