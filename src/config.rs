@@ -372,6 +372,9 @@ pub struct SimConfig {
     /// Dynamic braking of a disabled or tripped simulated drive [N·s/m]:
     /// the passive viscous force of shorted motor windings (0 = free fingers).
     pub brake_damping: f64,
+    /// Rated torque 0x6076 of the simulated CiA 402 drives [N·m]
+    /// (`[drive] protocol = "cia402"`); the daemon reads it at start-up.
+    pub drive_rated_torque_nm: f64,
 }
 
 impl Default for SimConfig {
@@ -381,6 +384,7 @@ impl Default for SimConfig {
             substeps: 2,
             faults: crate::sim::node::SimFaults::default(),
             brake_damping: 20.0,
+            drive_rated_torque_nm: 0.1,
         }
     }
 }
@@ -925,6 +929,11 @@ impl Config {
         let m = &self.sim;
         c.num("sim.duration", m.duration, Positive);
         c.num("sim.brake_damping", m.brake_damping, NonNegative);
+        c.num(
+            "sim.drive_rated_torque_nm",
+            m.drive_rated_torque_nm,
+            Positive,
+        );
         if !(1..=1000).contains(&m.substeps) {
             c.fail("sim.substeps", m.substeps, "an integer from 1 to 1000");
         }

@@ -93,6 +93,10 @@ impl InLoop {
         while let Ok(Some(f)) = self.gripper_ep.try_recv() {
             self.gripper.handle_frame(now, &f);
         }
+        let ep = &mut self.gripper_ep;
+        self.gripper.drain_drive_frames(|f| {
+            let _ = ep.try_send(f);
+        });
         let sample_at = if sync {
             self.gripper.take_sync()
         } else {
@@ -102,6 +106,10 @@ impl InLoop {
             for f in self.gripper.tick(at).iter().flatten() {
                 let _ = self.gripper_ep.try_send(f);
             }
+            let ep = &mut self.gripper_ep;
+            self.gripper.drain_drive_frames(|f| {
+                let _ = ep.try_send(f);
+            });
         }
         receive(
             &mut self.daemon_ep,

@@ -5,6 +5,7 @@
 //! sweeps; [`output`] writes CSV files and plots.
 
 pub mod cases;
+pub mod cia402;
 pub mod control;
 pub mod inject;
 pub mod inloop;

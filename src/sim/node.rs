@@ -16,7 +16,9 @@ use crate::can::codec::{DriveMode, DriveStatus, MotorCommand, MotorFeedback, Sen
 use crate::can::spec::{FB_POSITION, FB_VELOCITY, SENSOR_RLI_LN};
 use crate::can::{Codec, E2eMonitor, Finger, Frame, Message};
 use crate::config::Config;
+use crate::drive::DriveProtocol;
 use crate::plant::{Plant, SensorReading};
+use crate::sim::cia402::SimCia402;
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64;
 
@@ -220,6 +222,8 @@ pub struct SimGripper {
     /// Receive time of a SYNC not yet answered [ns].
     pending_sync: Option<u64>,
     syncs: u64,
+    /// `[drive] protocol = "cia402"`: the drives are CiA 402 nodes.
+    cia: Option<SimCia402>,
 }
 
 impl SimGripper {
@@ -254,6 +258,31 @@ impl SimGripper {
                 .then_some(cfg.cycle.sync_cob_id),
             pending_sync: None,
             syncs: 0,
+            cia: match (cfg.drive.protocol, cfg.drive.cia402, cfg.drive.transmission) {
+                (DriveProtocol::Cia402, Some(c), Some(t)) => {
+                    Some(SimCia402::new(c.node_ids, cfg.sim.drive_rated_torque_nm, t))
+                }
+                _ => None,
+            },
+        }
+    }
+
+    /// The simulated CiA 402 drives (`[drive] protocol = "cia402"`).
+    pub fn cia402(&self) -> Option<&SimCia402> {
+        self.cia.as_ref()
+    }
+
+    /// The simulated CiA 402 drives, to inject pitfalls.
+    pub fn cia402_mut(&mut self) -> Option<&mut SimCia402> {
+        self.cia.as_mut()
+    }
+
+    /// Hands the drive nodes' own frames (CiA 402: SDO answers, boot-up,
+    /// heartbeats, EMCY, TPDOs) to `send`; the driver calls it after
+    /// [`Self::handle_frame`] and [`Self::tick`]. Nothing with proxgrip drives.
+    pub fn drain_drive_frames(&mut self, mut send: impl FnMut(&Frame)) {
+        if let Some(c) = &mut self.cia {
+            c.drain(&mut send);
         }
     }
 
@@ -361,6 +390,10 @@ impl SimGripper {
             }
             return;
         }
+        if let Some(c) = &mut self.cia {
+            c.handle_frame(now_ns, frame);
+            return;
+        }
         let Some(kind) = self.codec.kind_of(frame.raw_id() as u16) else {
             return;
         };
@@ -390,6 +423,17 @@ impl SimGripper {
     }
 
     fn force(&mut self, j: usize, now_ns: u64) -> f64 {
+        if let Some(c) = &self.cia {
+            // The CiA 402 drive's torque through the transmission; its own
+            // RPDO timeout is its watchdog.
+            let (f, off) = c.force(j);
+            self.braking[j] = off && !self.faults.motor_unresponsive[j];
+            return if self.faults.motor_unresponsive[j] {
+                0.0
+            } else {
+                f
+            };
+        }
         let st = self.plant.state();
         let fresh = match self.command[j] {
             Some((c, at)) if now_ns.saturating_sub(at) <= self.watchdog_ns => Some(c),
@@ -432,6 +476,9 @@ impl SimGripper {
     /// that wait for a SYNC that does not come.
     pub fn advance(&mut self, now_ns: u64) {
         self.integrate(now_ns);
+        if let Some(c) = &mut self.cia {
+            c.poll(now_ns);
+        }
     }
 
     fn integrate(&mut self, now_ns: u64) {
@@ -463,6 +510,13 @@ impl SimGripper {
     /// instant it saw the SYNC, so the sample carries the cycle's time.
     pub fn tick(&mut self, now_ns: u64) -> [Option<Frame>; 4] {
         self.integrate(now_ns);
+        if let Some(c) = &mut self.cia {
+            let st = self.plant.state();
+            let f = self.faults;
+            c.silent = f.feedback_silent;
+            c.sync(now_ns, st.x, st.v, f.drive_fault, f.drive_no_enable);
+            c.poll(now_ns);
+        }
         let mut r = self.plant.read_sensors();
         for j in 0..2 {
             if self.faults.sensor_stuck[j] || self.faults.rli_stuck[j] {
@@ -516,7 +570,7 @@ impl SimGripper {
             if !self.faults.sensor_silent[j] && !dropped {
                 out[j] = self.corrupt(frame);
             }
-            if !feedback_due {
+            if !feedback_due || self.cia.is_some() {
                 continue;
             }
             let fb = Message::MotorFeedback(

@@ -241,6 +241,9 @@ pub struct SimDrive {
     pub rpdo_timeouts: u64,
     /// SYNCs seen in operational.
     pub syncs: u64,
+    /// The mechanics are outside (a gripper plant): the rotor is not
+    /// integrated here, position and velocity come from [`Self::set_actual`].
+    external: bool,
 }
 
 fn find(index: u16, sub: u8) -> Option<usize> {
@@ -277,6 +280,7 @@ impl SimDrive {
             last_step_ns: None,
             rpdo_timeouts: 0,
             syncs: 0,
+            external: false,
         };
         d.reset_values(0x0000, 0xFFFF);
         d
@@ -346,6 +350,21 @@ impl SimDrive {
     /// Torque applied to the rotor [N·m].
     pub fn torque(&self) -> f64 {
         self.torque
+    }
+
+    /// The drive of a mechanism simulated elsewhere: [`Self::torque`] drives
+    /// that plant, which reports back through [`Self::set_actual`] before
+    /// each SYNC; the built-in rotor is not used.
+    pub fn with_external_plant(mut self) -> Self {
+        self.external = true;
+        self
+    }
+
+    /// Position actual value 0x6064 [counts] and velocity actual value
+    /// 0x606C [the drive's unit] of the external plant, sampled at the SYNC.
+    pub fn set_actual(&mut self, counts: i32, velocity: i32) {
+        self.set(0x6064, 0, counts as u32);
+        self.set(0x606C, 0, velocity as u32);
     }
 
     /// Power on: boot-up message, pre-operational.
@@ -617,6 +636,10 @@ impl SimDrive {
         } else {
             0.0
         };
+        if self.external {
+            self.set_torque_actual(rated);
+            return;
+        }
         // Substeps of at most 100 µs keep the explicit integration stable.
         let n = (dt / 1e-4).ceil().max(1.0) as u32;
         let h = dt / f64::from(n);
@@ -639,6 +662,10 @@ impl SimDrive {
             0,
             rpm.clamp(f64::from(i32::MIN), f64::from(i32::MAX)) as i32 as u32,
         );
+        self.set_torque_actual(rated);
+    }
+
+    fn set_torque_actual(&mut self, rated: f64) {
         let pm = if rated > 0.0 {
             (self.torque / rated * 1000.0).round()
         } else {

@@ -1,0 +1,349 @@
+//! The daemon core with CiA 402 drive backends against the simulated
+//! gripper whose finger drives are simulated CiA 402 nodes
+//! (`drive::cia402::sim`) coupled to the plant, through the in-memory bus
+//! in deterministic virtual time: start-up by SDO, SYNC from the cycle, CST
+//! torque by PDO, the grasp outcome against the proxgrip protocol, and the
+//! documented reactions (not ready, e-stop, drive fault with its code,
+//! clear, lost feedback).
+
+use proxgrip::can::codec::DaemonState;
+use proxgrip::config::Config;
+use proxgrip::daemon::{Command, CommandError, FaultCode, Record};
+use proxgrip::drive::cia402::power::PowerState;
+use proxgrip::drive::{DriveEvent, DriveState, FaultCause, NotReady};
+use proxgrip::sim::cia402::INJECTED_FAULT_CODE;
+use proxgrip::sim::inloop::InLoop;
+use proxgrip::sim::node::SimFaults;
+
+/// The paper's setup with the finger drives on CiA 402 (the `[drive]`
+/// block of `config/sim-cia402.toml`), SYNC-driven.
+pub const CIA402: &str = r#"
+[cycle]
+mode = "sync"
+
+[drive]
+protocol = "cia402"
+
+[drive.transmission]
+pinion_radius_m = 0.01
+gear_ratio = 1.0
+efficiency = 0.8
+direction = 1
+open_position_m = 0.0
+counts_per_rev = 65536
+velocity_unit = "counts_per_second"
+
+[drive.cia402]
+node_ids = [5, 6]
+master_node_id = 126
+cycle_us = 1000
+sdo_timeout_ms = 50
+boot_timeout_ms = 2000
+heartbeat_ms = 10
+heartbeat_timeout_ms = 35
+feedback_timeout_ms = 10
+rpdo_timeout_ms = 20
+transition_timeout_ms = 50
+rated_torque_min_nm = 0.05
+rated_torque_max_nm = 2.0
+max_torque_permille = 15000
+retry_ms = 1000
+"#;
+
+fn cia_cfg() -> Config {
+    Config::from_toml_str(CIA402, "cia402 test config").expect("valid")
+}
+
+fn grasp() -> Command {
+    Command::Grasp {
+        f_d: None,
+        d_pd: None,
+    }
+}
+
+/// Steps until the core is ready and both drives are enabled (holding).
+fn ready(cfg: &Config) -> (InLoop, u64) {
+    let mut l = InLoop::new(cfg);
+    let n = l.run_until(2000, |l, _| {
+        l.core.ready()
+            && l.core
+                .snapshot()
+                .drives
+                .iter()
+                .all(|d| d.state == Some(DriveState::Enabled))
+    });
+    assert!(
+        n < 2000,
+        "drives never enabled: {:?}",
+        l.core.snapshot().drives
+    );
+    l.run_until(20, |_, _| false);
+    (l, n)
+}
+
+fn grasp_outcome(cfg: &Config, secs: f64) -> (f64, f64, InLoop) {
+    let (mut l, _) = if cfg.drive.cia402.is_some() {
+        ready(cfg)
+    } else {
+        let mut l = InLoop::new(cfg);
+        assert!(l.run_until(100, |l, _| l.core.ready()) < 100);
+        l.run_until(20, |_, _| false);
+        (l, 0)
+    };
+    l.command(grasp()).unwrap();
+    let mut last = Record::default();
+    for _ in 0..(secs * 1000.0) as u64 {
+        last = l.step();
+    }
+    let force = l.gripper.plant().contact_force();
+    (last.c.k_i, force, l)
+}
+
+fn rel(a: f64, b: f64) -> f64 {
+    ((a - b) / b).abs()
+}
+
+fn events(l: &mut InLoop) -> Vec<(usize, DriveEvent)> {
+    std::iter::from_fn(|| l.core.pop_drive_event()).collect()
+}
+
+#[test]
+fn cia402_drives_start_up_by_sdo_and_enable_on_the_cycles_sync() {
+    let cfg = cia_cfg();
+    let (mut l, n) = ready(&cfg);
+    // NMT + ~25 SDO steps, then three power-state transitions.
+    assert!(n < 200, "took {n} cycles");
+    let c = l.gripper.cia402().unwrap();
+    for d in &c.drives {
+        assert_eq!(d.power_state(), PowerState::OperationEnabled);
+        assert_eq!(d.get(0x6060, 0), 10, "CST");
+        assert_eq!(d.get(0x1400, 5), 20, "the drive's own RPDO timeout");
+        assert!(d.syncs > 10, "SYNCs from the cycle");
+    }
+    let ev = events(&mut l);
+    for j in 0..2 {
+        assert!(
+            ev.iter().any(|(f, e)| *f == j
+                && matches!(
+                    e,
+                    DriveEvent::Cia402(proxgrip::drive::cia402::Cia402Event::Operational(_))
+                )),
+            "finger {j} reported operational: {ev:?}"
+        );
+    }
+    // The cycle waits for the TPDOs, not for proxgrip feedback.
+    let k = l.cycle.counters();
+    assert!(k.complete > 10, "{k:?}");
+    let c = l.core.counters();
+    assert_eq!(c.bad_frames, 0, "{c:?}");
+}
+
+#[test]
+fn cia402_grasp_ends_within_5_percent_of_the_proxgrip_protocol() {
+    let cia = cia_cfg();
+    let mut prox = Config::default();
+    prox.cycle.mode = proxgrip::daemon::cycle::CycleMode::Sync;
+    let (k_p, f_p, lp) = grasp_outcome(&prox, 10.0);
+    let (k_c, f_c, lc) = grasp_outcome(&cia, 10.0);
+    assert_eq!(lp.core.state(), DaemonState::Holding);
+    assert_eq!(
+        lc.core.state(),
+        DaemonState::Holding,
+        "{:?}",
+        lc.core.fault()
+    );
+    let c = lc.core.counters();
+    assert_eq!(c.bad_frames + c.lost_frames, 0, "{c:?}");
+    let k = lc.cycle.counters();
+    assert!(
+        k.incomplete * 100 < k.cycles,
+        "inputs in before the deadline: {k:?}"
+    );
+    assert!(rel(k_c, k_p) < 0.05, "K_i cia402 {k_c} vs proxgrip {k_p}");
+    assert!(rel(f_c, f_p) < 0.05, "force cia402 {f_c} vs proxgrip {f_p}");
+    println!(
+        "K_i: proxgrip {k_p:.3}, cia402 {k_c:.3} ({:+.2} %); held force: {f_p:.4} N, {f_c:.4} N ({:+.2} %)",
+        (k_c / k_p - 1.0) * 100.0,
+        (f_c / f_p - 1.0) * 100.0
+    );
+}
+
+#[test]
+fn sto_low_is_not_ready_not_a_fault_and_enables_once_released() {
+    let cfg = cia_cfg();
+    let mut l = InLoop::new(&cfg);
+    l.gripper.set_faults(SimFaults {
+        drive_no_enable: [true, false],
+        ..SimFaults::default()
+    });
+    l.run_until(1500, |_, _| false);
+    let s = l.core.snapshot();
+    assert_eq!(s.state, DaemonState::Idle, "{:?}", s.fault);
+    assert!(s.fault.is_none());
+    assert_eq!(
+        s.drives[0].state,
+        Some(DriveState::NotReady(NotReady::PowerStage))
+    );
+    assert!(s.drives[0].text().unwrap().contains("not ready"));
+    assert_eq!(
+        l.command(grasp()),
+        Err(CommandError::DriveNotReady {
+            finger: 0,
+            reason: NotReady::PowerStage.text()
+        })
+    );
+    l.gripper.set_faults(SimFaults::default());
+    let n = l.run_until(500, |l, _| {
+        l.core.snapshot().drives[0].state == Some(DriveState::Enabled)
+    });
+    assert!(n < 500, "enabled after STO release");
+    l.command(grasp()).unwrap();
+}
+
+#[test]
+fn estop_quick_stops_the_drives_and_clear_resumes() {
+    let cfg = cia_cfg();
+    let (mut l, _) = ready(&cfg);
+    l.command(grasp()).unwrap();
+    l.run_until(300, |_, _| false);
+    l.command(Command::EStop).unwrap();
+    let r = l.step();
+    assert_eq!(r.u, [0.0, 0.0], "no force requested after the e-stop");
+    l.run_until(5, |_, _| false);
+    for d in &l.gripper.cia402().unwrap().drives {
+        assert!(
+            matches!(
+                d.power_state(),
+                PowerState::QuickStopActive | PowerState::SwitchOnDisabled
+            ),
+            "{:?}",
+            d.power_state()
+        );
+        assert_eq!(d.torque(), 0.0);
+    }
+    assert_eq!(l.gripper.applied(), [0.0, 0.0]);
+    l.command(Command::ClearFault).unwrap();
+    let n = l.run_until(300, |l, _| {
+        l.core
+            .snapshot()
+            .drives
+            .iter()
+            .all(|d| d.state == Some(DriveState::Enabled))
+    });
+    assert!(n < 300);
+    assert_eq!(l.core.state(), DaemonState::Idle);
+}
+
+#[test]
+fn a_drive_fault_latches_drive_fault_with_its_code_and_clear_resets_it() {
+    let cfg = cia_cfg();
+    let (mut l, _) = ready(&cfg);
+    l.gripper.set_faults(SimFaults {
+        drive_fault: [false, true],
+        ..SimFaults::default()
+    });
+    let n = l.run_until(50, |l, _| l.core.state() == DaemonState::Fault);
+    assert!(n < 50);
+    assert_eq!(l.core.fault().unwrap().code, FaultCode::DriveFault);
+    assert_eq!(l.core.fault().unwrap().finger, Some(1));
+    // The EMCY carries the code; 0x603F confirms it.
+    l.run_until(10, |_, _| false);
+    let v = l.core.snapshot().drives[1];
+    let f = v.latched.expect("details kept");
+    assert_eq!(f.code, u32::from(INJECTED_FAULT_CODE), "{f:?}");
+    assert!(matches!(
+        f.cause,
+        FaultCause::Emergency | FaultCause::DriveReported
+    ));
+    assert_eq!(l.gripper.applied()[1], 0.0);
+    // Cause still there: the clear is accepted, the reset fails, the fault
+    // latches again after the grace.
+    l.command(Command::ClearFault).unwrap();
+    let n = l.run_until(400, |l, _| l.core.state() == DaemonState::Fault);
+    assert!(n < 400, "re-latched while the drive stays faulted");
+    // Cause gone: the clear resets the drive.
+    l.gripper.set_faults(SimFaults::default());
+    l.step();
+    l.command(Command::ClearFault).unwrap();
+    let n = l.run_until(300, |l, _| {
+        l.core.snapshot().drives[1].state == Some(DriveState::Enabled)
+    });
+    assert!(n < 300, "{:?}", l.core.snapshot().drives[1]);
+    assert_eq!(l.core.state(), DaemonState::Idle);
+    assert!(l.core.fault().is_none());
+}
+
+#[test]
+fn lost_drive_feedback_faults_and_zero_torque_is_commanded() {
+    let cfg = cia_cfg();
+    let (mut l, _) = ready(&cfg);
+    l.gripper.set_faults(SimFaults {
+        feedback_silent: [true, false],
+        ..SimFaults::default()
+    });
+    let n = l.run_until(60, |l, _| l.core.state() == DaemonState::Fault);
+    assert!(n < 60);
+    assert_eq!(l.core.fault().unwrap().code, FaultCode::FeedbackTimeout);
+    assert_eq!(l.core.fault().unwrap().finger, Some(0));
+    // The daemon commands zero torque: the drive disables.
+    l.run_until(5, |_, _| false);
+    assert_eq!(l.gripper.applied(), [0.0, 0.0]);
+}
+
+#[test]
+fn when_the_daemon_falls_silent_mid_grasp_the_drive_zeroes_its_torque_itself() {
+    let cfg = cia_cfg();
+    let (mut l, _) = ready(&cfg);
+    l.command(grasp()).unwrap();
+    l.run_until(3000, |_, _| false);
+    assert!(
+        l.gripper.applied().iter().all(|f| f.abs() > 0.5),
+        "{:?}",
+        l.gripper.applied()
+    );
+    // kill -9: no RPDO, no SYNC any more; only time passes for the drives.
+    let t0 = l.now_ns();
+    for k in 1..=30u64 {
+        l.gripper.advance(t0 + k * 1_000_000);
+    }
+    let c = l.gripper.cia402().unwrap();
+    for d in &c.drives {
+        assert_eq!(d.rpdo_timeouts, 1, "RPDO timeout 0x1400:05 = 20 ms");
+        assert_eq!(d.power_state(), PowerState::Fault);
+        assert_eq!(d.get(0x603F, 0), 0x8250);
+        assert_eq!(d.torque(), 0.0);
+    }
+    assert_eq!(l.gripper.applied(), [0.0, 0.0]);
+}
+
+#[test]
+fn a_failed_start_up_is_reported_retried_and_never_stops_the_daemon() {
+    let cfg = cia_cfg();
+    let mut l = InLoop::new(&cfg);
+    l.gripper.cia402_mut().unwrap().drives[0]
+        .pitfalls
+        .sdo_silent = true;
+    l.run_until(300, |_, _| false);
+    let s = l.core.snapshot();
+    assert!(!s.ready && s.fault.is_none(), "{s:?}");
+    assert_eq!(s.state, DaemonState::Idle);
+    match s.drives[0].state {
+        Some(DriveState::Fault(f)) => assert_eq!(f.cause, FaultCause::Configuration),
+        other => panic!("{other:?}"),
+    }
+    assert!(events(&mut l).iter().any(|(j, e)| *j == 0
+        && matches!(
+            e,
+            DriveEvent::Cia402(proxgrip::drive::cia402::Cia402Event::StartupFailed(_))
+        )));
+    assert_eq!(l.command(grasp()), Err(CommandError::NotReady));
+    // The SDO server answers again: the retry (retry_ms = 1000) brings it up.
+    l.gripper.cia402_mut().unwrap().drives[0]
+        .pitfalls
+        .sdo_silent = false;
+    let n = l.run_until(2000, |l, _| {
+        l.core.ready() && l.core.snapshot().drives[0].state == Some(DriveState::Enabled)
+    });
+    assert!(n < 2000, "{:?}", l.core.snapshot().drives[0]);
+    assert!(l.core.fault().is_none());
+}
