@@ -222,3 +222,127 @@ fn sync_mode_real_wait_allocates_nothing() {
     assert!(task.cycle().counters().complete > 0);
     assert_eq!(counted.allocs, 0);
 }
+
+#[path = "support/cia402.rs"]
+mod cia402_cfg;
+
+/// With CiA 402 drive backends (`[drive] protocol = "cia402"`, SYNC mode):
+/// counted from the first tick, so the bring-up (NMT, every SDO step of the
+/// start-up, the power state machine) is under the counter, then a whole
+/// grasp, an e-stop (quick stop), a drive fault with its EMCY and the 0x603F
+/// read, the clear (fault reset), and the safe stop.
+#[test]
+fn cia402_backend_ticks_allocate_nothing() {
+    let cfg = cia402_cfg::cia_cfg();
+    let (d, mut g, clock) = ringbus::virtual_link(64);
+    let (mut task, mut ends) = test_task(&cfg, d);
+    let mut sim = SimGripper::new(&cfg);
+    let mut counted = AllocStats::default();
+    let mut states = Vec::with_capacity(8);
+    let mut tick =
+        |task: &mut proxgrip::daemon::runtime::RtTask<_>, sim: &mut SimGripper, k: u64| {
+            let now = 1_000_000_000 + k * 1_000_000;
+            clock.set(now);
+            alloc_count::start();
+            let done = task.begin(now);
+            let n = alloc_count::stop();
+            counted.allocs += n.allocs;
+            while let Ok(Some(f)) = g.try_recv() {
+                sim.handle_frame(now, &f);
+            }
+            if let Some(at) = sim.take_sync() {
+                for f in sim.tick(at).iter().flatten() {
+                    let _ = g.try_send(f);
+                }
+            }
+            sim.drain_drive_frames(|f| {
+                let _ = g.try_send(f);
+            });
+            if done.is_none() {
+                alloc_count::start();
+                black_box(task.finish(k));
+                let n = alloc_count::stop();
+                counted.allocs += n.allocs;
+                counted.bytes += n.bytes;
+            }
+        };
+    let mut k = 0;
+    while !(task.core().ready()
+        && task
+            .core()
+            .snapshot()
+            .drives
+            .iter()
+            .all(|d| d.state == Some(proxgrip::drive::DriveState::Enabled)))
+    {
+        assert!(k < 2000, "drives never enabled");
+        tick(&mut task, &mut sim, k);
+        ends.drain();
+        k += 1;
+    }
+    ends.command(Command::Grasp {
+        f_d: None,
+        d_pd: None,
+    });
+    for _ in 0..6000 {
+        tick(&mut task, &mut sim, k);
+        k += 1;
+        if states.last() != Some(&task.core().state()) {
+            states.push(task.core().state());
+        }
+        if k % 100 == 0 {
+            ends.drain();
+        }
+    }
+    assert_eq!(
+        states,
+        [
+            DaemonState::Approaching,
+            DaemonState::Contact,
+            DaemonState::Holding
+        ]
+    );
+    // E-stop: quick stop; clear; a drive fault (EMCY, 0x603F by SDO); clear.
+    task.estop_line().post();
+    for _ in 0..50 {
+        tick(&mut task, &mut sim, k);
+        k += 1;
+    }
+    assert_eq!(task.core().state(), DaemonState::Fault);
+    ends.command(Command::ClearFault);
+    for _ in 0..200 {
+        tick(&mut task, &mut sim, k);
+        k += 1;
+    }
+    ends.drain();
+    sim.set_faults(proxgrip::sim::node::SimFaults {
+        drive_fault: [true, false],
+        ..Default::default()
+    });
+    for _ in 0..50 {
+        tick(&mut task, &mut sim, k);
+        k += 1;
+    }
+    assert_eq!(
+        task.core().fault().map(|f| f.code),
+        Some(proxgrip::daemon::FaultCode::DriveFault)
+    );
+    assert!(task.core().snapshot().drives[0]
+        .latched
+        .is_some_and(|f| f.code != 0));
+    sim.set_faults(Default::default());
+    ends.command(Command::ClearFault);
+    for _ in 0..300 {
+        tick(&mut task, &mut sim, k);
+        k += 1;
+    }
+    ends.drain();
+    assert!(task.core().fault().is_none(), "{:?}", task.core().fault());
+    ends.request_stop();
+    for _ in 0..proxgrip::daemon::runtime::SAFE_STOP_TICKS {
+        tick(&mut task, &mut sim, k);
+        k += 1;
+    }
+    assert!(task.cycle().counters().complete > 6000);
+    assert_eq!(counted.allocs, 0, "{} bytes allocated", counted.bytes);
+}

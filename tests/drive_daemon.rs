@@ -15,44 +15,9 @@ use proxgrip::sim::cia402::INJECTED_FAULT_CODE;
 use proxgrip::sim::inloop::InLoop;
 use proxgrip::sim::node::SimFaults;
 
-/// The paper's setup with the finger drives on CiA 402 (the `[drive]`
-/// block of `config/sim-cia402.toml`), SYNC-driven.
-pub const CIA402: &str = r#"
-[cycle]
-mode = "sync"
-
-[drive]
-protocol = "cia402"
-
-[drive.transmission]
-pinion_radius_m = 0.01
-gear_ratio = 1.0
-efficiency = 0.8
-direction = 1
-open_position_m = 0.0
-counts_per_rev = 65536
-velocity_unit = "counts_per_second"
-
-[drive.cia402]
-node_ids = [5, 6]
-master_node_id = 126
-cycle_us = 1000
-sdo_timeout_ms = 50
-boot_timeout_ms = 2000
-heartbeat_ms = 10
-heartbeat_timeout_ms = 35
-feedback_timeout_ms = 10
-rpdo_timeout_ms = 20
-transition_timeout_ms = 50
-rated_torque_min_nm = 0.05
-rated_torque_max_nm = 2.0
-max_torque_permille = 15000
-retry_ms = 1000
-"#;
-
-fn cia_cfg() -> Config {
-    Config::from_toml_str(CIA402, "cia402 test config").expect("valid")
-}
+#[path = "support/cia402.rs"]
+mod cia402_cfg;
+use cia402_cfg::cia_cfg;
 
 fn grasp() -> Command {
     Command::Grasp {

@@ -349,6 +349,14 @@ fn step<T: CanTransport>(t: &mut T, s: &mut SimGripper, bus: &mut BusSide, now: 
             failed += 1;
         }
     });
+    // CiA 402 drives: SDO answers, heartbeats, EMCYs and the TPDOs.
+    s.drain_drive_frames(|f| {
+        if t.try_send(f).is_ok() {
+            ok += 1;
+        } else {
+            failed += 1;
+        }
+    });
     bus.tx_ok += ok;
     bus.tx_failed += failed;
     t.flush();
