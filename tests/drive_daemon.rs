@@ -96,6 +96,21 @@ fn cia402_drives_start_up_by_sdo_and_enable_on_the_cycles_sync() {
             "finger {j} reported operational: {ev:?}"
         );
     }
+    // Each step once, with the value written: the RPDO timeout 0x1400:05.
+    use proxgrip::drive::cia402::startup::{StartupEvent, Step};
+    let timer: Vec<_> = ev
+        .iter()
+        .filter_map(|(j, e)| match e {
+            DriveEvent::Cia402(proxgrip::drive::cia402::Cia402Event::Startup(
+                StartupEvent::Done {
+                    step: Step::RpdoTimer,
+                    value,
+                },
+            )) => Some((*j, *value)),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(timer, [(0, 20), (1, 20)], "{ev:?}");
     // The cycle waits for the TPDOs, not for proxgrip feedback.
     let k = l.cycle.counters();
     assert!(k.complete > 10, "{k:?}");

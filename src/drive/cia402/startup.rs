@@ -337,6 +337,8 @@ pub struct Startup {
     /// The step's request went out (waiting for the answer).
     issued: bool,
     issued_at: u64,
+    /// Value of the download in flight (logged with its step).
+    written: u32,
     maps: [Mapping; 3],
     fixed: [bool; 3],
     read_count: u8,
@@ -356,6 +358,7 @@ impl Startup {
             step: Step::ResetCommunication,
             issued: false,
             issued_at: 0,
+            written: 0,
             maps: [Mapping::default(); 3],
             fixed: [false; 3],
             read_count: 0,
@@ -485,6 +488,11 @@ impl Startup {
             Step::HeartbeatProducer => dl(u32::from(c.heartbeat_ms), 2, sdo),
             Step::MaxTorque => dl(u32::from(c.max_torque_permille), 2, sdo),
         };
+        // The value of an expedited download (bytes 4..8), for the step's log line.
+        self.written = tx[0]
+            .map(|f| *f.data8())
+            .filter(|d| d[0] & 0xE0 == 0x20)
+            .map_or(0, |d| u32::from_le_bytes([d[4], d[5], d[6], d[7]]));
     }
 
     /// An SDO transfer of the current step finished.
@@ -494,6 +502,7 @@ impl Startup {
         }
         let step = self.step;
         let value = match &r {
+            Ok(SdoDone::Downloaded { .. }) => self.written,
             Ok(d) => d.value_u32().unwrap_or(0),
             Err(_) => 0,
         };
