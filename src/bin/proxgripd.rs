@@ -385,10 +385,11 @@ fn serve(cli: &Cli, cfg: &Config) -> Result<(), Box<dyn std::error::Error>> {
         Daemon::start(cfg, d, opts)?
     } else {
         let codec = proxgrip::can::Codec::from_config(&cfg.can);
-        let ids: Vec<u16> = proxgrip::can::MessageKind::ALL
+        let mut ids: Vec<u16> = proxgrip::can::MessageKind::ALL
             .iter()
             .map(|k| codec.id(*k))
             .collect();
+        ids.extend(cfg.drive.master_rx_ids());
         let t = SocketCanTransport::open(&cfg.can.interface, &ids)?;
         tracing::info!(iface = %cfg.can.interface, base_id = cfg.can.base_id, "CAN open");
         Daemon::start(cfg, t, opts)?

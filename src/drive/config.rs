@@ -261,6 +261,38 @@ impl DriveConfig {
         }
     }
 
+    /// COB-IDs the daemon must receive for its drives (a SocketCAN filter
+    /// adds them to proxgrip's own IDs): CiA 402 EMCY, TPDO1, TPDO2, SDO
+    /// answers and heartbeats of both nodes; the MIT reply ID.
+    pub fn master_rx_ids(&self) -> Vec<u16> {
+        match (self.protocol, self.cia402, self.mit) {
+            (DriveProtocol::Cia402, Some(c), _) => c
+                .node_ids
+                .iter()
+                .flat_map(|&n| [0x080, 0x180, 0x280, 0x580, 0x700].map(|b| b + u16::from(n)))
+                .collect(),
+            (DriveProtocol::Mit, _, Some(m)) => vec![m.reply_id],
+            _ => Vec::new(),
+        }
+    }
+
+    /// COB-IDs the simulated drives must receive: NMT, SYNC, RPDO1 and SDO
+    /// requests of both nodes and the master's heartbeat (CiA 402); the
+    /// actuators' command IDs (MIT).
+    pub fn drive_rx_ids(&self, sync_cob_id: u16) -> Vec<u16> {
+        match (self.protocol, self.cia402, self.mit) {
+            (DriveProtocol::Cia402, Some(c), _) => {
+                let mut ids = vec![0x000, sync_cob_id, 0x700 + u16::from(c.master_node_id)];
+                for n in c.node_ids {
+                    ids.extend([0x200, 0x600].map(|b| b + u16::from(n)));
+                }
+                ids
+            }
+            (DriveProtocol::Mit, _, Some(m)) => m.node_ids.iter().map(|&n| u16::from(n)).collect(),
+            _ => Vec::new(),
+        }
+    }
+
     fn validate_cia402(
         &self,
         c: &Cia402Config,
@@ -358,6 +390,16 @@ mod tests {
     fn cia402_is_checked_against_the_cycle_ids_and_force_limit() {
         let d: DriveConfig = toml::from_str(CIA).unwrap();
         d.validate(&ctx()).unwrap();
+        let mut rx = d.master_rx_ids();
+        rx.sort_unstable();
+        assert_eq!(
+            rx,
+            [0x085, 0x086, 0x185, 0x186, 0x285, 0x286, 0x585, 0x586, 0x705, 0x706]
+        );
+        let mut rx = d.drive_rx_ids(0x080);
+        rx.sort_unstable();
+        assert_eq!(rx, [0x000, 0x080, 0x205, 0x206, 0x605, 0x606, 0x77E]);
+        assert!(DriveConfig::default().master_rx_ids().is_empty());
         let key = |d: DriveConfig, c: DriveContext| d.validate(&c).unwrap_err().key;
         assert_eq!(
             key(

@@ -111,6 +111,10 @@ pub fn run(cfg: &Config, opts: &RunOptions, stop: &AtomicBool) -> Result<SimRepo
         // The nodes sample on the daemon's SYNC.
         ids.push(cfg.cycle.sync_cob_id);
     }
+    if cfg.drive.protocol == crate::drive::DriveProtocol::Cia402 {
+        // The CiA 402 drives: NMT, SYNC, RPDO1, SDO requests, the master's heartbeat.
+        ids = cfg.drive.drive_rx_ids(cfg.cycle.sync_cob_id);
+    }
     let transport = SocketCanTransport::open(&opts.iface, &ids)?;
     let period_ms = cfg.control.period * 1e3;
     tracing::info!(
@@ -124,6 +128,7 @@ pub fn run(cfg: &Config, opts: &RunOptions, stop: &AtomicBool) -> Result<SimRepo
         stiffness = cfg.object.stiffness,
         width = cfg.object.width,
         center = cfg.object.center,
+        drive_protocol = cfg.drive.protocol.name(),
         "simulated gripper: drives 0/1 and sensors 0/1 on the bus"
     );
     if opts.faults.any() {
