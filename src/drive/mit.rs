@@ -103,7 +103,7 @@ pub enum MitModel {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct MitConfig {
-    /// CAN IDs of the left and right finger actuators (1..=255, distinct,
+    /// CAN IDs of the finger actuators, j = 0 (right) and j = 1 (left) (1..=255, distinct,
     /// neither equal to `reply_id`).
     pub node_ids: [u8; 2],
     /// A preset model, or `None` and all five ranges given.

@@ -39,7 +39,8 @@ use startup::{Progress, Startup, StartupError, StartupEvent, StartupResult};
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Cia402Config {
-    /// Node IDs of the left and right finger drives (1..=127, distinct).
+    /// Node IDs of the finger drives, j = 0 (finger 1, right) and j = 1
+    /// (finger 2, left); 1..=127, distinct.
     pub node_ids: [u8; 2],
     /// Node ID the master uses for its own heartbeat (fallback watchdog), 1..=127.
     pub master_node_id: u8,
