@@ -327,3 +327,37 @@ fn a_failed_start_up_is_reported_retried_and_never_stops_the_daemon() {
     assert!(n < 2000, "{:?}", l.core.snapshot().drives[0]);
     assert!(l.core.fault().is_none());
 }
+
+#[test]
+fn malformed_frames_on_the_drives_ids_are_counted_and_change_nothing() {
+    use proxgrip::can::{CanTransport, Frame};
+    let cfg = cia_cfg();
+    let (mut l, _) = ready(&cfg);
+    l.command(grasp()).unwrap();
+    l.run_until(4000, |_, _| false);
+    assert_eq!(l.core.state(), DaemonState::Holding);
+    let before = l.core.counters().drive_bad_frames;
+    let mut rogue = l.bus.endpoint("rogue");
+    let bad = [
+        (0x185u16, &[0x37u8, 0x00][..]),  // TPDO1 shorter than its mapping
+        (0x286, &[0x01][..]),             // TPDO2 shorter than its mapping
+        (0x705, &[][..]),                 // heartbeat without its state byte
+        (0x086, &[0x10, 0x23, 0x01][..]), // EMCY shorter than 8 bytes
+    ];
+    for _ in 0..20 {
+        for (id, data) in bad {
+            let f = Frame::new_standard(id, data).unwrap();
+            let _ = rogue.try_send(&f);
+        }
+        let r = l.step();
+        assert!(
+            r.u.iter().all(|u| u.abs() <= cfg.control.force_limit),
+            "{:?}",
+            r.u
+        );
+    }
+    let c = l.core.counters();
+    assert!(c.drive_bad_frames >= before + 60, "{c:?}");
+    assert_eq!(l.core.state(), DaemonState::Holding, "{:?}", l.core.fault());
+    assert!(l.core.fault().is_none());
+}

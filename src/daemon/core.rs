@@ -135,6 +135,9 @@ pub struct Counters {
     pub decode: DecodeStats,
     /// Bad frames on our IDs (any decode error but a foreign ID).
     pub bad_frames: u64,
+    /// Frames on a drive backend's IDs it could not use (short or
+    /// malformed PDO, heartbeat, EMCY or SDO answer), both fingers.
+    pub drive_bad_frames: u64,
     /// Frames of our command/status IDs sent by another node.
     pub foreign_master: u64,
     /// Frames reported lost by counter gaps.
@@ -1235,6 +1238,9 @@ impl Core {
         self.counters.ticks += 1;
         for j in 0..2 {
             self.refresh_drive(j);
+        }
+        if let Some(d) = &self.drives {
+            self.counters.drive_bad_frames = d.bad_frames();
         }
         // Every cause is latched as it appears, also while another is latched.
         let found = self.detect(now_ns);

@@ -1127,6 +1127,12 @@ impl Housekeeping {
         let mut last_watchdog = Instant::now();
         let mut drive_text: [Option<&'static str>; 2] = [None; 2];
         let mut drive_events_lost = 0;
+        let mut drive_bad = (
+            0u64,
+            Instant::now()
+                .checked_sub(Duration::from_secs(1))
+                .unwrap_or_else(Instant::now),
+        );
         loop {
             let stopping = self.stop.load(Ordering::Acquire);
             // Drive configuration steps, faults, EMCYs: one line each, here.
@@ -1211,6 +1217,15 @@ impl Housekeeping {
                     if self.notify {
                         let _ = sd_notify::notify(false, &[sd_notify::NotifyState::Ready]);
                     }
+                }
+                let bad = s.core.counters.drive_bad_frames;
+                if bad != drive_bad.0 && drive_bad.1.elapsed() >= Duration::from_secs(1) {
+                    tracing::warn!(
+                        new = bad - drive_bad.0,
+                        total = bad,
+                        "unusable frames on the drives' COB-IDs (counted, ignored)"
+                    );
+                    drive_bad = (bad, Instant::now());
                 }
                 for (j, view) in s.core.drives.iter().enumerate() {
                     let text = view.text();
