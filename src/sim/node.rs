@@ -231,7 +231,7 @@ impl SimGripper {
     /// until the first command (as after power-up).
     pub fn new(cfg: &Config) -> Self {
         let s = &cfg.safety;
-        Self {
+        let mut g = Self {
             plant: Plant::new(cfg),
             plant_init: Plant::new(cfg),
             codec: Codec::from_config(&cfg.can),
@@ -264,7 +264,13 @@ impl SimGripper {
                 }
                 _ => None,
             },
+        };
+        // CiA 402 drives have no proxgrip watchdog handshake (their RPDO
+        // timeout is in `SimDrive`).
+        if g.cia.is_some() {
+            g.tripped = [false; 2];
         }
+        g
     }
 
     /// The simulated CiA 402 drives (`[drive] protocol = "cia402"`).
