@@ -77,12 +77,31 @@ fn hil_cia402_grasp_matches_offline() {
     // refused until they are enabled, so retry for a while.
     let hold = 5.0;
     let t_ready = Instant::now();
-    wait_for(env.patient(Duration::from_secs(5)), || {
-        (api.status().ok()?.state == "idle").then_some(())
-    })
-    .expect("idle");
+    let mut last = None;
+    let granted = wait_for(env.patient(Duration::from_secs(10)), || {
+        match api.command(Cmd::Grasp) {
+            Ok(()) => Some(()),
+            Err(e) => {
+                last = Some((e, api.status()));
+                std::thread::sleep(Duration::from_millis(200));
+                None
+            }
+        }
+    });
+    assert!(
+        granted.is_some(),
+        "grasp never accepted: {last:?}\nsim {:?}\n{}",
+        sim.report(),
+        d.tail()
+    );
+    let accepted_after = t_ready.elapsed();
     let t0 = Instant::now();
-    grasp_to_holding(&env, &bus, &mut api, "grasp");
+    bus.wait_status(
+        monotonic_now_ns(),
+        env.patient(Duration::from_secs(8)),
+        |s, f| (s == proxgrip::can::codec::DaemonState::Holding && f == 0) || f != 0,
+    )
+    .unwrap_or_else(|| panic!("never holding: {:?}\n{}", bus.status(), d.tail()));
     std::thread::sleep(Duration::from_secs_f64(hold).saturating_sub(t0.elapsed()));
     let st = api.status().expect("status");
     let truth = sim.report();
@@ -92,8 +111,8 @@ fn hil_cia402_grasp_matches_offline() {
     note(
         env.test,
         &format!(
-            "ready after {:?}; K_i {:.3} (offline {:.3}); force {:.4} N (offline {:.4}); sinkage {:.3} mm (offline {:.3})",
-            t_ready.elapsed(),
+            "grasp accepted {:?} after the idle heartbeat; K_i {:.3} (offline {:.3}); force {:.4} N (offline {:.4}); sinkage {:.3} mm (offline {:.3})",
+            accepted_after,
             st.k_i,
             off.k_i_final,
             truth.contact_force,
@@ -103,7 +122,12 @@ fn hil_cia402_grasp_matches_offline() {
         ),
     );
     assert_eq!(st.state, "holding");
-    assert!(rel(st.k_i, off.k_i_final) < 0.05, "K_i {} vs {}", st.k_i, off.k_i_final);
+    assert!(
+        rel(st.k_i, off.k_i_final) < 0.05,
+        "K_i {} vs {}",
+        st.k_i,
+        off.k_i_final
+    );
     assert!(rel(truth.contact_force, off.force_n) < 0.05, "force");
     assert!(d.alive(), "{}", d.tail());
 }
@@ -122,7 +146,9 @@ fn hil_cia402_kill9_the_drives_zero_their_torque() {
     let before = sim.report();
     assert!(before.applied.iter().all(|f| f.abs() > 0.1), "{before:?}");
     let t_kill = Instant::now();
-    assert!(d.signal_and_wait(libc::SIGKILL, Duration::from_secs(5)).is_some());
+    assert!(d
+        .signal_and_wait(libc::SIGKILL, Duration::from_secs(5))
+        .is_some());
     // The drives' RPDO timeout (0x1400:05 = the watchdog bound) zeroes the torque.
     let limit = Duration::from_secs_f64(
         (env.bounds.watchdog_ms + env.bounds.slack_ms) * 1e-3 * env.bounds.patience,
