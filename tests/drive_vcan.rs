@@ -9,11 +9,9 @@
 //!  tests/hil/run cargo test --test drive_vcan -- --ignored NAME`.
 
 #[path = "hil/support.rs"]
-#[allow(dead_code)]
 mod support;
 
 #[path = "hil/scenarios.rs"]
-#[allow(dead_code)]
 mod scenarios;
 
 use proxgrip::can::socket::monotonic_now_ns;
@@ -99,7 +97,7 @@ fn hil_cia402_grasp_matches_offline() {
     bus.wait_status(
         monotonic_now_ns(),
         env.patient(Duration::from_secs(8)),
-        |s, f| (s == proxgrip::can::codec::DaemonState::Holding && f == 0) || f != 0,
+        |s, f| s == proxgrip::can::codec::DaemonState::Holding || f != 0,
     )
     .unwrap_or_else(|| panic!("never holding: {:?}\n{}", bus.status(), d.tail()));
     std::thread::sleep(Duration::from_secs_f64(hold).saturating_sub(t0.elapsed()));
