@@ -223,8 +223,8 @@ fn sync_mode_real_wait_allocates_nothing() {
     assert_eq!(counted.allocs, 0);
 }
 
-#[path = "support/cia402.rs"]
-mod cia402_cfg;
+#[path = "support/drives.rs"]
+mod drives_cfg;
 
 /// With CiA 402 drive backends (`[drive] protocol = "cia402"`, SYNC mode):
 /// counted from the first tick, so the bring-up (NMT, every SDO step of the
@@ -233,7 +233,7 @@ mod cia402_cfg;
 /// read, the clear (fault reset), and the safe stop.
 #[test]
 fn cia402_backend_ticks_allocate_nothing() {
-    let cfg = cia402_cfg::cia_cfg();
+    let cfg = drives_cfg::cia_cfg();
     let (d, mut g, clock) = ringbus::virtual_link(64);
     let (mut task, mut ends) = test_task(&cfg, d);
     let mut sim = SimGripper::new(&cfg);
@@ -344,5 +344,92 @@ fn cia402_backend_ticks_allocate_nothing() {
         k += 1;
     }
     assert!(task.cycle().counters().complete > 6000);
+    assert_eq!(counted.allocs, 0, "{} bytes allocated", counted.bytes);
+}
+
+/// With MIT backends (`[drive] protocol = "mit"`, free-running): from the
+/// first tick (status polls, enter motor mode), a whole grasp, an e-stop
+/// (exit motor mode), clear, and the safe stop.
+#[test]
+fn mit_backend_ticks_allocate_nothing() {
+    let cfg = drives_cfg::mit_cfg();
+    let (d, g) = ringbus::link(64);
+    let (d, mut g) = (d.keep_timestamps(), g.keep_timestamps());
+    let (mut task, mut ends) = test_task(&cfg, d);
+    let mut sim = SimGripper::new(&cfg);
+    let mut counted = AllocStats::default();
+    let mut states = Vec::with_capacity(8);
+    let mut tick =
+        |task: &mut proxgrip::daemon::runtime::RtTask<_>, sim: &mut SimGripper, k: u64| {
+            let now = 1_000_000_000 + k * 1_000_000;
+            while let Ok(Some(f)) = g.try_recv() {
+                sim.handle_frame(now, &f);
+            }
+            for f in sim.tick(now).iter().flatten() {
+                let _ = g.try_send(f);
+            }
+            sim.drain_drive_frames(|f| {
+                let _ = g.try_send(f);
+            });
+            alloc_count::start();
+            black_box(task.tick(k, now));
+            let n = alloc_count::stop();
+            counted.allocs += n.allocs;
+            counted.bytes += n.bytes;
+        };
+    let mut k = 0;
+    while !(task.core().ready()
+        && task
+            .core()
+            .snapshot()
+            .drives
+            .iter()
+            .all(|d| d.state == Some(proxgrip::drive::DriveState::Enabled)))
+    {
+        assert!(k < 500, "actuators never enabled");
+        tick(&mut task, &mut sim, k);
+        ends.drain();
+        k += 1;
+    }
+    ends.command(Command::Grasp {
+        f_d: None,
+        d_pd: None,
+    });
+    for _ in 0..6000 {
+        tick(&mut task, &mut sim, k);
+        k += 1;
+        if states.last() != Some(&task.core().state()) {
+            states.push(task.core().state());
+        }
+        if k % 100 == 0 {
+            ends.drain();
+        }
+    }
+    assert_eq!(
+        states,
+        [
+            DaemonState::Approaching,
+            DaemonState::Contact,
+            DaemonState::Holding
+        ]
+    );
+    task.estop_line().post();
+    for _ in 0..50 {
+        tick(&mut task, &mut sim, k);
+        k += 1;
+    }
+    assert_eq!(task.core().state(), DaemonState::Fault);
+    ends.command(Command::ClearFault);
+    for _ in 0..200 {
+        tick(&mut task, &mut sim, k);
+        k += 1;
+    }
+    ends.drain();
+    assert!(task.core().fault().is_none(), "{:?}", task.core().fault());
+    ends.request_stop();
+    for _ in 0..proxgrip::daemon::runtime::SAFE_STOP_TICKS {
+        tick(&mut task, &mut sim, k);
+        k += 1;
+    }
     assert_eq!(counted.allocs, 0, "{} bytes allocated", counted.bytes);
 }

@@ -15,9 +15,9 @@ use proxgrip::sim::cia402::INJECTED_FAULT_CODE;
 use proxgrip::sim::inloop::InLoop;
 use proxgrip::sim::node::SimFaults;
 
-#[path = "support/cia402.rs"]
-mod cia402_cfg;
-use cia402_cfg::cia_cfg;
+#[path = "support/drives.rs"]
+mod drives_cfg;
+use drives_cfg::cia_cfg;
 
 fn grasp() -> Command {
     Command::Grasp {
@@ -360,4 +360,71 @@ fn malformed_frames_on_the_drives_ids_are_counted_and_change_nothing() {
     assert!(c.drive_bad_frames >= before + 60, "{c:?}");
     assert_eq!(l.core.state(), DaemonState::Holding, "{:?}", l.core.fault());
     assert!(l.core.fault().is_none());
+}
+
+#[test]
+fn mit_grasp_ends_within_5_percent_of_the_proxgrip_protocol() {
+    let mit = drives_cfg::mit_cfg();
+    let prox = Config::default();
+    let (k_p, f_p, _) = grasp_outcome(&prox, 10.0);
+    let mut l = InLoop::new(&mit);
+    let n = l.run_until(500, |l, _| {
+        l.core.ready()
+            && l.core
+                .snapshot()
+                .drives
+                .iter()
+                .all(|d| d.state == Some(DriveState::Enabled))
+    });
+    assert!(n < 500, "{:?}", l.core.snapshot().drives);
+    l.run_until(20, |_, _| false);
+    l.command(grasp()).unwrap();
+    let mut last = Record::default();
+    for _ in 0..10_000 {
+        last = l.step();
+    }
+    let (k_m, f_m) = (last.c.k_i, l.gripper.plant().contact_force());
+    assert_eq!(l.core.state(), DaemonState::Holding, "{:?}", l.core.fault());
+    assert!(rel(k_m, k_p) < 0.05, "K_i mit {k_m} vs proxgrip {k_p}");
+    assert!(rel(f_m, f_p) < 0.05, "force mit {f_m} vs proxgrip {f_p}");
+    println!(
+        "K_i: proxgrip {k_p:.3}, mit {k_m:.3} ({:+.2} %); held force: {f_p:.4} N, {f_m:.4} N ({:+.2} %)",
+        (k_m / k_p - 1.0) * 100.0,
+        (f_m / f_p - 1.0) * 100.0
+    );
+    // E-stop: exit motor mode, zero torque.
+    l.command(Command::EStop).unwrap();
+    l.run_until(5, |_, _| false);
+    for a in &l.gripper.mit().unwrap().actuators {
+        assert!(!a.motor_mode());
+    }
+    assert_eq!(l.gripper.applied(), [0.0, 0.0]);
+}
+
+#[test]
+fn an_orderly_stop_takes_the_mit_actuators_out_of_motor_mode() {
+    let cfg = drives_cfg::mit_cfg();
+    let mut l = InLoop::new(&cfg);
+    l.run_until(100, |_, _| false);
+    l.command(grasp()).unwrap();
+    l.run_until(500, |_, _| false);
+    assert!(l
+        .gripper
+        .mit()
+        .unwrap()
+        .actuators
+        .iter()
+        .all(|a| a.motor_mode()));
+    let t = l.now_ns();
+    for k in 1..=proxgrip::daemon::runtime::SAFE_STOP_TICKS {
+        let now = t + u64::from(k) * 1_000_000;
+        let (frames, rec) = l.core.safe_stop(now);
+        assert_eq!(rec.u, [0.0, 0.0]);
+        for f in frames.iter() {
+            l.gripper.handle_frame(now, f);
+        }
+    }
+    for a in &l.gripper.mit().unwrap().actuators {
+        assert!(!a.motor_mode(), "exit motor mode on an orderly stop");
+    }
 }

@@ -588,9 +588,10 @@ impl Core {
         self.ctrl.stop();
         let mut out = TxFrames::default();
         if let Some(d) = &mut self.drives {
+            let stop = d.stop_request();
             for j in 0..2 {
                 let mut tx = DriveTx::new();
-                d.poll(j, now_ns, &DriveRequest::DISABLED, &mut tx);
+                d.poll(j, now_ns, &stop, &mut tx);
                 tx.iter().for_each(|f| out.push(*f));
             }
         }

@@ -834,6 +834,21 @@ impl DriveBackend for MitDrive {
             if let Ok(f) = self.codec.special(Special::ExitMotorMode) {
                 tx.push(f);
             }
+        } else if self.mode == Mode::Off {
+            // Out of motor mode the actuator only answers what it is sent:
+            // poll its state with a zero command (zero torque even if it
+            // were in motor mode), so position and faults stay current
+            // while the power stage is off.
+            let zero = MitCommand {
+                p_des: 0.0,
+                v_des: 0.0,
+                kp: 0.0,
+                kd: 0.0,
+                t_ff: 0.0,
+            };
+            if let Ok(f) = self.codec.encode_command(&zero) {
+                tx.push(f);
+            }
         }
     }
 
@@ -842,6 +857,7 @@ impl DriveBackend for MitDrive {
             (Some(f), _) => DriveState::Fault(f),
             (None, Mode::On) => DriveState::Enabled,
             (None, Mode::Entering { .. }) => DriveState::NotReady(NotReady::NoResponse),
+            (None, Mode::Off) if self.last.is_none() => DriveState::NotReady(NotReady::NoResponse),
             (None, Mode::Off) => DriveState::Ready,
         };
         let (position, velocity, force) = match self.last {

@@ -193,6 +193,19 @@ impl DriveSet {
         })
     }
 
+    /// What an orderly stop asks of the drives: CiA 402 `Disabled`
+    /// (shutdown, zero torque); MIT `QuickStop`, i.e. exit motor mode
+    /// (repeated), since not every MIT firmware has a CAN timeout.
+    pub fn stop_request(&self) -> DriveRequest {
+        match self.drives[0] {
+            AnyDrive::Cia402(_) => DriveRequest::DISABLED,
+            AnyDrive::Mit(_) => DriveRequest {
+                command: super::DriveCommand::QuickStop,
+                fault_reset: false,
+            },
+        }
+    }
+
     /// Finger j's backend.
     pub fn drive(&self, j: usize) -> &AnyDrive {
         &self.drives[j]

@@ -9,6 +9,7 @@ pub mod cia402;
 pub mod control;
 pub mod inject;
 pub mod inloop;
+pub mod mit;
 pub mod node;
 pub mod output;
 pub mod realtime;

@@ -19,6 +19,7 @@ use crate::config::Config;
 use crate::drive::DriveProtocol;
 use crate::plant::{Plant, SensorReading};
 use crate::sim::cia402::SimCia402;
+use crate::sim::mit::SimMit;
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64;
 
@@ -224,6 +225,8 @@ pub struct SimGripper {
     syncs: u64,
     /// `[drive] protocol = "cia402"`: the drives are CiA 402 nodes.
     cia: Option<SimCia402>,
+    /// `[drive] protocol = "mit"`: the drives are MIT actuators.
+    mit: Option<SimMit>,
 }
 
 impl SimGripper {
@@ -264,10 +267,13 @@ impl SimGripper {
                 }
                 _ => None,
             },
+            mit: match (cfg.drive.protocol, cfg.drive.mit, cfg.drive.transmission) {
+                (DriveProtocol::Mit, Some(m), Some(t)) => SimMit::new(&m, t),
+                _ => None,
+            },
         };
-        // CiA 402 drives have no proxgrip watchdog handshake (their RPDO
-        // timeout is in `SimDrive`).
-        if g.cia.is_some() {
+        // CiA 402 and MIT drives have no proxgrip watchdog handshake.
+        if g.cia.is_some() || g.mit.is_some() {
             g.tripped = [false; 2];
         }
         g
@@ -290,6 +296,19 @@ impl SimGripper {
         if let Some(c) = &mut self.cia {
             c.drain(&mut send);
         }
+        if let Some(m) = &mut self.mit {
+            m.drain(&mut send);
+        }
+    }
+
+    /// The simulated MIT actuators (`[drive] protocol = "mit"`).
+    pub fn mit(&self) -> Option<&SimMit> {
+        self.mit.as_ref()
+    }
+
+    /// The simulated MIT actuators, to inject faults.
+    pub fn mit_mut(&mut self) -> Option<&mut SimMit> {
+        self.mit.as_mut()
     }
 
     /// The SYNC COB-ID the nodes follow (`[cycle] mode = "sync"`), if any.
@@ -400,6 +419,16 @@ impl SimGripper {
             c.handle_frame(now_ns, frame);
             return;
         }
+        if self.mit.is_some() {
+            // The plant to this instant with the torque in effect, then the command.
+            self.integrate(now_ns);
+            let st = self.plant.state();
+            if let Some(m) = &mut self.mit {
+                m.silent = self.faults.feedback_silent;
+                m.handle_frame(now_ns, frame, st.x, st.v);
+            }
+            return;
+        }
         let Some(kind) = self.codec.kind_of(frame.raw_id() as u16) else {
             return;
         };
@@ -429,10 +458,14 @@ impl SimGripper {
     }
 
     fn force(&mut self, j: usize, now_ns: u64) -> f64 {
-        if let Some(c) = &self.cia {
-            // The CiA 402 drive's torque through the transmission; its own
-            // RPDO timeout is its watchdog.
-            let (f, off) = c.force(j);
+        let backend = self
+            .cia
+            .as_ref()
+            .map(|c| c.force(j))
+            .or_else(|| self.mit.as_ref().map(|m| m.force(j)));
+        if let Some((f, off)) = backend {
+            // The CiA 402 drive's or MIT actuator's torque through the
+            // transmission; their own timeouts are their watchdogs.
             self.braking[j] = off && !self.faults.motor_unresponsive[j];
             return if self.faults.motor_unresponsive[j] {
                 0.0
@@ -491,6 +524,12 @@ impl SimGripper {
         // A drive applies a command as soon as it arrives, so the newest one
         // acts over the whole interval since the last tick (in lockstep
         // virtual time this is exactly the offline simulator's timing).
+        if let Some(m) = &mut self.mit {
+            // The inner loops to now (their CAN timeouts too) on the plant
+            // as it is: the torque they hold over the interval.
+            let st = self.plant.state();
+            m.advance(now_ns, st.x, st.v);
+        }
         self.applied = [self.force(0, now_ns), self.force(1, now_ns)];
         if let Some(last) = self.last_ns {
             let dt = now_ns.saturating_sub(last) as f64 * 1e-9;
@@ -576,7 +615,7 @@ impl SimGripper {
             if !self.faults.sensor_silent[j] && !dropped {
                 out[j] = self.corrupt(frame);
             }
-            if !feedback_due || self.cia.is_some() {
+            if !feedback_due || self.cia.is_some() || self.mit.is_some() {
                 continue;
             }
             let fb = Message::MotorFeedback(

@@ -48,6 +48,9 @@ pub struct MitSimActuator {
     pub commands: u64,
     /// Times the CAN timeout dropped motor mode.
     pub timeouts: u64,
+    /// The mechanics are outside (a gripper plant): θ, ω come from
+    /// [`Self::set_actual`] and are not integrated here.
+    external: bool,
 }
 
 const ZERO_CMD: MitCommand = MitCommand {
@@ -79,7 +82,21 @@ impl MitSimActuator {
             torque: 0.0,
             commands: 0,
             timeouts: 0,
+            external: false,
         }
+    }
+
+    /// The actuator of a mechanism simulated elsewhere: its inner loop
+    /// computes the torque from the θ, ω given by [`Self::set_actual`].
+    pub fn with_external_plant(mut self) -> Self {
+        self.external = true;
+        self
+    }
+
+    /// Output angle [rad] and speed [rad/s] of the external plant now.
+    pub fn set_actual(&mut self, theta: f64, omega: f64) {
+        self.theta = theta;
+        self.omega = omega;
     }
 
     /// In motor mode (power stage on).
@@ -122,6 +139,9 @@ impl MitSimActuator {
             } else {
                 0.0
             };
+            if self.external {
+                continue;
+            }
             let dt = period as f64 * 1e-9;
             let acc = (self.torque - self.friction * self.omega - self.load_stiffness * self.theta)
                 / self.inertia;

@@ -1,5 +1,7 @@
-//! The paper's setup with the finger drives on CiA 402, SYNC-driven: the
-//! configuration the CiA 402 tests share (`#[path]`-included).
+//! The paper's setup with the finger drives on CiA 402 (SYNC-driven) or MIT
+//! actuators (free-running): the configurations the drive tests share
+//! (`#[path]`-included).
+#![allow(dead_code)]
 
 use proxgrip::config::Config;
 
@@ -41,4 +43,36 @@ retry_ms = 1000
 /// [`CIA402`], parsed and validated.
 pub fn cia_cfg() -> Config {
     Config::from_toml_str(CIA402, "cia402 test config").expect("valid")
+}
+
+/// MIT-mode actuators in torque mode, free-running cycle; custom ranges with
+/// t_max 1 N·m so t_ff (12 bits) resolves 0.5 mN·m (0.04 N at the fingertip).
+pub const MIT: &str = r#"
+[drive]
+protocol = "mit"
+
+[drive.transmission]
+pinion_radius_m = 0.01
+gear_ratio = 1.0
+efficiency = 0.8
+direction = 1
+open_position_m = 0.0
+counts_per_rev = 65536
+velocity_unit = "counts_per_second"
+
+[drive.mit]
+node_ids = [1, 2]
+p_max = 12.5
+v_max = 50.0
+t_max = 1.0
+kp_max = 500.0
+kd_max = 5.0
+reply_id = 0
+feedback_timeout_ms = 20
+max_temperature_c = 80
+"#;
+
+/// [`MIT`], parsed and validated.
+pub fn mit_cfg() -> Config {
+    Config::from_toml_str(MIT, "mit test config").expect("valid")
 }
