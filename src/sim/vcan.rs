@@ -111,8 +111,9 @@ pub fn run(cfg: &Config, opts: &RunOptions, stop: &AtomicBool) -> Result<SimRepo
         // The nodes sample on the daemon's SYNC.
         ids.push(cfg.cycle.sync_cob_id);
     }
-    if cfg.drive.protocol == crate::drive::DriveProtocol::Cia402 {
-        // The CiA 402 drives: NMT, SYNC, RPDO1, SDO requests, the master's heartbeat.
+    if cfg.drive.protocol != crate::drive::DriveProtocol::Proxgrip {
+        // CiA 402 drives: NMT, SYNC, RPDO1, SDO requests, the master's
+        // heartbeat; MIT actuators: their command IDs.
         ids = cfg.drive.drive_rx_ids(cfg.cycle.sync_cob_id);
     }
     let transport = SocketCanTransport::open(&opts.iface, &ids)?;
