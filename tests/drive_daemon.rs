@@ -428,3 +428,39 @@ fn an_orderly_stop_takes_the_mit_actuators_out_of_motor_mode() {
         assert!(!a.motor_mode(), "exit motor mode on an orderly stop");
     }
 }
+
+#[test]
+fn a_mit_error_byte_latches_drive_fault_with_the_byte_and_clear_recovers() {
+    let cfg = drives_cfg::mit_cfg();
+    let mut l = InLoop::new(&cfg);
+    let n = l.run_until(500, |l, _| {
+        l.core.ready()
+            && l.core
+                .snapshot()
+                .drives
+                .iter()
+                .all(|d| d.state == Some(DriveState::Enabled))
+    });
+    assert!(n < 500);
+    l.gripper.mit_mut().unwrap().actuators[1].faults.error_byte = 3;
+    let n = l.run_until(20, |l, _| l.core.state() == DaemonState::Fault);
+    assert!(n < 20);
+    let f = l.core.fault().unwrap();
+    assert_eq!((f.code, f.finger), (FaultCode::DriveFault, Some(1)));
+    l.step();
+    let d = l.core.snapshot().drives[1].latched.expect("kept");
+    assert_eq!((d.cause, d.code), (FaultCause::ErrorByte, 3));
+    l.run_until(5, |_, _| false);
+    assert!(
+        !l.gripper.mit().unwrap().actuators[1].motor_mode(),
+        "exit on a fault"
+    );
+    assert_eq!(l.gripper.applied(), [0.0, 0.0]);
+    l.gripper.mit_mut().unwrap().actuators[1].faults.error_byte = 0;
+    l.command(Command::ClearFault).unwrap();
+    let n = l.run_until(300, |l, _| {
+        l.core.snapshot().drives[1].state == Some(DriveState::Enabled)
+    });
+    assert!(n < 300, "{:?}", l.core.snapshot().drives[1]);
+    assert!(l.core.fault().is_none());
+}

@@ -1139,7 +1139,8 @@ impl Core {
 
     /// Asks each backend for this tick's command and collects its frames;
     /// returns the forces requested. E-stop → quick stop; any other fault
-    /// or no sample → disabled (zero torque).
+    /// → the protocol's stop ([`DriveSet::stop_request`]); no sample →
+    /// disabled (zero torque).
     fn poll_drives(
         &mut self,
         now_ns: u64,
@@ -1147,20 +1148,25 @@ impl Core {
         u: [f64; 2],
         out: &mut TxFrames,
     ) -> [f64; 2] {
-        let quick_stop = self.state == DaemonState::Fault && self.causes.contains(FaultCode::EStop);
+        let faulted = self.state == DaemonState::Fault;
+        let quick_stop = faulted && self.causes.contains(FaultCode::EStop);
         let fault_reset = std::mem::take(&mut self.drive_reset);
         let mut sent = [0.0; 2];
         let Some(d) = &mut self.drives else {
             return sent;
         };
+        // Any other fault: the protocol's stop (MIT: out of motor mode; its
+        // zero t_ff is only as exact as the 12-bit field).
+        let stop = d.stop_request().command;
         for j in 0..2 {
-            let command = match (quick_stop, enable) {
-                (true, _) => DriveCommand::QuickStop,
-                (false, true) => {
+            let command = match (quick_stop, faulted, enable) {
+                (true, _, _) => DriveCommand::QuickStop,
+                (false, true, _) => stop,
+                (false, false, true) => {
                     sent[j] = u[j];
                     DriveCommand::Force(u[j])
                 }
-                (false, false) => DriveCommand::Disabled,
+                (false, false, false) => DriveCommand::Disabled,
             };
             let mut tx = DriveTx::new();
             d.poll(
