@@ -30,11 +30,11 @@ use super::{
 };
 use crate::can::Frame;
 use embedded_can::{Frame as _, Id};
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 /// The ranges an actuator model maps its fields onto (symmetric for
 /// position, velocity and torque; gains from zero).
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct MitRanges {
     /// Position range ± [rad].
@@ -89,7 +89,7 @@ impl MitRanges {
 }
 
 /// A named actuator model with preset ranges.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub enum MitModel {
     /// CubeMars AK80-9.
     #[serde(rename = "ak80-9")]
@@ -100,10 +100,10 @@ pub enum MitModel {
 }
 
 /// `[drive.mit]`: one actuator family for both fingers.
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct MitConfig {
-    /// CAN IDs of the left and right finger actuators (1..=255, distinct,
+    /// CAN IDs of the finger actuators, j = 0 (right) and j = 1 (left) (1..=255, distinct,
     /// neither equal to `reply_id`).
     pub node_ids: [u8; 2],
     /// A preset model, or `None` and all five ranges given.
@@ -834,6 +834,21 @@ impl DriveBackend for MitDrive {
             if let Ok(f) = self.codec.special(Special::ExitMotorMode) {
                 tx.push(f);
             }
+        } else if self.mode == Mode::Off {
+            // Out of motor mode the actuator only answers what it is sent:
+            // poll its state with a zero command (zero torque even if it
+            // were in motor mode), so position and faults stay current
+            // while the power stage is off.
+            let zero = MitCommand {
+                p_des: 0.0,
+                v_des: 0.0,
+                kp: 0.0,
+                kd: 0.0,
+                t_ff: 0.0,
+            };
+            if let Ok(f) = self.codec.encode_command(&zero) {
+                tx.push(f);
+            }
         }
     }
 
@@ -842,6 +857,7 @@ impl DriveBackend for MitDrive {
             (Some(f), _) => DriveState::Fault(f),
             (None, Mode::On) => DriveState::Enabled,
             (None, Mode::Entering { .. }) => DriveState::NotReady(NotReady::NoResponse),
+            (None, Mode::Off) if self.last.is_none() => DriveState::NotReady(NotReady::NoResponse),
             (None, Mode::Off) => DriveState::Ready,
         };
         let (position, velocity, force) = match self.last {

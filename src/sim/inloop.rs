@@ -53,7 +53,7 @@ impl InLoop {
             gripper_ep,
             core: Core::new(cfg),
             gripper: SimGripper::new(cfg),
-            cycle: Cycle::new(&cfg.cycle, &crate::can::Codec::from_config(&cfg.can)),
+            cycle: Cycle::for_config(cfg),
             now_ns: 1_000_000_000,
             period_ns: (cfg.control.period * 1e9).round() as u64,
         }
@@ -93,6 +93,10 @@ impl InLoop {
         while let Ok(Some(f)) = self.gripper_ep.try_recv() {
             self.gripper.handle_frame(now, &f);
         }
+        let ep = &mut self.gripper_ep;
+        self.gripper.drain_drive_frames(|f| {
+            let _ = ep.try_send(f);
+        });
         let sample_at = if sync {
             self.gripper.take_sync()
         } else {
@@ -102,6 +106,10 @@ impl InLoop {
             for f in self.gripper.tick(at).iter().flatten() {
                 let _ = self.gripper_ep.try_send(f);
             }
+            let ep = &mut self.gripper_ep;
+            self.gripper.drain_drive_frames(|f| {
+                let _ = ep.try_send(f);
+            });
         }
         receive(
             &mut self.daemon_ep,

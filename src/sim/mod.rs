@@ -5,9 +5,11 @@
 //! sweeps; [`output`] writes CSV files and plots.
 
 pub mod cases;
+pub mod cia402;
 pub mod control;
 pub mod inject;
 pub mod inloop;
+pub mod mit;
 pub mod node;
 pub mod output;
 pub mod realtime;

@@ -16,7 +16,10 @@ use crate::can::codec::{DriveMode, DriveStatus, MotorCommand, MotorFeedback, Sen
 use crate::can::spec::{FB_POSITION, FB_VELOCITY, SENSOR_RLI_LN};
 use crate::can::{Codec, E2eMonitor, Finger, Frame, Message};
 use crate::config::Config;
+use crate::drive::DriveProtocol;
 use crate::plant::{Plant, SensorReading};
+use crate::sim::cia402::SimCia402;
+use crate::sim::mit::SimMit;
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64;
 
@@ -220,6 +223,10 @@ pub struct SimGripper {
     /// Receive time of a SYNC not yet answered [ns].
     pending_sync: Option<u64>,
     syncs: u64,
+    /// `[drive] protocol = "cia402"`: the drives are CiA 402 nodes.
+    cia: Option<SimCia402>,
+    /// `[drive] protocol = "mit"`: the drives are MIT actuators.
+    mit: Option<SimMit>,
 }
 
 impl SimGripper {
@@ -227,7 +234,7 @@ impl SimGripper {
     /// until the first command (as after power-up).
     pub fn new(cfg: &Config) -> Self {
         let s = &cfg.safety;
-        Self {
+        let mut g = Self {
             plant: Plant::new(cfg),
             plant_init: Plant::new(cfg),
             codec: Codec::from_config(&cfg.can),
@@ -254,7 +261,54 @@ impl SimGripper {
                 .then_some(cfg.cycle.sync_cob_id),
             pending_sync: None,
             syncs: 0,
+            cia: match (cfg.drive.protocol, cfg.drive.cia402, cfg.drive.transmission) {
+                (DriveProtocol::Cia402, Some(c), Some(t)) => {
+                    Some(SimCia402::new(c.node_ids, cfg.sim.drive_rated_torque_nm, t))
+                }
+                _ => None,
+            },
+            mit: match (cfg.drive.protocol, cfg.drive.mit, cfg.drive.transmission) {
+                (DriveProtocol::Mit, Some(m), Some(t)) => SimMit::new(&m, t),
+                _ => None,
+            },
+        };
+        // CiA 402 and MIT drives have no proxgrip watchdog handshake.
+        if g.cia.is_some() || g.mit.is_some() {
+            g.tripped = [false; 2];
         }
+        g
+    }
+
+    /// The simulated CiA 402 drives (`[drive] protocol = "cia402"`).
+    pub fn cia402(&self) -> Option<&SimCia402> {
+        self.cia.as_ref()
+    }
+
+    /// The simulated CiA 402 drives, to inject pitfalls.
+    pub fn cia402_mut(&mut self) -> Option<&mut SimCia402> {
+        self.cia.as_mut()
+    }
+
+    /// Hands the drive nodes' own frames (CiA 402: SDO answers, boot-up,
+    /// heartbeats, EMCY, TPDOs) to `send`; the driver calls it after
+    /// [`Self::handle_frame`] and [`Self::tick`]. Nothing with proxgrip drives.
+    pub fn drain_drive_frames(&mut self, mut send: impl FnMut(&Frame)) {
+        if let Some(c) = &mut self.cia {
+            c.drain(&mut send);
+        }
+        if let Some(m) = &mut self.mit {
+            m.drain(&mut send);
+        }
+    }
+
+    /// The simulated MIT actuators (`[drive] protocol = "mit"`).
+    pub fn mit(&self) -> Option<&SimMit> {
+        self.mit.as_ref()
+    }
+
+    /// The simulated MIT actuators, to inject faults.
+    pub fn mit_mut(&mut self) -> Option<&mut SimMit> {
+        self.mit.as_mut()
     }
 
     /// The SYNC COB-ID the nodes follow (`[cycle] mode = "sync"`), if any.
@@ -361,6 +415,20 @@ impl SimGripper {
             }
             return;
         }
+        if let Some(c) = &mut self.cia {
+            c.handle_frame(now_ns, frame);
+            return;
+        }
+        if self.mit.is_some() {
+            // The plant to this instant with the torque in effect, then the command.
+            self.integrate(now_ns);
+            let st = self.plant.state();
+            if let Some(m) = &mut self.mit {
+                m.silent = self.faults.feedback_silent;
+                m.handle_frame(now_ns, frame, st.x, st.v);
+            }
+            return;
+        }
         let Some(kind) = self.codec.kind_of(frame.raw_id() as u16) else {
             return;
         };
@@ -390,6 +458,21 @@ impl SimGripper {
     }
 
     fn force(&mut self, j: usize, now_ns: u64) -> f64 {
+        let backend = self
+            .cia
+            .as_ref()
+            .map(|c| c.force(j))
+            .or_else(|| self.mit.as_ref().map(|m| m.force(j)));
+        if let Some((f, off)) = backend {
+            // The CiA 402 drive's or MIT actuator's torque through the
+            // transmission; their own timeouts are their watchdogs.
+            self.braking[j] = off && !self.faults.motor_unresponsive[j];
+            return if self.faults.motor_unresponsive[j] {
+                0.0
+            } else {
+                f
+            };
+        }
         let st = self.plant.state();
         let fresh = match self.command[j] {
             Some((c, at)) if now_ns.saturating_sub(at) <= self.watchdog_ns => Some(c),
@@ -432,12 +515,21 @@ impl SimGripper {
     /// that wait for a SYNC that does not come.
     pub fn advance(&mut self, now_ns: u64) {
         self.integrate(now_ns);
+        if let Some(c) = &mut self.cia {
+            c.poll(now_ns);
+        }
     }
 
     fn integrate(&mut self, now_ns: u64) {
         // A drive applies a command as soon as it arrives, so the newest one
         // acts over the whole interval since the last tick (in lockstep
         // virtual time this is exactly the offline simulator's timing).
+        if let Some(m) = &mut self.mit {
+            // The inner loops to now (their CAN timeouts too) on the plant
+            // as it is: the torque they hold over the interval.
+            let st = self.plant.state();
+            m.advance(now_ns, st.x, st.v);
+        }
         self.applied = [self.force(0, now_ns), self.force(1, now_ns)];
         if let Some(last) = self.last_ns {
             let dt = now_ns.saturating_sub(last) as f64 * 1e-9;
@@ -463,6 +555,13 @@ impl SimGripper {
     /// instant it saw the SYNC, so the sample carries the cycle's time.
     pub fn tick(&mut self, now_ns: u64) -> [Option<Frame>; 4] {
         self.integrate(now_ns);
+        if let Some(c) = &mut self.cia {
+            let st = self.plant.state();
+            let f = self.faults;
+            c.silent = f.feedback_silent;
+            c.sync(now_ns, st.x, st.v, f.drive_fault, f.drive_no_enable);
+            c.poll(now_ns);
+        }
         let mut r = self.plant.read_sensors();
         for j in 0..2 {
             if self.faults.sensor_stuck[j] || self.faults.rli_stuck[j] {
@@ -516,7 +615,7 @@ impl SimGripper {
             if !self.faults.sensor_silent[j] && !dropped {
                 out[j] = self.corrupt(frame);
             }
-            if !feedback_due {
+            if !feedback_due || self.cia.is_some() || self.mit.is_some() {
                 continue;
             }
             let fb = Message::MotorFeedback(
