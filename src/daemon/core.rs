@@ -15,7 +15,7 @@
 //! The finger drives: with `[drive] protocol = "proxgrip"` the core speaks
 //! the proxgrip `MotorCommand`/`MotorFeedback` frames itself (the watchdog
 //! handshake and the drive-side hold-open belong to that firmware). With
-//! any other protocol it holds one [`DriveBackend`] per finger
+//! any other protocol it holds one [`DriveBackend`](crate::drive::DriveBackend) per finger
 //! ([`DriveSet`]): it asks for "force F, enabled / disabled / quick stop"
 //! and reads position, velocity, state and faults; the protocol lives in
 //! `crate::drive`. A drive that is not ready (configuring, STO low, DC bus

@@ -1230,7 +1230,17 @@ impl Housekeeping {
                 for (j, view) in s.core.drives.iter().enumerate() {
                     let text = view.text();
                     if text != drive_text[j] {
+                        let starting = matches!(
+                            view.state,
+                            Some(crate::drive::DriveState::NotReady(
+                                crate::drive::NotReady::Configuring { .. }
+                                    | crate::drive::NotReady::NoResponse
+                            ))
+                        ) && view.latched.is_none();
                         match text {
+                            Some(t) if starting => {
+                                tracing::info!(finger = j, state = ?view.state, "{t}")
+                            }
                             Some(t) => tracing::warn!(finger = j, state = ?view.state, "{t}"),
                             None if drive_text[j].is_some() => {
                                 tracing::info!(finger = j, state = ?view.state, "drive ready")
