@@ -464,3 +464,36 @@ fn a_mit_error_byte_latches_drive_fault_with_the_byte_and_clear_recovers() {
     assert!(n < 300, "{:?}", l.core.snapshot().drives[1]);
     assert!(l.core.fault().is_none());
 }
+
+#[test]
+fn a_lost_drive_heartbeat_is_a_drive_fault_and_clear_configures_it_again() {
+    let cfg = cia_cfg();
+    let (mut l, _) = ready(&cfg);
+    l.gripper.cia402_mut().unwrap().heartbeat_silent = [true, false];
+    // heartbeat_timeout_ms = 35.
+    let n = l.run_until(100, |l, _| l.core.state() == DaemonState::Fault);
+    assert!((30..100).contains(&n), "after {n} ms");
+    let f = l.core.fault().unwrap();
+    assert_eq!((f.code, f.finger), (FaultCode::DriveFault, Some(0)));
+    assert_eq!(
+        l.core.snapshot().drives[0].latched.map(|f| f.cause),
+        Some(FaultCause::HeartbeatLost)
+    );
+    l.run_until(5, |_, _| false);
+    assert_eq!(l.gripper.applied(), [0.0, 0.0]);
+    // Back on the bus: the clear runs the whole start-up again.
+    l.gripper.cia402_mut().unwrap().heartbeat_silent = [false, false];
+    let syncs = l.gripper.cia402().unwrap().drives[0].syncs;
+    l.command(Command::ClearFault).unwrap();
+    let n = l.run_until(500, |l, _| {
+        l.core.snapshot().drives[0].state == Some(DriveState::Enabled)
+    });
+    assert!(n < 500, "{:?}", l.core.snapshot().drives[0]);
+    assert!(l.gripper.cia402().unwrap().drives[0].syncs > syncs);
+    assert!(l.core.fault().is_none(), "{:?}", l.core.fault());
+    assert!(events(&mut l).iter().any(|(j, e)| *j == 0
+        && matches!(
+            e,
+            DriveEvent::Cia402(proxgrip::drive::cia402::Cia402Event::Operational(_))
+        )));
+}

@@ -31,6 +31,9 @@ pub struct SimCia402 {
     fault_injected: [bool; 2],
     /// TPDOs suppressed (`sim.faults.feedback_silent`).
     pub silent: [bool; 2],
+    /// Heartbeats (and boot-up messages) suppressed: a lost drive as its
+    /// master's heartbeat consumer sees it.
+    pub heartbeat_silent: [bool; 2],
 }
 
 impl SimCia402 {
@@ -49,6 +52,7 @@ impl SimCia402 {
             powered: false,
             fault_injected: [false; 2],
             silent: [false; 2],
+            heartbeat_silent: [false; 2],
         }
     }
 
@@ -126,7 +130,8 @@ impl SimCia402 {
             let n = u32::from(self.nodes[j]);
             for f in self.out[j].iter() {
                 let tpdo = f.raw_id() == 0x180 + n || f.raw_id() == 0x280 + n;
-                if !(tpdo && self.silent[j]) {
+                let heartbeat = f.raw_id() == 0x700 + n;
+                if !(tpdo && self.silent[j]) && !(heartbeat && self.heartbeat_silent[j]) {
                     send(f);
                 }
             }
