@@ -131,7 +131,8 @@ impl SimCia402 {
             for f in self.out[j].iter() {
                 let tpdo = f.raw_id() == 0x180 + n || f.raw_id() == 0x280 + n;
                 let heartbeat = f.raw_id() == 0x700 + n;
-                if !(tpdo && self.silent[j]) && !(heartbeat && self.heartbeat_silent[j]) {
+                let dropped = (tpdo && self.silent[j]) || (heartbeat && self.heartbeat_silent[j]);
+                if !dropped {
                     send(f);
                 }
             }
