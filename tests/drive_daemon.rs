@@ -165,6 +165,14 @@ fn sto_low_is_not_ready_not_a_fault_and_enables_once_released() {
         Some(DriveState::NotReady(NotReady::PowerStage))
     );
     assert!(s.drives[0].text().unwrap().contains("not ready"));
+    // The API's status shows it.
+    let v = serde_json::to_value(proxgrip::daemon::api::StatusView::from(&s)).unwrap();
+    assert_eq!(v["drives"][0]["state"], "not_ready", "{v}");
+    assert!(v["drives"][0]["text"]
+        .as_str()
+        .unwrap()
+        .contains("drive not ready: power stage"));
+    assert_eq!(v["drives"][1]["state"], "enabled");
     assert_eq!(
         l.command(grasp()),
         Err(CommandError::DriveNotReady {
@@ -231,6 +239,9 @@ fn a_drive_fault_latches_drive_fault_with_its_code_and_clear_resets_it() {
     let v = l.core.snapshot().drives[1];
     let f = v.latched.expect("details kept");
     assert_eq!(f.code, u32::from(INJECTED_FAULT_CODE), "{f:?}");
+    let r = v.report().unwrap();
+    assert_eq!((r.state, r.code), ("fault", Some(0x2310)), "{r:?}");
+    assert!(r.text.unwrap().contains("current"), "{r:?}");
     assert!(matches!(
         f.cause,
         FaultCause::Emergency | FaultCause::DriveReported

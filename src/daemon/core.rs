@@ -264,7 +264,41 @@ pub struct DriveView {
     pub latched: Option<DriveFault>,
 }
 
+/// A drive as the API's `status` shows it (`DriveView::report`).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct DriveReport {
+    /// `"enabled"`, `"ready"`, `"quick_stop"`, `"not_ready"` or `"fault"`.
+    pub state: &'static str,
+    /// "drive not ready: …" or the fault's meaning; `None` when all is well.
+    pub text: Option<&'static str>,
+    /// The latched (else current) fault's cause.
+    pub cause: Option<&'static str>,
+    /// Its code: 0x603F / EMCY code (CiA 402), error byte or °C (MIT).
+    pub code: Option<u32>,
+}
+
 impl DriveView {
+    /// The API's view; `None` with the proxgrip protocol.
+    pub fn report(&self) -> Option<DriveReport> {
+        let state = self.state?;
+        let fault = self.latched.or(match state {
+            DriveState::Fault(f) => Some(f),
+            _ => None,
+        });
+        Some(DriveReport {
+            state: match state {
+                DriveState::Enabled => "enabled",
+                DriveState::Ready => "ready",
+                DriveState::QuickStopActive => "quick_stop",
+                DriveState::NotReady(_) => "not_ready",
+                DriveState::Fault(_) => "fault",
+            },
+            text: self.text(),
+            cause: fault.map(|f| f.cause.name()),
+            code: fault.map(|f| f.code),
+        })
+    }
+
     /// "drive not ready: …", the fault text, or `None` when all is well.
     pub fn text(&self) -> Option<&'static str> {
         match (self.latched, self.state) {

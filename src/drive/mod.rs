@@ -141,6 +141,24 @@ pub enum FaultCause {
     Unencodable,
 }
 
+impl FaultCause {
+    /// snake_case name for the API and logs.
+    pub fn name(self) -> &'static str {
+        match self {
+            FaultCause::DriveReported => "drive_reported",
+            FaultCause::Emergency => "emergency",
+            FaultCause::HeartbeatLost => "heartbeat_lost",
+            FaultCause::FeedbackTimeout => "feedback_timeout",
+            FaultCause::WatchdogTripped => "watchdog_tripped",
+            FaultCause::Overcurrent => "overcurrent",
+            FaultCause::Configuration => "configuration",
+            FaultCause::ErrorByte => "error_byte",
+            FaultCause::OverTemperature => "over_temperature",
+            FaultCause::Unencodable => "unencodable",
+        }
+    }
+}
+
 /// A drive fault: cause and a protocol-specific code.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub struct DriveFault {

@@ -54,6 +54,8 @@ pub struct StatusView {
     pub grasp: Option<GraspView>,
     /// Core counters since start.
     pub counters: Counters,
+    /// The finger drives with a drive backend (`[drive] protocol` cia402/mit): state, "drive not ready: …", fault cause and code; `null` with proxgrip frames.
+    pub drives: [Option<crate::daemon::core::DriveReport>; 2],
 }
 
 /// A latched fault.
@@ -157,6 +159,7 @@ impl From<&Snapshot> for StatusView {
             },
             grasp: s.grasp.as_ref().map(GraspView::from),
             counters: s.counters,
+            drives: s.drives.map(|d| d.report()),
         }
     }
 }
