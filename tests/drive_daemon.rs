@@ -508,3 +508,34 @@ fn a_lost_drive_heartbeat_is_a_drive_fault_and_clear_configures_it_again() {
             DriveEvent::Cia402(proxgrip::drive::cia402::Cia402Event::Operational(_))
         )));
 }
+
+#[test]
+fn a_silent_mit_actuator_is_a_feedback_timeout_and_is_told_to_exit() {
+    let cfg = drives_cfg::mit_cfg();
+    let mut l = InLoop::new(&cfg);
+    let n = l.run_until(500, |l, _| {
+        l.core.ready()
+            && l.core
+                .snapshot()
+                .drives
+                .iter()
+                .all(|d| d.state == Some(DriveState::Enabled))
+    });
+    assert!(n < 500);
+    l.command(grasp()).unwrap();
+    l.run_until(200, |_, _| false);
+    l.gripper.mit_mut().unwrap().actuators[0].faults.no_reply = true;
+    // The core's can.feedback_timeout_ms (5 ms here) is shorter than the
+    // backend's drive.mit.feedback_timeout_ms (20 ms): the first one trips.
+    let n = l.run_until(60, |l, _| l.core.state() == DaemonState::Fault);
+    assert!((4..=7).contains(&n), "after {n} ms");
+    let f = l.core.fault().unwrap();
+    assert_eq!((f.code, f.finger), (FaultCode::FeedbackTimeout, Some(0)));
+    l.run_until(5, |_, _| false);
+    let m = l.gripper.mit().unwrap();
+    assert!(
+        m.actuators.iter().all(|a| !a.motor_mode()),
+        "exit motor mode reaches even the silent actuator"
+    );
+    assert_eq!(l.gripper.applied(), [0.0, 0.0]);
+}
