@@ -165,6 +165,14 @@ fn sto_low_is_not_ready_not_a_fault_and_enables_once_released() {
         Some(DriveState::NotReady(NotReady::PowerStage))
     );
     assert!(s.drives[0].text().unwrap().contains("not ready"));
+    // The API's status shows it.
+    let v = serde_json::to_value(proxgrip::daemon::api::StatusView::from(&s)).unwrap();
+    assert_eq!(v["drives"][0]["state"], "not_ready", "{v}");
+    assert!(v["drives"][0]["text"]
+        .as_str()
+        .unwrap()
+        .contains("drive not ready: power stage"));
+    assert_eq!(v["drives"][1]["state"], "enabled");
     assert_eq!(
         l.command(grasp()),
         Err(CommandError::DriveNotReady {
@@ -231,6 +239,9 @@ fn a_drive_fault_latches_drive_fault_with_its_code_and_clear_resets_it() {
     let v = l.core.snapshot().drives[1];
     let f = v.latched.expect("details kept");
     assert_eq!(f.code, u32::from(INJECTED_FAULT_CODE), "{f:?}");
+    let r = v.report().unwrap();
+    assert_eq!((r.state, r.code), ("fault", Some(0x2310)), "{r:?}");
+    assert!(r.text.unwrap().contains("current"), "{r:?}");
     assert!(matches!(
         f.cause,
         FaultCause::Emergency | FaultCause::DriveReported
@@ -463,4 +474,68 @@ fn a_mit_error_byte_latches_drive_fault_with_the_byte_and_clear_recovers() {
     });
     assert!(n < 300, "{:?}", l.core.snapshot().drives[1]);
     assert!(l.core.fault().is_none());
+}
+
+#[test]
+fn a_lost_drive_heartbeat_is_a_drive_fault_and_clear_configures_it_again() {
+    let cfg = cia_cfg();
+    let (mut l, _) = ready(&cfg);
+    l.gripper.cia402_mut().unwrap().heartbeat_silent = [true, false];
+    // heartbeat_timeout_ms = 35.
+    let n = l.run_until(100, |l, _| l.core.state() == DaemonState::Fault);
+    assert!((30..100).contains(&n), "after {n} ms");
+    let f = l.core.fault().unwrap();
+    assert_eq!((f.code, f.finger), (FaultCode::DriveFault, Some(0)));
+    assert_eq!(
+        l.core.snapshot().drives[0].latched.map(|f| f.cause),
+        Some(FaultCause::HeartbeatLost)
+    );
+    l.run_until(5, |_, _| false);
+    assert_eq!(l.gripper.applied(), [0.0, 0.0]);
+    // Back on the bus: the clear runs the whole start-up again.
+    l.gripper.cia402_mut().unwrap().heartbeat_silent = [false, false];
+    let syncs = l.gripper.cia402().unwrap().drives[0].syncs;
+    l.command(Command::ClearFault).unwrap();
+    let n = l.run_until(500, |l, _| {
+        l.core.snapshot().drives[0].state == Some(DriveState::Enabled)
+    });
+    assert!(n < 500, "{:?}", l.core.snapshot().drives[0]);
+    assert!(l.gripper.cia402().unwrap().drives[0].syncs > syncs);
+    assert!(l.core.fault().is_none(), "{:?}", l.core.fault());
+    assert!(events(&mut l).iter().any(|(j, e)| *j == 0
+        && matches!(
+            e,
+            DriveEvent::Cia402(proxgrip::drive::cia402::Cia402Event::Operational(_))
+        )));
+}
+
+#[test]
+fn a_silent_mit_actuator_is_a_feedback_timeout_and_is_told_to_exit() {
+    let cfg = drives_cfg::mit_cfg();
+    let mut l = InLoop::new(&cfg);
+    let n = l.run_until(500, |l, _| {
+        l.core.ready()
+            && l.core
+                .snapshot()
+                .drives
+                .iter()
+                .all(|d| d.state == Some(DriveState::Enabled))
+    });
+    assert!(n < 500);
+    l.command(grasp()).unwrap();
+    l.run_until(200, |_, _| false);
+    l.gripper.mit_mut().unwrap().actuators[0].faults.no_reply = true;
+    // The core's can.feedback_timeout_ms (5 ms here) is shorter than the
+    // backend's drive.mit.feedback_timeout_ms (20 ms): the first one trips.
+    let n = l.run_until(60, |l, _| l.core.state() == DaemonState::Fault);
+    assert!((4..=7).contains(&n), "after {n} ms");
+    let f = l.core.fault().unwrap();
+    assert_eq!((f.code, f.finger), (FaultCode::FeedbackTimeout, Some(0)));
+    l.run_until(5, |_, _| false);
+    let m = l.gripper.mit().unwrap();
+    assert!(
+        m.actuators.iter().all(|a| !a.motor_mode()),
+        "exit motor mode reaches even the silent actuator"
+    );
+    assert_eq!(l.gripper.applied(), [0.0, 0.0]);
 }
