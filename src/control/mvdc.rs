@@ -233,6 +233,8 @@ struct Running {
     /// to [floor, ceiling], so an impulse a bound cut off is paid back first.
     k: VState,
     k_i_init: f64,
+    /// The ceiling of K_i: K_i,init, never below the floor (fixed per grasp).
+    k_i_ceiling: f64,
     width: f64,
     last_t: f64,
     last_t_xi: [f64; 2],
@@ -320,6 +322,7 @@ impl Running {
     /// repeated, out-of-order or held sample has no rate and consumes
     /// nothing: its change waits for the next. A rate beyond ±`max_log_rate`
     /// applies only its clamped part; `last_ln_xi` keeps the rest for later.
+    #[inline]
     fn log_rates(&mut self, p: &Params, ln_xi: [f64; 2], t_xi: [f64; 2]) -> LogRates {
         let mut out = LogRates::default();
         for j in 0..2 {
@@ -338,6 +341,7 @@ impl Running {
 
     /// Layer 3, simultaneous contact: virtual dynamics 2 (eq. 2) around
     /// x_d (eq. 3, ẋ_d = ẍ_d = 0) under f_s = K_s tanh((ξ₁ − ξ₂)/(ξ₁ + ξ₂)).
+    #[inline]
     fn virtual_dynamics_2(&mut self, p: &Params, xi: [f64; 2], x_d: f64, dt: f64) -> f64 {
         let f_s = p.k_s * tanh((xi[0] - xi[1]) / (xi[0] + xi[1]));
         if dt > 0.0 {
@@ -356,6 +360,7 @@ impl Running {
 
     /// Layer 2, impact reduction: virtual dynamics 1 (eq. 4) of each finger
     /// relative to x_v,2 under f_pj = D_pj ξ̇_j/ξ_j.
+    #[inline]
     fn virtual_dynamics_1(&mut self, p: &Params, rate: [f64; 2], dt: f64) -> [f64; 2] {
         let f_p = [p.d_p[0] * rate[0], p.d_p[1] * rate[1]];
         if dt > 0.0 {
@@ -370,6 +375,7 @@ impl Running {
     /// The contact condition of eq. 6, latched: opens at l₁ + l₂ ≤ ε (plus
     /// the O-ToF tolerance), closes only when both O-ToF validly read beyond
     /// ε + hysteresis. An invalid reading (dropout) changes nothing once open.
+    #[inline]
     fn contact_gate(&mut self, p: &Params, s: &Sample) -> (bool, f64) {
         let valid = s.l_valid[0] && s.l_valid[1];
         let l_sum = if valid {
@@ -393,6 +399,7 @@ impl Running {
     /// −D_pd·Σ Δln ξ_j over the interval) drives virtual object A (eq. 10);
     /// K_i is its position bounded to [floor, K_i,init] ([`Running::k_i`]).
     /// Returns f_pd.
+    #[inline]
     fn virtual_dynamics_a(&mut self, p: &Params, gate: bool, d_ln: [f64; 2], dt: f64) -> f64 {
         let f_pd = if gate && dt > 0.0 {
             -self.gains.d_pd * (d_ln[0] + d_ln[1]) / dt // eq. 6
@@ -406,14 +413,11 @@ impl Running {
         f_pd
     }
 
-    /// The ceiling of K_i: K_i,init (never below the floor).
-    fn k_i_ceiling(&self, p: &Params) -> f64 {
-        self.k_i_init.max(p.k_i_floor)
-    }
-
     /// K_i, K̇_i and whether a bound holds K_i.
+    #[inline]
     fn k_i(&self, p: &Params) -> (f64, f64, bool) {
-        let k = self.k.pos.clamp(p.k_i_floor, self.k_i_ceiling(p));
+        // f64::clamp without its bound check: floor ≤ ceiling by construction.
+        let k = min(max(self.k.pos, p.k_i_floor), self.k_i_ceiling);
         if k == self.k.pos {
             (k, self.k.vel, false)
         } else {
@@ -423,6 +427,7 @@ impl Running {
 
     /// Layer 1, impedance control (eq. 5) towards virtual object 1 with
     /// D_i = 2ζ_i√(m K_i) (eq. 11). Returns u_raw, u (clamped), x_v,j,1, D_i.
+    #[inline]
     fn impedance(&self, p: &Params, k_i: f64, s: &Sample) -> ([f64; 2], [f64; 2], [f64; 2], f64) {
         let d_i = 2.0 * p.zeta * (p.m * k_i).sqrt(); // eq. 11
         let mut u = [0.0; 2];
@@ -524,6 +529,7 @@ impl Mvdc {
                 vel: 0.0,
             },
             k_i_init,
+            k_i_ceiling: k_i_init.max(self.p.k_i_floor),
             width,
             last_t: s.t,
             last_t_xi: s.t_xi,
