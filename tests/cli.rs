@@ -485,3 +485,49 @@ fn a_closed_stdout_pipe_ends_every_binary_quietly() {
     }
     server.shutdown();
 }
+
+/// Issues 12/13: `proxgripctl decode` names the drive protocol's frames when
+/// the config says cia402 or mit (and the proxgrip frames as before).
+#[test]
+fn decode_names_canopen_and_mit_frames_from_the_config() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("drives.log");
+    std::fs::write(
+        &log,
+        "(1700000000.000001) vcan0 000#0105\n\
+         (1700000000.000002) vcan0 080#\n\
+         (1700000000.000003) vcan0 585#8017100000000206\n\
+         (1700000000.000004) vcan0 706#05\n\
+         (1700000000.000005) vcan0 001#FFFFFFFFFFFFFFFC\n",
+    )
+    .unwrap();
+    let l = log.display().to_string();
+    let o = run(
+        "proxgripctl",
+        &["--config", "config/sim-cia402.toml", "decode", &l],
+    );
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{}", text(&o));
+    for want in [
+        "000#0105 NMT Start node 5",
+        "080# SYNC",
+        "585#8017100000000206 SDO response finger 0 node 5 ABORT 0x1017:00",
+        "706#05 heartbeat finger 1 node 6 state=Operational",
+        "4 drive-protocol frames",
+    ] {
+        assert!(out.contains(want), "{want}\n{out}");
+    }
+    let o = run(
+        "proxgripctl",
+        &["--config", "config/sim-mit.toml", "decode", &l],
+    );
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(
+        out.contains("001#FFFFFFFFFFFFFFFC MIT command finger 0 node 1 EnterMotorMode"),
+        "{out}"
+    );
+    // Without a drive protocol the same log has no drive frames.
+    let o = run("proxgripctl", &["decode", &l]);
+    assert!(String::from_utf8_lossy(&o.stdout).contains(" 0 drive-protocol frames"));
+}

@@ -16,7 +16,6 @@ use std::process::ExitCode;
 use std::time::{Duration, Instant};
 
 use clap::{Parser, Subcommand};
-use proxgrip::can::CanConfig;
 use proxgrip::config::{ApiConfig, Config};
 use proxgrip::daemon::api::{ApiClient, ClientError, Request};
 use serde_json::Value;
@@ -259,10 +258,13 @@ fn run(cli: &Cli) -> Result<(), Failure> {
 }
 
 fn decode(cli: &Cli, file: Option<&Path>, mcap: Option<&Path>) -> Result<(), Failure> {
-    let can = match &cli.config {
-        Some(c) => load_config(c)?.can,
-        None => CanConfig::default(),
+    let cfg = match &cli.config {
+        Some(c) => load_config(c)?,
+        None => proxgrip::config::Config::default(),
     };
+    let can = cfg.can.clone();
+    // With `[drive] protocol = "cia402" | "mit"`: its frames are named too.
+    let drive = proxgrip::drive::describe::DriveDescriber::from_config(&cfg);
     let reader: Box<dyn BufRead> = match file {
         Some(f) => {
             Box::new(BufReader::new(std::fs::File::open(f).map_err(|e| {
@@ -281,7 +283,7 @@ fn decode(cli: &Cli, file: Option<&Path>, mcap: Option<&Path>) -> Result<(), Fai
         return Ok(());
     }
     let out = io::stdout().lock();
-    match candump::decode_log(reader, out, &can) {
+    match candump::decode_log_with(reader, out, &can, &drive) {
         Ok(_) => Ok(()),
         Err(e) if e.kind() == io::ErrorKind::BrokenPipe => common::stdout_failed(&e),
         Err(e) => Err(Failure::Usage(format!("decode: {e}"))),

@@ -196,6 +196,8 @@ pub struct LogSummary {
     pub error_frames: u64,
     /// Outcome of decoding the data frames, counters supervised per stream.
     pub decode: DecodeStats,
+    /// Data frames of another protocol, named by [`decode_log_with`]'s `other`.
+    pub other: u64,
 }
 
 /// Decimal places that show one raw step of a signal.
@@ -229,13 +231,41 @@ fn write_signals(w: &mut impl Write, kind: MessageKind, frame: &Frame) -> io::Re
     Ok(())
 }
 
+/// Names frames of another protocol on the same bus (the drive protocols:
+/// `crate::drive::describe::DriveDescriber`), for [`decode_log_with`].
+pub trait Describe {
+    /// Writes what `frame` is (a leading space, one line's worth) and
+    /// returns true, or returns false for a frame it does not know.
+    fn describe(&self, frame: &Frame, w: &mut dyn Write) -> io::Result<bool>;
+}
+
+/// Knows no frames.
+struct NoOther;
+
+impl Describe for NoOther {
+    fn describe(&self, _: &Frame, _: &mut dyn Write) -> io::Result<bool> {
+        Ok(false)
+    }
+}
+
 /// Decode a `candump -l` log: every line is echoed, followed by the message
 /// name, counter and each signal with its unit (or the reason it was
 /// rejected). Ends with a `# summary` line. For `proxgripctl decode`.
 pub fn decode_log(
     reader: impl BufRead,
+    writer: impl Write,
+    cfg: &CanConfig,
+) -> io::Result<LogSummary> {
+    decode_log_with(reader, writer, cfg, &NoOther)
+}
+
+/// [`decode_log`], with the frames `other` knows (a drive protocol's) named
+/// by it first and counted in [`LogSummary::other`].
+pub fn decode_log_with(
+    reader: impl BufRead,
     mut writer: impl Write,
     cfg: &CanConfig,
+    other: &dyn Describe,
 ) -> io::Result<LogSummary> {
     let codec = Codec::from_config(cfg);
     let mut e2e = E2eMonitor::new();
@@ -276,6 +306,10 @@ pub fn decode_log(
             Ok(LogRecord {
                 entry: LogEntry::Data(frame),
                 ..
+            }) if other.describe(&frame, &mut writer)? => sum.other += 1,
+            Ok(LogRecord {
+                entry: LogEntry::Data(frame),
+                ..
             }) => {
                 let r = codec.decode_checked(&frame, &mut e2e);
                 sum.decode.record(&r);
@@ -301,7 +335,8 @@ pub fn decode_log(
     writeln!(
         writer,
         "# summary: {} lines, {} decoded, {} unknown ID, {} bad DLC, {} bad CRC, {} out of range, \
-         {} repeated, {} counter jumps, {} lost, {} error frames, {} remote, {} unparsed",
+         {} repeated, {} counter jumps, {} lost, {} error frames, {} remote, {} unparsed, \
+         {} drive-protocol frames",
         sum.lines,
         d.ok,
         d.unknown_id + d.foreign,
@@ -313,7 +348,8 @@ pub fn decode_log(
         d.lost,
         sum.error_frames,
         sum.remote_frames,
-        sum.parse_errors
+        sum.parse_errors,
+        sum.other
     )?;
     Ok(sum)
 }

@@ -40,6 +40,7 @@
 
 pub mod cia402;
 pub mod config;
+pub mod describe;
 pub mod mit;
 pub mod set;
 pub mod transmission;
