@@ -238,7 +238,6 @@ fn cia402_backend_ticks_allocate_nothing() {
     let (mut task, mut ends) = test_task(&cfg, d);
     let mut sim = SimGripper::new(&cfg);
     let mut counted = AllocStats::default();
-    let mut states = Vec::with_capacity(8);
     let mut tick =
         |task: &mut proxgrip::daemon::runtime::RtTask<_>, sim: &mut SimGripper, k: u64| {
             let now = 1_000_000_000 + k * 1_000_000;
@@ -266,83 +265,8 @@ fn cia402_backend_ticks_allocate_nothing() {
                 counted.bytes += n.bytes;
             }
         };
-    let mut k = 0;
-    while !(task.core().ready()
-        && task
-            .core()
-            .snapshot()
-            .drives
-            .iter()
-            .all(|d| d.state == Some(proxgrip::drive::DriveState::Enabled)))
-    {
-        assert!(k < 2000, "drives never enabled");
-        tick(&mut task, &mut sim, k);
-        ends.drain();
-        k += 1;
-    }
-    ends.command(Command::Grasp {
-        f_d: None,
-        d_pd: None,
-    });
-    for _ in 0..6000 {
-        tick(&mut task, &mut sim, k);
-        k += 1;
-        if states.last() != Some(&task.core().state()) {
-            states.push(task.core().state());
-        }
-        if k % 100 == 0 {
-            ends.drain();
-        }
-    }
-    assert_eq!(
-        states,
-        [
-            DaemonState::Approaching,
-            DaemonState::Contact,
-            DaemonState::Holding
-        ]
-    );
-    // E-stop: quick stop; clear; a drive fault (EMCY, 0x603F by SDO); clear.
-    task.estop_line().post();
-    for _ in 0..50 {
-        tick(&mut task, &mut sim, k);
-        k += 1;
-    }
-    assert_eq!(task.core().state(), DaemonState::Fault);
-    ends.command(Command::ClearFault);
-    for _ in 0..200 {
-        tick(&mut task, &mut sim, k);
-        k += 1;
-    }
-    ends.drain();
-    sim.set_faults(proxgrip::sim::node::SimFaults {
-        drive_fault: [true, false],
-        ..Default::default()
-    });
-    for _ in 0..50 {
-        tick(&mut task, &mut sim, k);
-        k += 1;
-    }
-    assert_eq!(
-        task.core().fault().map(|f| f.code),
-        Some(proxgrip::daemon::FaultCode::DriveFault)
-    );
-    assert!(task.core().snapshot().drives[0]
-        .latched
-        .is_some_and(|f| f.code != 0));
-    sim.set_faults(Default::default());
-    ends.command(Command::ClearFault);
-    for _ in 0..300 {
-        tick(&mut task, &mut sim, k);
-        k += 1;
-    }
-    ends.drain();
-    assert!(task.core().fault().is_none(), "{:?}", task.core().fault());
-    ends.request_stop();
-    for _ in 0..proxgrip::daemon::runtime::SAFE_STOP_TICKS {
-        tick(&mut task, &mut sim, k);
-        k += 1;
-    }
+    let k = drive_scenario(&mut task, &mut ends, &mut sim, &mut tick, 2000, true);
+    assert!(k > 6000);
     assert!(task.cycle().counters().complete > 6000);
     assert_eq!(counted.allocs, 0, "{} bytes allocated", counted.bytes);
 }
@@ -358,7 +282,6 @@ fn mit_backend_ticks_allocate_nothing() {
     let (mut task, mut ends) = test_task(&cfg, d);
     let mut sim = SimGripper::new(&cfg);
     let mut counted = AllocStats::default();
-    let mut states = Vec::with_capacity(8);
     let mut tick =
         |task: &mut proxgrip::daemon::runtime::RtTask<_>, sim: &mut SimGripper, k: u64| {
             let now = 1_000_000_000 + k * 1_000_000;
@@ -377,6 +300,23 @@ fn mit_backend_ticks_allocate_nothing() {
             counted.allocs += n.allocs;
             counted.bytes += n.bytes;
         };
+    drive_scenario(&mut task, &mut ends, &mut sim, &mut tick, 500, false);
+    assert_eq!(counted.allocs, 0, "{} bytes allocated", counted.bytes);
+}
+
+/// The drive backends' common run, ticked by `tick` (which counts the
+/// allocations): until both drives are enabled (within `enable_ticks`), a
+/// whole grasp, an e-stop and its clear, with `drive_fault` a drive fault
+/// (EMCY, 0x603F) and its clear, then the safe stop. Returns the ticks run.
+fn drive_scenario<T: proxgrip::can::CanTransport>(
+    task: &mut proxgrip::daemon::runtime::RtTask<T>,
+    ends: &mut proxgrip::daemon::runtime::TestEnds,
+    sim: &mut SimGripper,
+    tick: &mut dyn FnMut(&mut proxgrip::daemon::runtime::RtTask<T>, &mut SimGripper, u64),
+    enable_ticks: u64,
+    drive_fault: bool,
+) -> u64 {
+    let mut states = Vec::with_capacity(8);
     let mut k = 0;
     while !(task.core().ready()
         && task
@@ -386,8 +326,8 @@ fn mit_backend_ticks_allocate_nothing() {
             .iter()
             .all(|d| d.state == Some(proxgrip::drive::DriveState::Enabled)))
     {
-        assert!(k < 500, "actuators never enabled");
-        tick(&mut task, &mut sim, k);
+        assert!(k < enable_ticks, "drives never enabled");
+        tick(task, sim, k);
         ends.drain();
         k += 1;
     }
@@ -396,7 +336,7 @@ fn mit_backend_ticks_allocate_nothing() {
         d_pd: None,
     });
     for _ in 0..6000 {
-        tick(&mut task, &mut sim, k);
+        tick(task, sim, k);
         k += 1;
         if states.last() != Some(&task.core().state()) {
             states.push(task.core().state());
@@ -413,23 +353,49 @@ fn mit_backend_ticks_allocate_nothing() {
             DaemonState::Holding
         ]
     );
+    // E-stop: quick stop; clear.
     task.estop_line().post();
     for _ in 0..50 {
-        tick(&mut task, &mut sim, k);
+        tick(task, sim, k);
         k += 1;
     }
     assert_eq!(task.core().state(), DaemonState::Fault);
     ends.command(Command::ClearFault);
     for _ in 0..200 {
-        tick(&mut task, &mut sim, k);
+        tick(task, sim, k);
         k += 1;
     }
     ends.drain();
+    if drive_fault {
+        // A drive fault (EMCY, 0x603F by SDO); clear.
+        sim.set_faults(proxgrip::sim::node::SimFaults {
+            drive_fault: [true, false],
+            ..Default::default()
+        });
+        for _ in 0..50 {
+            tick(task, sim, k);
+            k += 1;
+        }
+        assert_eq!(
+            task.core().fault().map(|f| f.code),
+            Some(proxgrip::daemon::FaultCode::DriveFault)
+        );
+        assert!(task.core().snapshot().drives[0]
+            .latched
+            .is_some_and(|f| f.code != 0));
+        sim.set_faults(Default::default());
+        ends.command(Command::ClearFault);
+        for _ in 0..300 {
+            tick(task, sim, k);
+            k += 1;
+        }
+        ends.drain();
+    }
     assert!(task.core().fault().is_none(), "{:?}", task.core().fault());
     ends.request_stop();
     for _ in 0..proxgrip::daemon::runtime::SAFE_STOP_TICKS {
-        tick(&mut task, &mut sim, k);
+        tick(task, sim, k);
         k += 1;
     }
-    assert_eq!(counted.allocs, 0, "{} bytes allocated", counted.bytes);
+    k
 }
