@@ -539,3 +539,60 @@ fn a_silent_mit_actuator_is_a_feedback_timeout_and_is_told_to_exit() {
     );
     assert_eq!(l.gripper.applied(), [0.0, 0.0]);
 }
+
+/// A drive that leaves Operation Enabled unrequested after it was enabled
+/// (here STO low mid-hold) is a latched `drive_fault`: zero torque on both
+/// drives, no re-enable when STO comes back, only `clear` re-arms it.
+#[test]
+fn sto_low_mid_hold_latches_drive_fault_and_only_clear_re_enables() {
+    let cfg = cia_cfg();
+    let (mut l, _) = ready(&cfg);
+    l.command(grasp()).unwrap();
+    l.run_until(4000, |_, _| false);
+    assert_eq!(l.core.state(), DaemonState::Holding, "{:?}", l.core.fault());
+    l.gripper.set_faults(SimFaults {
+        drive_no_enable: [true, false],
+        ..SimFaults::default()
+    });
+    let n = l.run_until(300, |l, _| l.core.state() == DaemonState::Fault);
+    assert!(n < 300, "never latched: {:?}", l.core.snapshot().drives[0]);
+    let f = l.core.fault().unwrap();
+    assert_eq!((f.code, f.finger), (FaultCode::DriveFault, Some(0)));
+    let latched = l.core.snapshot().drives[0].latched.expect("cause kept");
+    assert_eq!(
+        latched.cause,
+        FaultCause::LeftOperationEnabled,
+        "{latched:?}"
+    );
+    assert_ne!(latched.code, 0, "the statusword is kept as the code");
+    l.run_until(300, |_, _| false);
+    let rec = l.step();
+    assert_eq!(rec.u, [0.0, 0.0]);
+    assert_eq!(
+        l.gripper.applied(),
+        [0.0, 0.0],
+        "zero torque on both drives"
+    );
+    // STO released: still no torque, nothing re-enabled, until `clear`.
+    l.gripper.set_faults(SimFaults::default());
+    for _ in 0..300 {
+        let rec = l.step();
+        assert_eq!(rec.u, [0.0, 0.0]);
+        assert_eq!(l.gripper.applied(), [0.0, 0.0]);
+        for d in &l.gripper.cia402().unwrap().drives {
+            assert_ne!(d.power_state(), PowerState::OperationEnabled);
+        }
+    }
+    assert_eq!(l.core.state(), DaemonState::Fault);
+    l.command(Command::ClearFault).unwrap();
+    let n = l.run_until(300, |l, _| {
+        l.core
+            .snapshot()
+            .drives
+            .iter()
+            .all(|d| d.state == Some(DriveState::Enabled))
+    });
+    assert!(n < 300, "{:?}", l.core.snapshot().drives);
+    assert_eq!(l.core.state(), DaemonState::Idle);
+    assert!(l.core.fault().is_none());
+}

@@ -139,6 +139,11 @@ pub enum FaultCause {
     OverTemperature,
     /// A setpoint could not be encoded (outside the wire range); zero was sent.
     Unencodable,
+    /// Enabled under a force request, the drive left Operation Enabled
+    /// without being asked to (STO low, its own quick stop, an internal
+    /// disable); `code` is the statusword it reported. Not re-enabled
+    /// before the operator's `clear`.
+    LeftOperationEnabled,
 }
 
 impl FaultCause {
@@ -155,6 +160,7 @@ impl FaultCause {
             FaultCause::ErrorByte => "error_byte",
             FaultCause::OverTemperature => "over_temperature",
             FaultCause::Unencodable => "unencodable",
+            FaultCause::LeftOperationEnabled => "left_operation_enabled",
         }
     }
 }
@@ -191,6 +197,9 @@ impl DriveFault {
             FaultCause::ErrorByte => "actuator reports an error",
             FaultCause::OverTemperature => "actuator over temperature",
             FaultCause::Unencodable => "setpoint outside the wire range",
+            FaultCause::LeftOperationEnabled => {
+                "drive left Operation Enabled unrequested (STO low, its own quick stop or an internal disable)"
+            }
         }
     }
 }

@@ -229,6 +229,9 @@ pub struct Cia402Drive {
     last_master_hb: u64,
     /// A fault reset edge went out; the drive's fault clears when it leaves Fault.
     reset_done: bool,
+    /// Seen in Operation Enabled under a force request that still holds:
+    /// leaving Operation Enabled now is a fault, not "not ready".
+    armed: bool,
     /// A frame the SDO client wants sent (segment request, abort), sent next poll.
     pending_tx: Option<Frame>,
     /// Queued events.
@@ -260,6 +263,7 @@ impl Cia402Drive {
             error_code_pending: false,
             last_master_hb: 0,
             reset_done: false,
+            armed: false,
             pending_tx: None,
             events: EventQueue::new(),
             bad_frames: 0,
@@ -307,6 +311,7 @@ impl Cia402Drive {
         self.last_tpdo_ns = None;
         self.torque_pm = None;
         self.stuck = false;
+        self.armed = false;
     }
 
     fn on_tpdo(&mut self, now_ns: u64, map: &Mapping, data: &[u8]) {
@@ -484,6 +489,23 @@ impl DriveBackend for Cia402Drive {
             self.latch(DriveFault::new(FaultCause::DriveReported));
             self.error_code_pending = true;
         }
+        // Once enabled under a force request, a drive that leaves Operation
+        // Enabled unasked (STO low, its own quick stop, an internal disable)
+        // is a fault at once: the power machine must not re-enable it by
+        // itself with whatever force the controller built up meanwhile.
+        // Before the first enable (start-up) it stays "not ready".
+        match (self.fault, req.command, pstate) {
+            (None, DriveCommand::Force(_), PowerState::OperationEnabled) => self.armed = true,
+            (None, DriveCommand::Force(_), _) if self.armed => {
+                self.armed = false;
+                self.latch(DriveFault {
+                    cause: FaultCause::LeftOperationEnabled,
+                    code: u32::from(self.statusword.unwrap_or(0)),
+                });
+            }
+            (None, DriveCommand::Force(_), _) => {}
+            _ => self.armed = false,
+        }
         if self.error_code_pending && !self.sdo.busy() {
             if let Ok(f) = self.sdo.upload(now_ns, 0x603F, 0) {
                 push_opt(tx, f);
@@ -501,6 +523,13 @@ impl DriveBackend for Cia402Drive {
                     self.fault = None;
                     self.restart();
                     return;
+                }
+                // Nothing to reset in the drive unless it is in Fault: the
+                // operator's clear is what re-arms it.
+                Some(FaultCause::LeftOperationEnabled)
+                    if !matches!(pstate, PowerState::Fault | PowerState::FaultReactionActive) =>
+                {
+                    self.fault = None;
                 }
                 Some(_) => self.power.request_fault_reset(),
                 None => {}
