@@ -355,10 +355,27 @@ fn malformed_frames_on_the_drives_ids_are_counted_and_change_nothing() {
         (0x705, &[][..]),                 // heartbeat without its state byte
         (0x086, &[0x10, 0x23, 0x01][..]), // EMCY shorter than 8 bytes
     ];
+    // Remote frames: a DLC that promises bytes the frame does not carry
+    // (a CiA 301 node-guarding request on 0x700 + node is exactly this).
+    let remote = |id: u16, dlc: usize| {
+        <Frame as embedded_can::Frame>::new_remote(embedded_can::StandardId::new(id).unwrap(), dlc)
+            .unwrap()
+    };
+    let rtr = [
+        remote(0x705, 1), // node guarding request, DLC 1, no data
+        remote(0x706, 1),
+        remote(0x185, 8), // TPDO1
+        remote(0x286, 8), // TPDO2
+        remote(0x585, 8), // SDO server → client
+        remote(0x085, 8), // EMCY
+    ];
     for _ in 0..20 {
         for (id, data) in bad {
             let f = Frame::new_standard(id, data).unwrap();
             let _ = rogue.try_send(&f);
+        }
+        for f in &rtr {
+            let _ = rogue.try_send(f);
         }
         let r = l.step();
         assert!(

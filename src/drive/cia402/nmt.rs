@@ -45,7 +45,7 @@ impl NmtCommand {
             return None;
         }
         let d = f.data();
-        Some((Self::from_cs(d[0])?, d[1]))
+        Some((Self::from_cs(*d.first()?)?, *d.get(1)?))
     }
 }
 
@@ -136,10 +136,17 @@ impl HeartbeatConsumer {
 
     /// Offer a frame; `Some(state)` if it was this node's heartbeat.
     pub fn on_frame(&mut self, f: &Frame) -> Option<NmtState> {
-        if f.raw_id() != u32::from(heartbeat_cob(self.node)) || f.is_extended() || f.dlc() != 1 {
+        // A remote frame's DLC promises bytes it does not carry (a node
+        // guarding request on 0x700 + node has DLC 1 and no data): read
+        // what is there, never what the DLC says.
+        if f.raw_id() != u32::from(heartbeat_cob(self.node))
+            || f.is_extended()
+            || f.is_remote_frame()
+            || f.data().len() != 1
+        {
             return None;
         }
-        let s = NmtState::from_byte(f.data()[0])?;
+        let s = NmtState::from_byte(*f.data().first()?)?;
         self.last_ns = Some(f.timestamp_ns());
         self.state = Some(s);
         Some(s)
@@ -190,5 +197,18 @@ mod tests {
         assert_eq!(c.status(1100), HeartbeatStatus::Idle);
         assert_eq!(c.status(1101), HeartbeatStatus::Lost);
         assert_eq!(NmtState::from_byte(0x01), None);
+        // A node guarding request: remote, DLC 1, no data byte.
+        let guard = <Frame as embedded_can::Frame>::new_remote(
+            embedded_can::StandardId::new(0x703).unwrap(),
+            1,
+        )
+        .unwrap();
+        assert_eq!(c.on_frame(&guard), None);
+        let nmt_rtr = <Frame as embedded_can::Frame>::new_remote(
+            embedded_can::StandardId::new(0).unwrap(),
+            2,
+        )
+        .unwrap();
+        assert_eq!(NmtCommand::parse(&nmt_rtr), None);
     }
 }

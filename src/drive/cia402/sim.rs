@@ -474,9 +474,11 @@ impl SimDrive {
                 return;
             }
             let mut b = [0u8; 8];
-            b[..f.dlc()].copy_from_slice(f.data());
+            // The bytes the frame carries, not its DLC (they differ for a remote frame).
+            let d = f.data();
+            b[..d.len()].copy_from_slice(d);
             self.rpdo_buf = Some(b);
-            self.rpdo_len = f.dlc();
+            self.rpdo_len = d.len();
             self.last_rpdo_ns = Some(now_ns);
             // Transmission type 254/255: asynchronous, applied at once.
             if self.get(0x1400, 2) > 240 {
