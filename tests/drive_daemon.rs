@@ -613,3 +613,32 @@ fn sto_low_mid_hold_latches_drive_fault_and_only_clear_re_enables() {
     assert_eq!(l.core.state(), DaemonState::Idle);
     assert!(l.core.fault().is_none());
 }
+
+/// proxgripd restarted with a latched e-stop (or after a kill -9) while the
+/// MIT actuators are still in motor mode: the fresh backends believe them
+/// out of it, and must still send exit motor mode.
+#[test]
+fn a_restart_with_a_latched_estop_takes_mit_actuators_out_of_motor_mode() {
+    let cfg = drives_cfg::mit_cfg();
+    let mut l = InLoop::new(&cfg);
+    l.run_until(100, |_, _| false);
+    l.command(grasp()).unwrap();
+    l.run_until(500, |_, _| false);
+    let in_mode = |l: &InLoop| {
+        l.gripper
+            .mit()
+            .unwrap()
+            .actuators
+            .iter()
+            .map(|a| a.motor_mode())
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(in_mode(&l), [true, true]);
+    // A new daemon: the e-stop restored from its state file.
+    l.core = proxgrip::daemon::Core::new(&cfg);
+    l.core.restore_estop(l.now_ns());
+    l.run_until(10, |_, _| false);
+    assert_eq!(in_mode(&l), [false, false], "exit motor mode was sent");
+    assert_eq!(l.gripper.applied(), [0.0, 0.0]);
+    assert_eq!(l.core.state(), DaemonState::Fault);
+}

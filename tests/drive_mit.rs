@@ -126,7 +126,7 @@ fn quick_stop_sends_exit_motor_mode_and_the_actuator_leaves_it() {
             fault_reset: false,
         });
     }
-    assert_eq!(rig.exits_after(t), 3);
+    assert_eq!(rig.exits_after(t), 5, "exit on every cycle while stopped");
     assert!(!rig.sim.motor_mode());
     assert_eq!(rig.drive.feedback().state, DriveState::Ready);
 }
@@ -258,5 +258,85 @@ fn unstamped_replies_count_as_received_now() {
             rig.drive.on_frame(rig.now, r);
         }
     }
+    assert_eq!(rig.drive.feedback().state, DriveState::Enabled);
+}
+
+fn decoded(f: &proxgrip::can::Frame) -> MitIncoming {
+    MitCodec::new(1, 0, MitRanges::AK80_9)
+        .decode_command(f)
+        .unwrap()
+}
+
+/// A daemon restarted with a latched e-stop, or after kill -9, finds the
+/// actuator still in motor mode while a fresh backend believes it out of
+/// it: the stop must still say "exit", and the poll must never be a
+/// command frame (its "zero" t_ff is raw 2048 = +t_max/4095, not zero).
+#[test]
+fn a_stop_sends_exit_even_when_the_backend_believes_the_actuator_is_out_of_motor_mode() {
+    for command in [DriveCommand::QuickStop, DriveCommand::Disabled] {
+        let mut rig = Rig::new();
+        let enter = MitCodec::new(1, 0, MitRanges::AK80_9)
+            .special(Special::EnterMotorMode)
+            .unwrap();
+        rig.sim.on_frame(0, &enter, &mut TxFrames::new());
+        assert!(rig.sim.motor_mode());
+        for _ in 0..20 {
+            rig.cycle(DriveRequest {
+                command,
+                fault_reset: false,
+            });
+        }
+        assert!(!rig.sim.motor_mode(), "{command:?}: still in motor mode");
+        assert_eq!(rig.sim.torque(), 0.0);
+        assert_eq!(rig.sent.len(), 20, "one frame a cycle");
+        for (_, f) in &rig.sent {
+            assert_eq!(
+                decoded(f),
+                MitIncoming::Special(Special::ExitMotorMode),
+                "{command:?}: the poll is the exit frame"
+            );
+        }
+        // The actuator answers the exit frame: positions stay current.
+        assert_ne!(rig.drive.feedback().stamp_ns, 0);
+        assert_eq!(rig.drive.feedback().state, DriveState::Ready);
+    }
+}
+
+/// Enter motor mode is repeated each cycle until a reply that arrived
+/// after it went out (a lost enter frame must not leave the backend
+/// waiting into a feedback timeout).
+#[test]
+fn enter_motor_mode_is_repeated_until_a_reply_after_it() {
+    let mut rig = Rig::new();
+    // A reply from before the enter (to an earlier poll) arrives late.
+    let mut early = TxFrames::new();
+    let exit = MitCodec::new(1, 0, MitRanges::AK80_9)
+        .special(Special::ExitMotorMode)
+        .unwrap();
+    rig.sim.on_frame(rig.now, &exit, &mut early);
+    // The first three enter frames are lost on the bus.
+    for k in 0..3 {
+        rig.now += MS;
+        let mut tx = TxFrames::new();
+        rig.drive.poll(rig.now, &DriveRequest::force(5.0), &mut tx);
+        let frames: Vec<_> = tx.iter().copied().collect();
+        assert_eq!(frames.len(), 1, "cycle {k}: one frame");
+        assert_eq!(
+            decoded(&frames[0]),
+            MitIncoming::Special(Special::EnterMotorMode),
+            "cycle {k}: enter again"
+        );
+        if k == 1 {
+            // The stale reply (stamped before the first enter) is no proof.
+            let stale = early.iter().next().unwrap().with_timestamp(MS / 2);
+            assert!(rig.drive.on_frame(rig.now, &stale));
+            assert_ne!(rig.drive.feedback().state, DriveState::Enabled);
+        }
+    }
+    assert!(!rig.sim.motor_mode());
+    for _ in 0..3 {
+        rig.cycle(DriveRequest::force(5.0));
+    }
+    assert!(rig.sim.motor_mode());
     assert_eq!(rig.drive.feedback().state, DriveState::Enabled);
 }

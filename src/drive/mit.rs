@@ -640,7 +640,8 @@ pub enum MitEvent {
     Entering,
     /// First reply in motor mode: enabled.
     Enabled,
-    /// Exit-motor-mode sent (orderly stop, quick stop or fault).
+    /// Out of motor mode from now on (orderly stop, quick stop or fault);
+    /// exit-motor-mode goes out every cycle while out.
     Exited,
     /// Fault latched.
     Fault(DriveFault),
@@ -652,15 +653,19 @@ pub enum MitEvent {
 enum Mode {
     /// Out of motor mode (power stage off).
     Off,
-    /// Enter sent at the given time, no reply yet.
+    /// Enter sent first at the given time (and every cycle since), no
+    /// reply received after it yet.
     Entering { since_ns: u64 },
     /// In motor mode.
     On,
 }
 
 /// The torque-mode MIT backend of one finger: K_p = K_d = 0, t_ff from the
-/// force through the transmission; exit motor mode on quick stop and on
-/// every fault; a missing reply within the feedback timeout is a fault.
+/// force through the transmission; enter motor mode repeated each cycle
+/// until a reply after it; out of motor mode (before the first enter, on
+/// quick stop, on every fault) exit motor mode every cycle, whatever the
+/// backend believes the actuator's mode to be; a missing reply within the
+/// feedback timeout is a fault.
 #[derive(Debug, Clone)]
 pub struct MitDrive {
     codec: MitCodec,
@@ -672,17 +677,11 @@ pub struct MitDrive {
     last_reply_ns: Option<u64>,
     last: Option<MitReply>,
     reset_prev: bool,
-    /// Exit frames still to send after a stop (sent on several cycles, so a
-    /// lost frame does not leave the actuator in motor mode).
-    exits_pending: u8,
     /// Queued events.
     pub events: EventQueue<MitEvent>,
     /// Replies that failed to decode.
     pub bad_replies: u64,
 }
-
-/// Exit frames sent per stop.
-pub const EXIT_REPEATS: u8 = 3;
 
 impl MitDrive {
     /// A backend for actuator `node_id`; config and transmission validated by the caller.
@@ -697,7 +696,6 @@ impl MitDrive {
             last_reply_ns: None,
             last: None,
             reset_prev: false,
-            exits_pending: 0,
             events: EventQueue::new(),
             bad_replies: 0,
         }
@@ -716,9 +714,11 @@ impl MitDrive {
         }
     }
 
+    /// Out of motor mode: exit-motor-mode goes out from the next poll on,
+    /// every cycle.
     fn stop(&mut self) {
-        if self.mode != Mode::Off || self.exits_pending == 0 {
-            self.exits_pending = EXIT_REPEATS;
+        if self.mode != Mode::Off {
+            self.events.push(MitEvent::Exited);
         }
         self.mode = Mode::Off;
     }
@@ -748,9 +748,13 @@ impl DriveBackend for MitDrive {
                         cause: FaultCause::OverTemperature,
                         code: u32::from(t),
                     });
-                } else if let Mode::Entering { .. } = self.mode {
-                    self.mode = Mode::On;
-                    self.events.push(MitEvent::Enabled);
+                } else if let Mode::Entering { since_ns } = self.mode {
+                    // Only a reply from after the first enter frame proves it
+                    // arrived (a late answer to an earlier exit does not).
+                    if stamp >= since_ns {
+                        self.mode = Mode::On;
+                        self.events.push(MitEvent::Enabled);
+                    }
                 }
                 true
             }
@@ -784,71 +788,54 @@ impl DriveBackend for MitDrive {
             }
         }
         if self.fault.is_none() {
-            match req.command {
-                DriveCommand::QuickStop => {
-                    if self.mode != Mode::Off {
-                        self.stop();
-                    }
+            match (req.command, self.mode) {
+                (DriveCommand::QuickStop, _) | (DriveCommand::Disabled, Mode::Entering { .. }) => {
+                    self.stop()
                 }
-                DriveCommand::Disabled | DriveCommand::Force(_) => {
-                    if self.mode == Mode::Off && matches!(req.command, DriveCommand::Force(_)) {
-                        self.mode = Mode::Entering { since_ns: now_ns };
-                        self.exits_pending = 0;
-                        self.events.push(MitEvent::Entering);
-                        if let Ok(f) = self.codec.special(Special::EnterMotorMode) {
+                (DriveCommand::Force(_), Mode::Off) => {
+                    self.mode = Mode::Entering { since_ns: now_ns };
+                    self.events.push(MitEvent::Entering);
+                }
+                (DriveCommand::Disabled | DriveCommand::Force(_), Mode::On) => {
+                    let force = match req.command {
+                        DriveCommand::Force(f) => f,
+                        _ => 0.0,
+                    };
+                    let cmd = MitCommand {
+                        p_des: 0.0,
+                        v_des: 0.0,
+                        kp: 0.0,
+                        kd: 0.0,
+                        t_ff: self.trans.force_to_torque(force),
+                    };
+                    match self.codec.encode_command(&cmd) {
+                        Ok(f) => {
                             tx.push(f);
+                            return;
                         }
-                        return;
-                    }
-                    if self.mode == Mode::On {
-                        let force = match req.command {
-                            DriveCommand::Force(f) => f,
-                            _ => 0.0,
-                        };
-                        let cmd = MitCommand {
-                            p_des: 0.0,
-                            v_des: 0.0,
-                            kp: 0.0,
-                            kd: 0.0,
-                            t_ff: self.trans.force_to_torque(force),
-                        };
-                        match self.codec.encode_command(&cmd) {
-                            Ok(f) => {
-                                tx.push(f);
-                            }
-                            Err(_) => {
-                                // Never clamp a setpoint silently: fault, and the
-                                // stop below sends exit-motor-mode.
-                                self.latch(DriveFault::new(FaultCause::Unencodable));
-                            }
-                        }
+                        // Never clamp a setpoint silently: fault, and exit
+                        // motor mode below.
+                        Err(_) => self.latch(DriveFault::new(FaultCause::Unencodable)),
                     }
                 }
+                (DriveCommand::Disabled, Mode::Off)
+                | (DriveCommand::Force(_), Mode::Entering { .. }) => {}
             }
         }
-        if self.exits_pending > 0 {
-            if self.exits_pending == EXIT_REPEATS {
-                self.events.push(MitEvent::Exited);
-            }
-            self.exits_pending -= 1;
-            if let Ok(f) = self.codec.special(Special::ExitMotorMode) {
-                tx.push(f);
-            }
-        } else if self.mode == Mode::Off {
-            // Out of motor mode the actuator only answers what it is sent:
-            // poll its state with a zero command (zero torque even if it
-            // were in motor mode), so position and faults stay current
-            // while the power stage is off.
-            let zero = MitCommand {
-                p_des: 0.0,
-                v_des: 0.0,
-                kp: 0.0,
-                kd: 0.0,
-                t_ff: 0.0,
-            };
-            if let Ok(f) = self.codec.encode_command(&zero) {
-                tx.push(f);
-            }
+        // Entering: enter again each cycle until a reply after it. Out of
+        // motor mode: exit each cycle, whatever the backend believes (after
+        // a restart or a kill -9 the actuator may still be in motor mode);
+        // the actuator answers it, so positions and faults stay current.
+        // Never a command frame as the poll: its "zero" t_ff is raw 2048,
+        // +t_max/4095, not zero.
+        let special = match self.mode {
+            Mode::Entering { .. } => Special::EnterMotorMode,
+            // (On reaches here only if the command frame failed, which
+            // latched and stopped: exit either way.)
+            Mode::Off | Mode::On => Special::ExitMotorMode,
+        };
+        if let Ok(f) = self.codec.special(special) {
+            tx.push(f);
         }
     }
 

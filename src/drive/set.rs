@@ -195,7 +195,8 @@ impl DriveSet {
 
     /// What an orderly stop asks of the drives: CiA 402 `Disabled`
     /// (shutdown, zero torque); MIT `QuickStop`, i.e. exit motor mode
-    /// (repeated), since not every MIT firmware has a CAN timeout.
+    /// (sent every cycle while stopped), since not every MIT firmware has
+    /// a CAN timeout.
     pub fn stop_request(&self) -> DriveRequest {
         match self.drives[0] {
             AnyDrive::Cia402(_) => DriveRequest::DISABLED,
