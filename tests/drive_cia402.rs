@@ -722,3 +722,60 @@ mod garbage {
         }
     }
 }
+
+/// A real drive may still send a pre-operational heartbeat after the poll
+/// that sent NMT Start (queued before it acted on it): no fault until the
+/// first operational heartbeat, or for 2 × heartbeat_ms; after that a
+/// heartbeat that is not operational is one.
+#[test]
+fn a_pre_operational_heartbeat_right_after_nmt_start_is_no_fault() {
+    use proxgrip::drive::cia402::nmt::{heartbeat, NmtState};
+    let start = |rig: &mut Rig| {
+        // The drive's heartbeats (not its boot-up message) are held back.
+        rig.drop_from_drive = |f| f.raw_id() == 0x705 && f.data() != [0u8];
+        for _ in 0..500 {
+            rig.cycle(DriveRequest::force(1.0));
+            if rig.master.operational().is_some() {
+                return;
+            }
+        }
+        panic!("never operational: {:?}", rig.events);
+    };
+    let pre_op = |rig: &mut Rig| {
+        let at = rig.now + 500_000;
+        let f = heartbeat(NODE, NmtState::PreOperational)
+            .unwrap()
+            .with_timestamp(at);
+        assert!(rig.master.on_frame(at, &f));
+        rig.cycle(DriveRequest::force(1.0));
+    };
+    let mut rig = Rig::new(SimPitfalls::default());
+    start(&mut rig);
+    for _ in 0..5 {
+        pre_op(&mut rig);
+        assert!(
+            !matches!(rig.state(), DriveState::Fault(_)),
+            "pre-operational within 2 × heartbeat_ms of NMT Start: {:?}",
+            rig.state()
+        );
+    }
+    rig.drop_from_drive = |_| false;
+    rig.run_until(100, DriveRequest::force(1.0), enabled);
+    rig.run(20, DriveRequest::force(1.0));
+    // Once operational was seen, pre-operational is a fault.
+    pre_op(&mut rig);
+    let DriveState::Fault(f) = rig.state() else {
+        panic!("{:?}", rig.state())
+    };
+    assert_eq!(f.cause, FaultCause::HeartbeatLost);
+    // A drive that never reports operational: a fault after 2 × heartbeat_ms.
+    let mut rig = Rig::new(SimPitfalls::default());
+    start(&mut rig);
+    for _ in 0..25 {
+        pre_op(&mut rig);
+    }
+    let DriveState::Fault(f) = rig.state() else {
+        panic!("{:?}", rig.state())
+    };
+    assert_eq!(f.cause, FaultCause::HeartbeatLost);
+}

@@ -232,6 +232,8 @@ pub struct Cia402Drive {
     /// Seen in Operation Enabled under a force request that still holds:
     /// leaving Operation Enabled now is a fault, not "not ready".
     armed: bool,
+    /// An operational heartbeat arrived since NMT Start.
+    hb_operational: bool,
     /// A frame the SDO client wants sent (segment request, abort), sent next poll.
     pending_tx: Option<Frame>,
     /// Queued events.
@@ -264,6 +266,7 @@ impl Cia402Drive {
             last_master_hb: 0,
             reset_done: false,
             armed: false,
+            hb_operational: false,
             pending_tx: None,
             events: EventQueue::new(),
             bad_frames: 0,
@@ -312,6 +315,7 @@ impl Cia402Drive {
         self.torque_pm = None;
         self.stuck = false;
         self.armed = false;
+        self.hb_operational = false;
     }
 
     fn on_tpdo(&mut self, now_ns: u64, map: &Mapping, data: &[u8]) {
@@ -469,7 +473,15 @@ impl DriveBackend for Cia402Drive {
         // Supervision.
         match self.hb.status(now_ns) {
             HeartbeatStatus::Lost => self.latch(DriveFault::new(FaultCause::HeartbeatLost)),
-            HeartbeatStatus::Alive(s) if s != NmtState::Operational => {
+            HeartbeatStatus::Alive(NmtState::Operational) => self.hb_operational = true,
+            // A heartbeat the drive queued before it acted on NMT Start may
+            // still say pre-operational: not a fault before the first
+            // operational one, for at most 2 × heartbeat_ms.
+            HeartbeatStatus::Alive(_)
+                if self.hb_operational
+                    || now_ns.saturating_sub(self.operational_since)
+                        > 2 * u64::from(self.cfg.heartbeat_ms) * 1_000_000 =>
+            {
                 self.latch(DriveFault::new(FaultCause::HeartbeatLost))
             }
             _ => {}
