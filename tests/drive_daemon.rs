@@ -642,3 +642,40 @@ fn a_restart_with_a_latched_estop_takes_mit_actuators_out_of_motor_mode() {
     assert_eq!(l.gripper.applied(), [0.0, 0.0]);
     assert_eq!(l.core.state(), DaemonState::Fault);
 }
+
+/// `retry_ms = 0` means "retry a failed start-up only on `clear`": a clear
+/// with no fault latched (a failed start-up is not latched) must retry it.
+#[test]
+fn with_retry_ms_0_clear_retries_a_failed_start_up() {
+    let mut cfg = cia_cfg();
+    cfg.drive.cia402.as_mut().unwrap().retry_ms = 0;
+    let mut l = InLoop::new(&cfg);
+    l.gripper.cia402_mut().unwrap().drives[0]
+        .pitfalls
+        .sdo_silent = true;
+    l.run_until(300, |_, _| false);
+    l.gripper.cia402_mut().unwrap().drives[0]
+        .pitfalls
+        .sdo_silent = false;
+    // No retry by time.
+    l.run_until(2000, |_, _| false);
+    let s = l.core.snapshot();
+    assert!(s.fault.is_none() && !s.ready, "{s:?}");
+    assert!(
+        matches!(s.drives[0].state, Some(DriveState::Fault(f)) if f.cause == FaultCause::Configuration),
+        "{:?}",
+        s.drives[0]
+    );
+    // The operator's clear retries it.
+    l.command(Command::ClearFault).unwrap();
+    let n = l.run_until(2000, |l, _| {
+        l.core.ready() && l.core.snapshot().drives[0].state == Some(DriveState::Enabled)
+    });
+    assert!(n < 2000, "{:?}", l.core.snapshot().drives[0]);
+    assert!(l.core.fault().is_none());
+    // With nothing failed and nothing latched, clear is refused as before.
+    assert!(matches!(
+        l.command(Command::ClearFault),
+        Err(CommandError::WrongState { .. })
+    ));
+}

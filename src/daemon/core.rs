@@ -911,6 +911,16 @@ impl Core {
             }
             Command::ClearFault => {
                 if self.fault.is_none() {
+                    // A failed drive start-up is not latched (no torque was
+                    // ever possible), but `clear` is how the operator retries
+                    // it (the only way with `retry_ms = 0`).
+                    let failed_startup = self.drive_state.iter().any(|s| {
+                        matches!(s, Some(DriveState::Fault(f)) if f.cause == FaultCause::Configuration)
+                    });
+                    if self.drives.is_some() && failed_startup {
+                        self.drive_reset = true;
+                        return Ok(());
+                    }
                     return Err(wrong(self.state));
                 }
                 if self.drives.is_some() {
