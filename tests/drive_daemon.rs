@@ -679,3 +679,54 @@ fn with_retry_ms_0_clear_retries_a_failed_start_up() {
         Err(CommandError::WrongState { .. })
     ));
 }
+
+/// Two mirrored fingers, one transmission each: `direction = [-1, 1]`,
+/// `open_position_m = [0.11, -0.11]` (= `gripper.x_init`). The encoders read
+/// zero at the open position, the grasp holds, and both shafts turn (and
+/// push) the same way to close, as mirrored mechanics do.
+#[test]
+fn mirrored_fingers_with_per_finger_transmissions_grasp_with_the_same_shaft_torque_sign() {
+    for base in [drives_cfg::CIA402, drives_cfg::MIT] {
+        let toml = base.replace(
+            "direction = 1\nopen_position_m = 0.0\n",
+            "direction = [-1, 1]\nopen_position_m = [0.11, -0.11]\n",
+        );
+        assert_ne!(toml, base);
+        let cfg = Config::from_toml_str(&toml, "mirrored").expect("per-finger keys accepted");
+        let (mut l, _) = ready(&cfg);
+        let shaft = |l: &InLoop| -> [(f64, f64); 2] {
+            if let Some(c) = l.gripper.cia402() {
+                let d = &c.drives;
+                let rad = |j: usize| {
+                    f64::from(d[j].get(0x6064, 0) as i32) * std::f64::consts::TAU / 65536.0
+                };
+                [(rad(0), d[0].torque()), (rad(1), d[1].torque())]
+            } else {
+                let a = &l.gripper.mit().unwrap().actuators;
+                [
+                    (a[0].position(), a[0].torque()),
+                    (a[1].position(), a[1].torque()),
+                ]
+            }
+        };
+        for (j, (theta, _)) in shaft(&l).into_iter().enumerate() {
+            assert!(
+                theta.abs() < 1e-3,
+                "finger {j}: {theta} rad at the open position"
+            );
+        }
+        l.command(grasp()).unwrap();
+        l.run_until(4000, |_, _| false);
+        assert_eq!(l.core.state(), DaemonState::Holding, "{:?}", l.core.fault());
+        let s = shaft(&l);
+        assert!(
+            s[0].0 > 0.0 && s[1].0 > 0.0,
+            "both shafts turned positive to close: {s:?}"
+        );
+        assert!(
+            s[0].1 > 0.0 && s[1].1 > 0.0,
+            "both push positive to hold: {s:?}"
+        );
+        assert!(l.gripper.plant().contact_force() > 0.1);
+    }
+}

@@ -21,7 +21,9 @@
 
 use super::cia402::{Cia402Config, Cia402ConfigError};
 use super::mit::{MitConfig, MitConfigError};
-use super::transmission::{torque_to_permille, DriveTransmission, TransmissionError};
+use super::transmission::{
+    torque_to_permille, DriveTransmission, TransmissionConfig, TransmissionError,
+};
 use serde::{Deserialize, Serialize};
 
 /// The wire protocol of the finger drives.
@@ -56,7 +58,7 @@ pub struct DriveConfig {
     pub protocol: DriveProtocol,
     /// `[drive.transmission]` (cia402, mit).
     #[serde(skip_serializing_if = "Option::is_none")]
-    pub transmission: Option<DriveTransmission>,
+    pub transmission: Option<TransmissionConfig>,
     /// `[drive.cia402]` (cia402).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub cia402: Option<Cia402Config>,
@@ -217,8 +219,13 @@ impl DriveConfig {
                  drive's firmware); use safe_state = \"disabled\" with cia402 or mit",
             ));
         }
-        let t = self.transmission.ok_or_else(|| needs("transmission"))?;
-        t.validate().map_err(|e| from_transmission(e, &t))?;
+        let tc = self.transmission.ok_or_else(|| needs("transmission"))?;
+        for t in tc.fingers() {
+            t.validate().map_err(|e| from_transmission(e, &t))?;
+        }
+        // Lever, gear and efficiency are the same for both fingers; only the
+        // signs differ, which the torque checks below take as |τ|.
+        let t = tc.finger(0);
         match self.protocol {
             DriveProtocol::Proxgrip => Ok(()),
             DriveProtocol::Cia402 => {

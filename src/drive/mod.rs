@@ -46,7 +46,9 @@ pub mod transmission;
 
 pub use config::{DriveConfig, DriveConfigError, DriveContext, DriveProtocol};
 pub use set::{AnyDrive, DriveEvent, DriveSet};
-pub use transmission::{DriveTransmission, TransmissionError, VelocityUnit};
+pub use transmission::{
+    DriveTransmission, PerFinger, TransmissionConfig, TransmissionError, VelocityUnit,
+};
 
 use crate::can::Frame;
 
@@ -55,7 +57,8 @@ use crate::can::Frame;
 pub enum DriveCommand {
     /// Power stage off (or held at "ready"); zero torque.
     Disabled,
-    /// Power stage on, fingertip force setpoint u_j [N] (positive closes).
+    /// Power stage on, fingertip force setpoint u_j [N] along +x (the
+    /// paper's axis: negative closes the right finger, positive the left).
     Force(f64),
     /// Stop now (e-stop): the drive's quick stop, then power stage off.
     QuickStop,

@@ -172,19 +172,17 @@ pub struct DriveSet {
 impl DriveSet {
     /// The backends of a validated `[drive]` section; `None` for `proxgrip`.
     pub fn from_config(cfg: &DriveConfig) -> Option<Self> {
-        let t = cfg.transmission?;
+        let t = cfg.transmission?.fingers();
         let drives = match cfg.protocol {
             DriveProtocol::Proxgrip => return None,
             DriveProtocol::Cia402 => {
                 let c = cfg.cia402?;
-                c.node_ids
-                    .map(|n| AnyDrive::Cia402(Cia402Drive::new(n, c, t)))
+                [0, 1].map(|j| AnyDrive::Cia402(Cia402Drive::new(c.node_ids[j], c, t[j])))
             }
             DriveProtocol::Mit => {
                 let m = cfg.mit?;
                 let ranges = m.ranges().ok()?;
-                m.node_ids
-                    .map(|n| AnyDrive::Mit(MitDrive::new(n, &m, ranges, t)))
+                [0, 1].map(|j| AnyDrive::Mit(MitDrive::new(m.node_ids[j], &m, ranges, t[j])))
             }
         };
         Some(Self {

@@ -3,7 +3,13 @@
 //! One lever `k` [m per shaft radian] carries every conversion:
 //! rack and pinion `k = r / N`, lead screw `k = lead / (2π N)`, with `N`
 //! the gear ratio (shaft revolutions per pinion/screw revolution).
-//! `direction` = +1 when positive shaft rotation closes the finger.
+//! `direction` = +1 when positive shaft rotation moves the fingertip
+//! towards +x (the paper's axis: the right finger, j = 0, sits at +x and
+//! closes towards −x; the left one closes towards +x), −1 otherwise. The
+//! force F is the controller's u_j, along +x like the position. Two
+//! mirrored fingers therefore have opposite directions and open positions
+//! (`[drive.transmission] direction = [-1, 1]`,
+//! `open_position_m = [0.11, -0.11]`: per finger, [`TransmissionConfig`]).
 //!
 //! - position: `x = open_position_m + direction · k · θ` (θ = 0 at the
 //!   encoder zero, taken with the finger open);
@@ -31,7 +37,83 @@ pub enum VelocityUnit {
     Rpm,
 }
 
-/// `[drive.transmission]`: the mechanics of one finger (both fingers alike).
+/// One value for both fingers, or `[right, left]` (j = 0, 1).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum PerFinger<T> {
+    /// The same for both fingers.
+    Both(T),
+    /// `[finger 0 (right), finger 1 (left)]`.
+    Each([T; 2]),
+}
+
+impl<T: Copy> PerFinger<T> {
+    /// Finger j's value (j = 0 right, 1 left).
+    pub fn get(&self, j: usize) -> T {
+        match self {
+            PerFinger::Both(v) => *v,
+            PerFinger::Each(v) => v[j.min(1)],
+        }
+    }
+}
+
+/// `[drive.transmission]`: the mechanics of both fingers; gear, lever and
+/// encoder alike, `direction` and `open_position_m` per finger (a scalar
+/// means both), since mirrored fingers move opposite ways along x.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TransmissionConfig {
+    /// Pinion pitch radius [m] (rack and pinion). Exactly one of this and
+    /// `screw_lead_m`.
+    #[serde(default)]
+    pub pinion_radius_m: Option<f64>,
+    /// Lead-screw lead [m per screw revolution].
+    #[serde(default)]
+    pub screw_lead_m: Option<f64>,
+    /// Shaft revolutions per pinion/screw revolution (≥ 1 for a reducer).
+    pub gear_ratio: f64,
+    /// Mechanical efficiency in the driving direction, (0, 1].
+    pub efficiency: f64,
+    /// +1 if positive shaft rotation moves the fingertip towards +x, −1
+    /// otherwise; one value or `[right, left]`.
+    pub direction: PerFinger<i8>,
+    /// Fingertip position [m] at shaft angle zero (where the encoder is
+    /// zeroed, normally open: `gripper.x_init`); one value or `[right, left]`.
+    pub open_position_m: PerFinger<f64>,
+    /// Encoder counts per shaft revolution (0x6064 units).
+    pub counts_per_rev: u32,
+    /// Unit of the velocity actual value.
+    pub velocity_unit: VelocityUnit,
+}
+
+impl TransmissionConfig {
+    /// Finger j's transmission (j = 0 right, 1 left).
+    pub fn finger(&self, j: usize) -> DriveTransmission {
+        DriveTransmission {
+            pinion_radius_m: self.pinion_radius_m,
+            screw_lead_m: self.screw_lead_m,
+            gear_ratio: self.gear_ratio,
+            efficiency: self.efficiency,
+            direction: self.direction.get(j),
+            open_position_m: self.open_position_m.get(j),
+            counts_per_rev: self.counts_per_rev,
+            velocity_unit: self.velocity_unit,
+        }
+    }
+
+    /// Both fingers' transmissions.
+    pub fn fingers(&self) -> [DriveTransmission; 2] {
+        [self.finger(0), self.finger(1)]
+    }
+
+    /// Check every key of both fingers; the error names the first bad one.
+    pub fn validate(&self) -> Result<(), TransmissionError> {
+        self.finger(0).validate()?;
+        self.finger(1).validate()
+    }
+}
+
+/// The mechanics of one finger's drive (see the module text for the signs).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DriveTransmission {
@@ -46,7 +128,7 @@ pub struct DriveTransmission {
     pub gear_ratio: f64,
     /// Mechanical efficiency of gear and rack/screw in the driving direction, (0, 1].
     pub efficiency: f64,
-    /// +1 if positive shaft rotation closes the finger, -1 otherwise.
+    /// +1 if positive shaft rotation moves the fingertip towards +x, −1 otherwise.
     pub direction: i8,
     /// Fingertip position [m] at shaft angle zero (the open position where
     /// the encoder is zeroed).
@@ -351,6 +433,39 @@ mod tests {
              open_position_m = 0.05\ncounts_per_rev = 4096\nvelocity_unit = \"rpm\"\nratio = 3\n",
         );
         assert!(unknown.unwrap_err().to_string().contains("ratio"));
+    }
+
+    #[test]
+    fn direction_and_open_position_are_per_finger_or_shared() {
+        let base = "pinion_radius_m = 0.01\ngear_ratio = 20.0\nefficiency = 0.8\n\
+             counts_per_rev = 4096\nvelocity_unit = \"rpm\"\n";
+        let both: TransmissionConfig =
+            toml::from_str(&format!("{base}direction = -1\nopen_position_m = 0.05\n")).unwrap();
+        assert_eq!(both.fingers(), [rack(), rack()]);
+        let each: TransmissionConfig = toml::from_str(&format!(
+            "{base}direction = [-1, 1]\nopen_position_m = [0.11, -0.11]\n"
+        ))
+        .unwrap();
+        each.validate().unwrap();
+        let [r, l] = each.fingers();
+        assert_eq!((r.direction, r.open_position_m), (-1, 0.11));
+        assert_eq!((l.direction, l.open_position_m), (1, -0.11));
+        // Mirrored: the same shaft rotation closes both fingers (the right
+        // one towards -x, the left towards +x), and the same torque pushes
+        // both towards the middle.
+        let theta = 1.0;
+        assert!(r.angle_to_position(theta) < 0.11 && l.angle_to_position(theta) > -0.11);
+        assert!(r.torque_to_force(0.1) < 0.0 && l.torque_to_force(0.1) > 0.0);
+        // Each finger's keys are checked.
+        let bad: TransmissionConfig = toml::from_str(&format!(
+            "{base}direction = [1, 0]\nopen_position_m = 0.0\n"
+        ))
+        .unwrap();
+        assert_eq!(bad.validate(), Err(TransmissionError::Direction(0)));
+        assert!(toml::from_str::<TransmissionConfig>(&format!(
+            "{base}direction = [1, 1, 1]\nopen_position_m = 0.0\n"
+        ))
+        .is_err());
     }
 
     #[test]

@@ -25,7 +25,7 @@ pub struct SimCia402 {
     /// Finger j's drive (j = 0 right, 1 left).
     pub drives: [SimDrive; 2],
     nodes: [u8; 2],
-    trans: DriveTransmission,
+    trans: [DriveTransmission; 2],
     out: [TxFrames; 2],
     powered: bool,
     fault_injected: [bool; 2],
@@ -37,13 +37,14 @@ pub struct SimCia402 {
 }
 
 impl SimCia402 {
-    /// Drives `nodes` with rated torque `rated_nm` [N·m] on transmission `trans`.
-    pub fn new(nodes: [u8; 2], rated_nm: f64, trans: DriveTransmission) -> Self {
+    /// Drives `nodes` with rated torque `rated_nm` [N·m] on the fingers'
+    /// transmissions `trans`.
+    pub fn new(nodes: [u8; 2], rated_nm: f64, trans: [DriveTransmission; 2]) -> Self {
         let rated_mnm = (rated_nm * 1000.0).round().clamp(0.0, f64::from(u32::MAX)) as u32;
         Self {
-            drives: nodes.map(|n| {
-                let mut d = SimDrive::new(n, rated_mnm).with_external_plant();
-                d.counts_per_rev = trans.counts_per_rev;
+            drives: [0, 1].map(|j| {
+                let mut d = SimDrive::new(nodes[j], rated_mnm).with_external_plant();
+                d.counts_per_rev = trans[j].counts_per_rev;
                 d
             }),
             nodes,
@@ -78,7 +79,7 @@ impl SimCia402 {
     pub fn force(&self, j: usize) -> (f64, bool) {
         let d = &self.drives[j];
         let on = d.power_state() == PowerState::OperationEnabled;
-        (self.trans.torque_to_force(d.torque()), !on)
+        (self.trans[j].torque_to_force(d.torque()), !on)
     }
 
     /// The SYNC at `now_ns`, the plant sampled at that instant (`x`, `v`
@@ -104,11 +105,10 @@ impl SimCia402 {
             }
             self.fault_injected[j] = fault[j];
             // A value the wire cannot carry reads as the nearest it can.
-            let counts = self
-                .trans
+            let counts = self.trans[j]
                 .position_to_counts(x[j])
                 .unwrap_or(if x[j] > 0.0 { i32::MAX } else { i32::MIN });
-            let vel = self.trans.velocity_to_drive_velocity(v[j]).unwrap_or(0);
+            let vel = self.trans[j].velocity_to_drive_velocity(v[j]).unwrap_or(0);
             d.set_actual(counts, vel);
             if let Some(f) = sync {
                 d.on_frame(now_ns, &f, &mut self.out[j]);

@@ -18,7 +18,7 @@ use crate::drive::{DriveTransmission, TxFrames};
 pub struct SimMit {
     /// Finger j's actuator (j = 0 right, 1 left).
     pub actuators: [MitSimActuator; 2],
-    trans: DriveTransmission,
+    trans: [DriveTransmission; 2],
     out: TxFrames,
     /// Replies suppressed (`sim.faults.feedback_silent`).
     pub silent: [bool; 2],
@@ -27,7 +27,7 @@ pub struct SimMit {
 impl SimMit {
     /// The actuators of a validated `[drive.mit]` on `trans`; `None` if
     /// its ranges are invalid.
-    pub fn new(cfg: &MitConfig, trans: DriveTransmission) -> Option<Self> {
+    pub fn new(cfg: &MitConfig, trans: [DriveTransmission; 2]) -> Option<Self> {
         let ranges = cfg.ranges().ok()?;
         Some(Self {
             actuators: cfg.node_ids.map(|n| {
@@ -44,8 +44,8 @@ impl SimMit {
         for j in 0..2 {
             let a = &mut self.actuators[j];
             a.set_actual(
-                self.trans.position_to_angle(x[j]),
-                self.trans.velocity_to_angular(v[j]),
+                self.trans[j].position_to_angle(x[j]),
+                self.trans[j].velocity_to_angular(v[j]),
             );
             let mut tx = TxFrames::new();
             a.on_frame(now_ns, frame, &mut tx);
@@ -61,7 +61,7 @@ impl SimMit {
     /// out of motor mode (dynamic braking).
     pub fn force(&self, j: usize) -> (f64, bool) {
         let a = &self.actuators[j];
-        (self.trans.torque_to_force(a.torque()), !a.motor_mode())
+        (self.trans[j].torque_to_force(a.torque()), !a.motor_mode())
     }
 
     /// Time passes: the inner loops (and their CAN timeouts) run to `now_ns`.
@@ -69,8 +69,8 @@ impl SimMit {
         for j in 0..2 {
             let a = &mut self.actuators[j];
             a.set_actual(
-                self.trans.position_to_angle(x[j]),
-                self.trans.velocity_to_angular(v[j]),
+                self.trans[j].position_to_angle(x[j]),
+                self.trans[j].velocity_to_angular(v[j]),
             );
             a.advance(now_ns);
         }

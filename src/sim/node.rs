@@ -262,13 +262,15 @@ impl SimGripper {
             pending_sync: None,
             syncs: 0,
             cia: match (cfg.drive.protocol, cfg.drive.cia402, cfg.drive.transmission) {
-                (DriveProtocol::Cia402, Some(c), Some(t)) => {
-                    Some(SimCia402::new(c.node_ids, cfg.sim.drive_rated_torque_nm, t))
-                }
+                (DriveProtocol::Cia402, Some(c), Some(t)) => Some(SimCia402::new(
+                    c.node_ids,
+                    cfg.sim.drive_rated_torque_nm,
+                    t.fingers(),
+                )),
                 _ => None,
             },
             mit: match (cfg.drive.protocol, cfg.drive.mit, cfg.drive.transmission) {
-                (DriveProtocol::Mit, Some(m), Some(t)) => SimMit::new(&m, t),
+                (DriveProtocol::Mit, Some(m), Some(t)) => SimMit::new(&m, t.fingers()),
                 _ => None,
             },
         };
