@@ -355,10 +355,27 @@ fn malformed_frames_on_the_drives_ids_are_counted_and_change_nothing() {
         (0x705, &[][..]),                 // heartbeat without its state byte
         (0x086, &[0x10, 0x23, 0x01][..]), // EMCY shorter than 8 bytes
     ];
+    // Remote frames: a DLC that promises bytes the frame does not carry
+    // (a CiA 301 node-guarding request on 0x700 + node is exactly this).
+    let remote = |id: u16, dlc: usize| {
+        <Frame as embedded_can::Frame>::new_remote(embedded_can::StandardId::new(id).unwrap(), dlc)
+            .unwrap()
+    };
+    let rtr = [
+        remote(0x705, 1), // node guarding request, DLC 1, no data
+        remote(0x706, 1),
+        remote(0x185, 8), // TPDO1
+        remote(0x286, 8), // TPDO2
+        remote(0x585, 8), // SDO server → client
+        remote(0x085, 8), // EMCY
+    ];
     for _ in 0..20 {
         for (id, data) in bad {
             let f = Frame::new_standard(id, data).unwrap();
             let _ = rogue.try_send(&f);
+        }
+        for f in &rtr {
+            let _ = rogue.try_send(f);
         }
         let r = l.step();
         assert!(
@@ -538,4 +555,178 @@ fn a_silent_mit_actuator_is_a_feedback_timeout_and_is_told_to_exit() {
         "exit motor mode reaches even the silent actuator"
     );
     assert_eq!(l.gripper.applied(), [0.0, 0.0]);
+}
+
+/// A drive that leaves Operation Enabled unrequested after it was enabled
+/// (here STO low mid-hold) is a latched `drive_fault`: zero torque on both
+/// drives, no re-enable when STO comes back, only `clear` re-arms it.
+#[test]
+fn sto_low_mid_hold_latches_drive_fault_and_only_clear_re_enables() {
+    let cfg = cia_cfg();
+    let (mut l, _) = ready(&cfg);
+    l.command(grasp()).unwrap();
+    l.run_until(4000, |_, _| false);
+    assert_eq!(l.core.state(), DaemonState::Holding, "{:?}", l.core.fault());
+    l.gripper.set_faults(SimFaults {
+        drive_no_enable: [true, false],
+        ..SimFaults::default()
+    });
+    let n = l.run_until(300, |l, _| l.core.state() == DaemonState::Fault);
+    assert!(n < 300, "never latched: {:?}", l.core.snapshot().drives[0]);
+    let f = l.core.fault().unwrap();
+    assert_eq!((f.code, f.finger), (FaultCode::DriveFault, Some(0)));
+    let latched = l.core.snapshot().drives[0].latched.expect("cause kept");
+    assert_eq!(
+        latched.cause,
+        FaultCause::LeftOperationEnabled,
+        "{latched:?}"
+    );
+    assert_ne!(latched.code, 0, "the statusword is kept as the code");
+    l.run_until(300, |_, _| false);
+    let rec = l.step();
+    assert_eq!(rec.u, [0.0, 0.0]);
+    assert_eq!(
+        l.gripper.applied(),
+        [0.0, 0.0],
+        "zero torque on both drives"
+    );
+    // STO released: still no torque, nothing re-enabled, until `clear`.
+    l.gripper.set_faults(SimFaults::default());
+    for _ in 0..300 {
+        let rec = l.step();
+        assert_eq!(rec.u, [0.0, 0.0]);
+        assert_eq!(l.gripper.applied(), [0.0, 0.0]);
+        for d in &l.gripper.cia402().unwrap().drives {
+            assert_ne!(d.power_state(), PowerState::OperationEnabled);
+        }
+    }
+    assert_eq!(l.core.state(), DaemonState::Fault);
+    l.command(Command::ClearFault).unwrap();
+    let n = l.run_until(300, |l, _| {
+        l.core
+            .snapshot()
+            .drives
+            .iter()
+            .all(|d| d.state == Some(DriveState::Enabled))
+    });
+    assert!(n < 300, "{:?}", l.core.snapshot().drives);
+    assert_eq!(l.core.state(), DaemonState::Idle);
+    assert!(l.core.fault().is_none());
+}
+
+/// proxgripd restarted with a latched e-stop (or after a kill -9) while the
+/// MIT actuators are still in motor mode: the fresh backends believe them
+/// out of it, and must still send exit motor mode.
+#[test]
+fn a_restart_with_a_latched_estop_takes_mit_actuators_out_of_motor_mode() {
+    let cfg = drives_cfg::mit_cfg();
+    let mut l = InLoop::new(&cfg);
+    l.run_until(100, |_, _| false);
+    l.command(grasp()).unwrap();
+    l.run_until(500, |_, _| false);
+    let in_mode = |l: &InLoop| {
+        l.gripper
+            .mit()
+            .unwrap()
+            .actuators
+            .iter()
+            .map(|a| a.motor_mode())
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(in_mode(&l), [true, true]);
+    // A new daemon: the e-stop restored from its state file.
+    l.core = proxgrip::daemon::Core::new(&cfg);
+    l.core.restore_estop(l.now_ns());
+    l.run_until(10, |_, _| false);
+    assert_eq!(in_mode(&l), [false, false], "exit motor mode was sent");
+    assert_eq!(l.gripper.applied(), [0.0, 0.0]);
+    assert_eq!(l.core.state(), DaemonState::Fault);
+}
+
+/// `retry_ms = 0` means "retry a failed start-up only on `clear`": a clear
+/// with no fault latched (a failed start-up is not latched) must retry it.
+#[test]
+fn with_retry_ms_0_clear_retries_a_failed_start_up() {
+    let mut cfg = cia_cfg();
+    cfg.drive.cia402.as_mut().unwrap().retry_ms = 0;
+    let mut l = InLoop::new(&cfg);
+    l.gripper.cia402_mut().unwrap().drives[0]
+        .pitfalls
+        .sdo_silent = true;
+    l.run_until(300, |_, _| false);
+    l.gripper.cia402_mut().unwrap().drives[0]
+        .pitfalls
+        .sdo_silent = false;
+    // No retry by time.
+    l.run_until(2000, |_, _| false);
+    let s = l.core.snapshot();
+    assert!(s.fault.is_none() && !s.ready, "{s:?}");
+    assert!(
+        matches!(s.drives[0].state, Some(DriveState::Fault(f)) if f.cause == FaultCause::Configuration),
+        "{:?}",
+        s.drives[0]
+    );
+    // The operator's clear retries it.
+    l.command(Command::ClearFault).unwrap();
+    let n = l.run_until(2000, |l, _| {
+        l.core.ready() && l.core.snapshot().drives[0].state == Some(DriveState::Enabled)
+    });
+    assert!(n < 2000, "{:?}", l.core.snapshot().drives[0]);
+    assert!(l.core.fault().is_none());
+    // With nothing failed and nothing latched, clear is refused as before.
+    assert!(matches!(
+        l.command(Command::ClearFault),
+        Err(CommandError::WrongState { .. })
+    ));
+}
+
+/// Two mirrored fingers, one transmission each: `direction = [-1, 1]`,
+/// `open_position_m = [0.11, -0.11]` (= `gripper.x_init`). The encoders read
+/// zero at the open position, the grasp holds, and both shafts turn (and
+/// push) the same way to close, as mirrored mechanics do.
+#[test]
+fn mirrored_fingers_with_per_finger_transmissions_grasp_with_the_same_shaft_torque_sign() {
+    for base in [drives_cfg::CIA402, drives_cfg::MIT] {
+        let toml = base.replace(
+            "direction = 1\nopen_position_m = 0.0\n",
+            "direction = [-1, 1]\nopen_position_m = [0.11, -0.11]\n",
+        );
+        assert_ne!(toml, base);
+        let cfg = Config::from_toml_str(&toml, "mirrored").expect("per-finger keys accepted");
+        let (mut l, _) = ready(&cfg);
+        let shaft = |l: &InLoop| -> [(f64, f64); 2] {
+            if let Some(c) = l.gripper.cia402() {
+                let d = &c.drives;
+                let rad = |j: usize| {
+                    f64::from(d[j].get(0x6064, 0) as i32) * std::f64::consts::TAU / 65536.0
+                };
+                [(rad(0), d[0].torque()), (rad(1), d[1].torque())]
+            } else {
+                let a = &l.gripper.mit().unwrap().actuators;
+                [
+                    (a[0].position(), a[0].torque()),
+                    (a[1].position(), a[1].torque()),
+                ]
+            }
+        };
+        for (j, (theta, _)) in shaft(&l).into_iter().enumerate() {
+            assert!(
+                theta.abs() < 1e-3,
+                "finger {j}: {theta} rad at the open position"
+            );
+        }
+        l.command(grasp()).unwrap();
+        l.run_until(4000, |_, _| false);
+        assert_eq!(l.core.state(), DaemonState::Holding, "{:?}", l.core.fault());
+        let s = shaft(&l);
+        assert!(
+            s[0].0 > 0.0 && s[1].0 > 0.0,
+            "both shafts turned positive to close: {s:?}"
+        );
+        assert!(
+            s[0].1 > 0.0 && s[1].1 > 0.0,
+            "both push positive to hold: {s:?}"
+        );
+        assert!(l.gripper.plant().contact_force() > 0.1);
+    }
 }

@@ -47,7 +47,9 @@ pub mod transmission;
 
 pub use config::{DriveConfig, DriveConfigError, DriveContext, DriveProtocol};
 pub use set::{AnyDrive, DriveEvent, DriveSet};
-pub use transmission::{DriveTransmission, TransmissionError, VelocityUnit};
+pub use transmission::{
+    DriveTransmission, PerFinger, TransmissionConfig, TransmissionError, VelocityUnit,
+};
 
 use crate::can::Frame;
 
@@ -56,7 +58,8 @@ use crate::can::Frame;
 pub enum DriveCommand {
     /// Power stage off (or held at "ready"); zero torque.
     Disabled,
-    /// Power stage on, fingertip force setpoint u_j [N] (positive closes).
+    /// Power stage on, fingertip force setpoint u_j [N] along +x (the
+    /// paper's axis: negative closes the right finger, positive the left).
     Force(f64),
     /// Stop now (e-stop): the drive's quick stop, then power stage off.
     QuickStop,
@@ -140,6 +143,11 @@ pub enum FaultCause {
     OverTemperature,
     /// A setpoint could not be encoded (outside the wire range); zero was sent.
     Unencodable,
+    /// Enabled under a force request, the drive left Operation Enabled
+    /// without being asked to (STO low, its own quick stop, an internal
+    /// disable); `code` is the statusword it reported. Not re-enabled
+    /// before the operator's `clear`.
+    LeftOperationEnabled,
 }
 
 impl FaultCause {
@@ -156,6 +164,7 @@ impl FaultCause {
             FaultCause::ErrorByte => "error_byte",
             FaultCause::OverTemperature => "over_temperature",
             FaultCause::Unencodable => "unencodable",
+            FaultCause::LeftOperationEnabled => "left_operation_enabled",
         }
     }
 }
@@ -192,6 +201,9 @@ impl DriveFault {
             FaultCause::ErrorByte => "actuator reports an error",
             FaultCause::OverTemperature => "actuator over temperature",
             FaultCause::Unencodable => "setpoint outside the wire range",
+            FaultCause::LeftOperationEnabled => {
+                "drive left Operation Enabled unrequested (STO low, its own quick stop or an internal disable)"
+            }
         }
     }
 }
