@@ -20,6 +20,9 @@ pub const ESTOP_SOCKET_TIMEOUT: Duration = Duration::from_secs(2);
 /// Pause of [`ApiClient::estop`] before it tries both sockets again.
 const ESTOP_RETRY: Duration = Duration::from_millis(20);
 
+/// The least time left for which [`ApiClient::estop`] starts another round.
+const ESTOP_MIN_ATTEMPT: Duration = Duration::from_millis(50);
+
 /// Why a request did not produce a result.
 #[derive(Debug, thiserror::Error)]
 pub enum ClientError {
@@ -168,7 +171,9 @@ impl ApiClient {
             if nobody {
                 return Err(on_main); // nothing listens: retrying will not help
             }
-            if left() <= ESTOP_RETRY {
+            // No new round that could not wait for a reply (an attempt with
+            // 1 ms left reports "no reply", not what the socket said).
+            if left() < ESTOP_RETRY + ESTOP_MIN_ATTEMPT {
                 return Err(ClientError::EStopNotConfirmed {
                     estop_socket: Box::new(on_estop),
                     main_socket: Box::new(on_main),
