@@ -779,3 +779,67 @@ fn a_pre_operational_heartbeat_right_after_nmt_start_is_no_fault() {
     };
     assert_eq!(f.cause, FaultCause::HeartbeatLost);
 }
+
+/// A drive that is still ramping down (statusword still "operation
+/// enabled") when the master asks for force again right after its own stop
+/// (a fault cleared at once) has not left Operation Enabled unasked: when
+/// it then reports "ready to switch on" that is the master's own shutdown,
+/// not a fault; the power machine enables it again.
+#[test]
+fn leaving_operation_enabled_after_the_masters_own_stop_is_no_fault() {
+    let mut rig = Rig::new(SimPitfalls::default());
+    rig.run_until(300, DriveRequest::force(1.0), enabled);
+    rig.run(5, DriveRequest::force(1.0));
+    let r = *rig.master.operational().unwrap();
+    let tpdo = |rig: &mut Rig, state: PowerState| {
+        let mut b = [0u8; 8];
+        r.tpdo1
+            .write(&mut b, 0x6041, i64::from(state.statusword(true)));
+        let at = rig.now + 500_000;
+        let f = Frame::new_standard(0x185, &b[..r.tpdo1.bytes()])
+            .unwrap()
+            .with_timestamp(at);
+        assert!(rig.master.on_frame(at, &f));
+    };
+    // The master's stop (shutdown) goes out; the drive still shows
+    // Operation Enabled while it ramps down (hand-made TPDOs stand in for
+    // the drive here).
+    let mut tx = TxFrames::new();
+    rig.now += MS;
+    rig.master.poll(rig.now, &DriveRequest::DISABLED, &mut tx);
+    tpdo(&mut rig, PowerState::OperationEnabled);
+    // Force again at once: the TPDO still says enabled.
+    rig.now += MS;
+    rig.master
+        .poll(rig.now, &DriveRequest::force(1.0), &mut TxFrames::new());
+    tpdo(&mut rig, PowerState::ReadyToSwitchOn);
+    rig.now += MS;
+    rig.master
+        .poll(rig.now, &DriveRequest::force(1.0), &mut TxFrames::new());
+    assert!(
+        !matches!(rig.state(), DriveState::Fault(_)),
+        "the master's own shutdown is no fault: {:?}",
+        rig.state()
+    );
+    rig.run_until(50, DriveRequest::force(1.0), enabled);
+    // Enabled again under force: leaving it now unasked is a fault.
+    rig.sim.pitfalls.sto_low = true;
+    rig.run(3, DriveRequest::force(1.0));
+    let DriveState::Fault(f) = rig.state() else {
+        panic!("{:?}", rig.state())
+    };
+    assert_eq!(f.cause, FaultCause::LeftOperationEnabled);
+    // Not re-enabled when STO comes back, until a fault reset.
+    rig.sim.pitfalls.sto_low = false;
+    rig.run(50, DriveRequest::force(1.0));
+    assert_ne!(rig.sim.power_state(), PowerState::OperationEnabled);
+    assert!(matches!(rig.state(), DriveState::Fault(_)));
+    rig.run(
+        1,
+        DriveRequest {
+            command: DriveCommand::Force(1.0),
+            fault_reset: true,
+        },
+    );
+    rig.run_until(50, DriveRequest::force(1.0), enabled);
+}

@@ -232,6 +232,10 @@ pub struct Cia402Drive {
     /// Seen in Operation Enabled under a force request that still holds:
     /// leaving Operation Enabled now is a fault, not "not ready".
     armed: bool,
+    /// May arm: no stop was asked for since the drive was last seen out of
+    /// Operation Enabled (after the master's own stop a drive still ramping
+    /// down reports "enabled" until its shutdown completes).
+    may_arm: bool,
     /// An operational heartbeat arrived since NMT Start.
     hb_operational: bool,
     /// A frame the SDO client wants sent (segment request, abort), sent next poll.
@@ -266,6 +270,7 @@ impl Cia402Drive {
             last_master_hb: 0,
             reset_done: false,
             armed: false,
+            may_arm: true,
             hb_operational: false,
             pending_tx: None,
             events: EventQueue::new(),
@@ -315,6 +320,7 @@ impl Cia402Drive {
         self.torque_pm = None;
         self.stuck = false;
         self.armed = false;
+        self.may_arm = true;
         self.hb_operational = false;
     }
 
@@ -506,8 +512,12 @@ impl DriveBackend for Cia402Drive {
         // is a fault at once: the power machine must not re-enable it by
         // itself with whatever force the controller built up meanwhile.
         // Before the first enable (start-up) it stays "not ready".
+        // After the master's own stop, it arms only once the drive was seen
+        // out of Operation Enabled (the stop took effect) and back in it.
         match (self.fault, req.command, pstate) {
-            (None, DriveCommand::Force(_), PowerState::OperationEnabled) => self.armed = true,
+            (None, DriveCommand::Force(_), PowerState::OperationEnabled) => {
+                self.armed |= self.may_arm
+            }
             (None, DriveCommand::Force(_), _) if self.armed => {
                 self.armed = false;
                 self.latch(DriveFault {
@@ -515,8 +525,11 @@ impl DriveBackend for Cia402Drive {
                     code: u32::from(self.statusword.unwrap_or(0)),
                 });
             }
-            (None, DriveCommand::Force(_), _) => {}
-            _ => self.armed = false,
+            (None, DriveCommand::Force(_), _) => self.may_arm = true,
+            _ => {
+                self.armed = false;
+                self.may_arm = false;
+            }
         }
         if self.error_code_pending && !self.sdo.busy() {
             if let Ok(f) = self.sdo.upload(now_ns, 0x603F, 0) {
