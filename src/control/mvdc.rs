@@ -301,6 +301,13 @@ fn max(a: f64, b: f64) -> f64 {
     }
 }
 
+/// `v` bounded to [−`b`, `b`] (`b` ≥ 0): f64::clamp without its bound
+/// check, for the step's finite values.
+#[inline]
+fn clamp(v: f64, b: f64) -> f64 {
+    min(max(v, -b), b)
+}
+
 /// tanh with one `exp`: tanh x = sign(x)·(1 − e^{−2|x|})/(1 + e^{−2|x|}).
 /// Exact to a few ulp; f_s only needs it on [−1, 1].
 #[inline]
@@ -329,7 +336,7 @@ impl Running {
             let dt_j = t_xi[j] - self.last_t_xi[j];
             if dt_j > 1e-7 {
                 let q = (ln_xi[j] - self.last_ln_xi[j]) / dt_j;
-                out.rate[j] = q.clamp(-p.max_log_rate, p.max_log_rate);
+                out.rate[j] = clamp(q, p.max_log_rate);
                 out.clamped |= out.rate[j] != q;
                 out.d_ln[j] = out.rate[j] * dt_j;
                 self.last_t_xi[j] = t_xi[j];
@@ -438,7 +445,7 @@ impl Running {
             let v_v1 = self.x_v2.vel + self.e1[j].vel;
             u_raw[j] = -d_i * (s.v[j] - v_v1) - k_i * (s.x[j] - x_v1[j]); // eq. 5
             u[j] = if u_raw[j].is_finite() {
-                u_raw[j].clamp(-p.force_limit, p.force_limit)
+                clamp(u_raw[j], p.force_limit)
             } else {
                 0.0
             };
@@ -725,12 +732,21 @@ mod tests {
     }
 
     #[test]
-    fn min_max_match_std_where_the_step_uses_them() {
+    fn min_max_clamp_match_std_where_the_step_uses_them() {
         let vals = [-1e300, -2.5, -1e-300, 0.0, 1e-300, 1.0, 3.5, 1e300];
         for a in vals.into_iter().chain([f64::NEG_INFINITY]) {
             for b in vals.into_iter().chain([f64::NAN]) {
                 assert_eq!(super::max(a, b).to_bits(), a.max(b).to_bits(), "{a} {b}");
                 assert_eq!(super::min(a, b).to_bits(), a.min(b).to_bits(), "{a} {b}");
+            }
+        }
+        for v in vals {
+            for b in [0.0, 1e-300, 2.5, 1e300] {
+                assert_eq!(
+                    super::clamp(v, b).to_bits(),
+                    v.clamp(-b, b).to_bits(),
+                    "{v} {b}"
+                );
             }
         }
     }
