@@ -268,8 +268,8 @@ pub struct Mvdc {
 }
 
 /// Whether every value of `s` is finite. v − v is +0 for a finite v and NaN
-/// for ±∞ or NaN, so one sum of those differences decides it without a
-/// branch per value (this runs every step).
+/// for ±∞ or NaN, so one sum of those differences decides it, without a
+/// branch per value (this runs every step; the differences cannot overflow).
 #[inline]
 #[allow(clippy::eq_op)] // v − v is the test itself
 fn finite_sample(s: &Sample) -> bool {
@@ -372,8 +372,8 @@ impl Running {
         let f_p = [p.d_p[0] * rate[0], p.d_p[1] * rate[1]];
         if dt > 0.0 {
             for j in 0..2 {
-                self.e1[j] = p.vd1.step_im(self.e1[j], f_p[j], dt, self.inv_m.vd1);
                 // eq. 4
+                self.e1[j] = p.vd1.step_im(self.e1[j], f_p[j], dt, self.inv_m.vd1);
             }
         }
         f_p

@@ -154,7 +154,7 @@ impl Default for SampleGate {
 /// Whether the encoder values are physically possible.
 #[inline]
 pub fn encoder_plausible(p: &PlausibilityParams, s: &Sample) -> bool {
-    // `&`, not `&&`: six comparisons and no branch (this runs every step).
+    // `&`, not `&&`: no short circuit, so the six comparisons need no branch each.
     let ok = |j: usize| {
         (s.x[j] >= p.x_range[j][0]) & (s.x[j] <= p.x_range[j][1]) & (s.v[j].abs() <= p.v_max)
     };
