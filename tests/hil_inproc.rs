@@ -187,9 +187,8 @@ fn hil_inproc_grasp_candump_latency_clean_run() {
         "fault {:?} during the clean run; lost {lost}, rejected {bad}",
         end.fault
     );
-    assert_eq!((lost, bad), (0, 0), "frames lost/rejected in a clean run");
-
-    // The log decodes back into what the daemon reported.
+    // The log decodes back into what the daemon reported (decoded first, so
+    // a daemon-side rejection is reported with what the bus carried).
     let text = std::fs::read_to_string(&log).unwrap();
     let mut out = Vec::new();
     let sum = decode_log(text.as_bytes(), &mut out, &cfg.can).unwrap();
@@ -198,6 +197,12 @@ fn hil_inproc_grasp_candump_latency_clean_run() {
     note(
         env.test,
         &format!("candump log: {} lines; {:?}", sum.lines, d),
+    );
+    assert_eq!(
+        (lost, bad),
+        (0, 0),
+        "frames lost/rejected in a clean run; the daemon's counters: {:?}; the bus (candump) decoded: {d:?}",
+        api.d().control().snapshot().map(|s| (s.core.counters.decode, s.core.counters.stale_samples, s.core.counters.clock_resyncs))
     );
     assert!(sum.lines > 1000 && sum.parse_errors == 0);
     assert_eq!(
