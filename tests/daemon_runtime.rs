@@ -220,13 +220,7 @@ fn a_clear_in_the_same_tick_cannot_undo_an_estop() {
     r.ends.command(Command::ClearFault);
     let seq = r.task.estop_line().post();
     r.step();
-    assert!(r.task.estop_line().taken(seq));
-    assert!(r.task.core().causes().contains(FaultCode::EStop));
-    let cmds = r.commands();
-    assert!(
-        !cmds.is_empty() && cmds.iter().all(MotorCommand::is_disabled_zero),
-        "{cmds:?}"
-    );
+    assert_estop_taken(&mut r, seq);
 }
 
 /// Issue 9: the e-stop gets through a full command queue (the API keeps
@@ -263,9 +257,15 @@ fn an_estop_gets_through_a_full_command_queue() {
         "{replies:?}"
     );
     // ...and the e-stop is taken in the same tick, after it.
+    assert_estop_taken(&mut r, seq);
+    assert_eq!(r.task.core().counters().faults[FaultCode::EStop.index()], 1);
+}
+
+/// E-stop `seq` was taken in the last step: latched, and every command
+/// frame of that step is the Disabled zero-torque command.
+fn assert_estop_taken(r: &mut Rig, seq: u64) {
     assert!(r.task.estop_line().taken(seq));
     assert!(r.task.core().causes().contains(FaultCode::EStop));
-    assert_eq!(r.task.core().counters().faults[FaultCode::EStop.index()], 1);
     let cmds = r.commands();
     assert!(
         !cmds.is_empty() && cmds.iter().all(MotorCommand::is_disabled_zero),

@@ -1101,12 +1101,10 @@ impl Shared {
             // thread was busy (another e-stop, a stall) is served, not dropped.
             let now = Instant::now();
             pending.retain_mut(|c| {
-                if c.deadline > now || !self.estop_read(c) {
-                    return c.deadline > now;
+                c.deadline > now || {
+                    self.estop_give_up(c);
+                    false
                 }
-                // Counted before the close, so a peer that sees EOF sees the count.
-                bump(&self.counters.estop_socket_dropped);
-                false
             });
         }
         debug!("API e-stop thread ends");
@@ -1122,10 +1120,7 @@ impl Shared {
         if pending.len() >= ESTOP_MAX_PENDING {
             // The oldest has had the longest to send its line; what it sent
             // meanwhile is served first (a last read, as at its deadline).
-            let mut oldest = pending.remove(0);
-            if self.estop_read(&mut oldest) {
-                bump(&self.counters.estop_socket_dropped);
-            }
+            self.estop_give_up(&mut pending.remove(0));
         }
         let mut c = EstopConn {
             id,
@@ -1137,6 +1132,16 @@ impl Shared {
         // A client that wrote right after connecting is served now.
         if self.estop_read(&mut c) {
             pending.push(c);
+        }
+    }
+
+    /// Before `c` is closed (its deadline passed, or it is pushed out): a
+    /// last read serves a line that arrived meanwhile; one still incomplete
+    /// is counted as dropped — before the close, so a peer that sees EOF
+    /// sees the count.
+    fn estop_give_up(&self, c: &mut EstopConn) {
+        if self.estop_read(c) {
+            bump(&self.counters.estop_socket_dropped);
         }
     }
 
