@@ -260,12 +260,15 @@ fn fuzz_hash(p: Params, seeds: u64, steps: u32) -> u64 {
     h.0
 }
 
-/// Golden values: today's controller (main at 35a87da).
-const GRASPS: u64 = 0x60b7_c944_2567_5cca;
-const GRASPS_NOISY: u64 = 0xae1d_e273_df4f_c3e9;
-const TABLE: u64 = 0x1fd9_ba1a_99c3_6653;
-const FUZZ: u64 = 0x032a_1445_6e91_2c76;
-const FUZZ_GATE_OFF_TIGHT: u64 = 0x8b22_c606_76d0_2469;
+/// Golden values: the controller with the virtual objects' RK4 step in
+/// closed form (`control::vdyn`; before it, main at 35a87da: the stage
+/// chain, equal to rounding — the Case 2 sweep's 1904 summaries agree to
+/// their printed six digits).
+const GRASPS: u64 = 0x1e6b_1c81_0eb0_5fd9;
+const GRASPS_NOISY: u64 = 0x776d_38ac_aafe_2888;
+const TABLE: u64 = 0x637a_2b35_dd67_734d;
+const FUZZ: u64 = 0xc800_d9c3_f0cb_e4df;
+const FUZZ_GATE_OFF_TIGHT: u64 = 0xba0c_9547_9339_336c;
 
 macro_rules! golden {
     ($name:ident, $value:expr, $want:expr) => {

@@ -33,7 +33,7 @@
 //! moves again. No filter is applied.
 
 use super::plausibility::{ln_or_neg_inf, PlausibilityParams, SampleGate, HELD_ENCODER};
-use super::vdyn::{Interval, VParams, VState};
+use super::vdyn::{PerMass, VParams, VState};
 use crate::config::Config;
 
 /// One sampled reading of both fingers.
@@ -252,17 +252,17 @@ struct Running {
     plaus: SampleGate,
     /// ln of `xi_floor` (computed once per grasp).
     ln_xi_floor: f64,
-    /// 1/M of the virtual objects (computed once per grasp).
-    inv_m: InvMass,
+    /// The virtual objects' parameters per unit mass (divided once per grasp).
+    per_mass: PerMasses,
 }
 
-/// 1/M of virtual dynamics 2, 1 and A: the same divisions
+/// 1/M, D/M, K/M of virtual dynamics 2, 1 and A: the divisions
 /// [`VParams::step`] would make every step, made once per grasp.
 #[derive(Debug, Clone, Copy, PartialEq)]
-struct InvMass {
-    vd2: f64,
-    vd1: f64,
-    vda: f64,
+struct PerMasses {
+    vd2: PerMass,
+    vd1: PerMass,
+    vda: PerMass,
 }
 
 /// The controller. Create once; [`Mvdc::start`] begins a grasp, [`Mvdc::step`]
@@ -367,12 +367,13 @@ impl Running {
     /// Layer 3, simultaneous contact: virtual dynamics 2 (eq. 2) around
     /// x_d (eq. 3, ẋ_d = ẍ_d = 0) under f_s ([`simultaneous_contact_force`]).
     #[inline]
-    fn virtual_dynamics_2(&mut self, p: &Params, f_s: f64, x_d: f64, iv: Interval) {
+    fn virtual_dynamics_2(&mut self, f_s: f64, x_d: f64, dt: f64) {
         let rel = VState {
             pos: self.x_v2.pos - x_d,
             vel: self.x_v2.vel,
         };
-        let rel = p.vd2.step_over(rel, f_s, iv, self.inv_m.vd2); // eq. 2
+        let vd2 = &self.per_mass.vd2;
+        let rel = vd2.advance(rel, f_s, vd2.over(dt)); // eq. 2
         self.x_v2 = VState {
             pos: x_d + rel.pos,
             vel: rel.vel,
@@ -382,10 +383,11 @@ impl Running {
     /// Layer 2, impact reduction: virtual dynamics 1 (eq. 4) of each finger
     /// relative to x_v,2 under f_pj = D_pj ξ̇_j/ξ_j.
     #[inline]
-    fn virtual_dynamics_1(&mut self, p: &Params, f_p: [f64; 2], iv: Interval) {
+    fn virtual_dynamics_1(&mut self, f_p: [f64; 2], dt: f64) {
+        let vd1 = self.per_mass.vd1;
+        let st = vd1.over(dt); // one map for both fingers' objects
         for j in 0..2 {
-            self.e1[j] = p.vd1.step_over(self.e1[j], f_p[j], iv, self.inv_m.vd1);
-            // eq. 4
+            self.e1[j] = vd1.advance(self.e1[j], f_p[j], st); // eq. 4
         }
     }
 
@@ -417,14 +419,15 @@ impl Running {
     /// K_i is its position bounded to [floor, K_i,init] ([`Running::k_i`]).
     /// Returns f_pd.
     #[inline]
-    fn virtual_dynamics_a(&mut self, p: &Params, gate: bool, d_ln: [f64; 2], iv: Interval) -> f64 {
+    fn virtual_dynamics_a(&mut self, gate: bool, d_ln: [f64; 2], dt: f64) -> f64 {
         let f_pd = if gate {
-            -self.gains.d_pd * (d_ln[0] + d_ln[1]) / iv.dt // eq. 6
+            -self.gains.d_pd * (d_ln[0] + d_ln[1]) / dt // eq. 6
         } else {
             0.0
         };
-        self.k = p.vda.step_over(self.k, f_pd, iv, self.inv_m.vda); // eq. 10
-        self.impulse_pd += f_pd * iv.dt;
+        let vda = &self.per_mass.vda;
+        self.k = vda.advance(self.k, f_pd, vda.over(dt)); // eq. 10
+        self.impulse_pd += f_pd * dt;
         f_pd
     }
 
@@ -554,10 +557,10 @@ impl Mvdc {
             impulse_pd: 0.0,
             plaus,
             ln_xi_floor: self.p.xi_floor.ln(),
-            inv_m: InvMass {
-                vd2: 1.0 / self.p.vd2.m,
-                vd1: 1.0 / self.p.vd1.m,
-                vda: 1.0 / self.p.vda.m,
+            per_mass: PerMasses {
+                vd2: self.p.vd2.per_mass(),
+                vd1: self.p.vd1.per_mass(),
+                vda: self.p.vda.per_mass(),
             },
         });
         Ok(width)
@@ -659,13 +662,11 @@ impl Mvdc {
         let (gate, l_sum) = r.contact_gate(p, s);
         // 1. ξ̇/ξ and 2. the virtual dynamics of the three layers, only when
         // the interval advances (else a change of ln ξ waits, consumed later).
-        // One branch for all of it: the interval's step sizes are shared.
         let (rates, f_pd) = if dt > 0.0 {
-            let iv = Interval::new(dt);
             let rates = r.log_rates(p, ln_xi, s.t_xi);
-            r.virtual_dynamics_2(p, f_s, x_d, iv);
-            r.virtual_dynamics_1(p, impact_forces(p, rates.rate), iv);
-            let f_pd = r.virtual_dynamics_a(p, gate, rates.d_ln, iv);
+            r.virtual_dynamics_2(f_s, x_d, dt);
+            r.virtual_dynamics_1(impact_forces(p, rates.rate), dt);
+            let f_pd = r.virtual_dynamics_a(gate, rates.d_ln, dt);
             r.last_t = s.t;
             (rates, f_pd)
         } else {
