@@ -74,6 +74,7 @@ impl Api for InProc {
             rx_frames: Some(s.counters.rx_frames),
             bad_frames: Some(s.counters.bad_frames),
             lost_frames: Some(s.counters.lost_frames),
+            counters: format!("{:?}", s.counters),
         })
     }
 

@@ -393,7 +393,18 @@ pub fn run_case(
             std::thread::sleep(Duration::from_secs_f64(case.observe_ms * 1e-3));
             let (t, s, fc, _) = bus.status().expect("heartbeat");
             assert!(t > t_inj, "{name}: no heartbeat since injection");
-            assert_eq!(fc, 0, "{name}: unexpected fault code {fc} (state {s:?})");
+            if fc != 0 {
+                // Which input broke: the daemon's counters and the simulator's truth.
+                let st = if with_api {
+                    format!("{:?}", api.status())
+                } else {
+                    "no API".into()
+                };
+                panic!(
+                    "{name}: unexpected fault code {fc} (state {s:?}); status {st}; sim {:?}",
+                    sim.report()
+                );
+            }
             let r = sim.report();
             note(
                 env.test,

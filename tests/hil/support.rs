@@ -538,6 +538,9 @@ pub struct Status {
     pub bad_frames: Option<u64>,
     /// Frames lost by counter gaps.
     pub lost_frames: Option<u64>,
+    /// Every counter the daemon reports (decode outcomes by kind, faults,
+    /// stale samples…), for a failing test's message.
+    pub counters: String,
 }
 
 /// A command to the daemon.
@@ -664,6 +667,7 @@ impl Api for CtlCli {
             rx_frames: count("rx_frames"),
             bad_frames: count("bad_frames"),
             lost_frames: count("lost_frames"),
+            counters: r["counters"].to_string(),
         })
     }
 
