@@ -267,8 +267,8 @@ fn fuzz_hash(p: Params, seeds: u64, steps: u32) -> u64 {
 const GRASPS: u64 = 0x1e6b_1c81_0eb0_5fd9;
 const GRASPS_NOISY: u64 = 0x776d_38ac_aafe_2888;
 const TABLE: u64 = 0x637a_2b35_dd67_734d;
-const FUZZ: u64 = 0xc800_d9c3_f0cb_e4df;
-const FUZZ_GATE_OFF_TIGHT: u64 = 0xba0c_9547_9339_336c;
+const FUZZ: u64 = 0xb1c8_8ad2_a483_e296;
+const FUZZ_GATE_OFF_TIGHT: u64 = 0x4820_3579_ff71_c753;
 
 macro_rules! golden {
     ($name:ident, $value:expr, $want:expr) => {

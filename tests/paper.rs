@@ -147,9 +147,13 @@ fn d_pd_response_is_monotonic_up_to_d_pd_max() {
     for (base, k, step) in [
         (Config::default(), 50.0, 100.0),
         (Config::default(), 100.0, 100.0),
+        (Config::default(), 300.0, 100.0),
         (Config::default(), 1000.0, 100.0),
+        (soft.clone(), 20.0, 250.0),
         (soft.clone(), 40.0, 250.0),
-        (soft, 300.0, 250.0),
+        (soft.clone(), 100.0, 250.0),
+        (soft.clone(), 300.0, 250.0),
+        (soft, 1000.0, 250.0),
     ] {
         let mut prev: Option<Summary> = None;
         let mut lowest_peak = f64::INFINITY;
@@ -220,7 +224,7 @@ fn k_i_change_equals_impulse_of_f_pd() {
 
 #[test]
 fn plant_integration_has_converged_at_the_default_substeps() {
-    // The default (4 RK4 substeps per 1 ms period) agrees with a 50-substep
+    // The default (2 RK4 substeps per 1 ms period) agrees with a 50-substep
     // reference, so the figures above do not depend on the integrator.
     for k in [50.0, 1000.0] {
         let mut c = Config::default();

@@ -431,26 +431,41 @@ fn a_rebooted_sensor_clock_resyncs_on_evidence_only() {
 
 #[test]
 fn an_o_tof_lost_on_the_approach_does_not_give_up_a_held_object() {
-    // The O-ToF of finger 1 reads "out of range" from 0.5 s on: the gate of
-    // eq. 6 can never open (no adaptation: K_i stays K_i,init, the grasp holds
-    // at F_d), but the encoders reach the measured width W, which is contact:
-    // the approach timeout (3 s here) must not open the fingers on the object.
+    // The O-ToF of finger 1 reads "out of range" from 0.5 s on, before
+    // contact. The encoders still give l_1 + l_2 = (x_1 - x_2) - W for the
+    // rigid object measured at start (eq. 12), so the gate of eq. 6 opens at
+    // contact and the grasp adapts as in the clean run; the daemon sees
+    // contact, and the approach timeout (3 s here) must not open the fingers.
     let mut cfg = Config::default();
     cfg.safety.approach_timeout_ms = 3000.0;
-    let mut l = ready(&cfg);
-    l.command(grasp()).unwrap();
-    l.run_until(500, |_, _| false);
-    l.gripper.set_faults(SimFaults {
-        tof_dead: [true, false],
-        ..SimFaults::default()
-    });
-    l.run_until(6000, |_, _| false);
-    assert_eq!(l.core.fault(), None);
-    assert_eq!(l.core.state(), DaemonState::Holding);
-    assert_eq!(l.core.counters().approach_timeouts, 0);
-    let f = l.gripper.plant().contact_force();
-    assert!(
-        (f - 2.727).abs() < 0.05,
-        "held at the impedance force: {f} N"
-    );
+    let run = |tof_dead: [bool; 2]| {
+        let mut l = ready(&cfg);
+        l.command(grasp()).unwrap();
+        l.run_until(500, |_, _| false);
+        l.gripper.set_faults(SimFaults {
+            tof_dead,
+            ..SimFaults::default()
+        });
+        l.run_until(6000, |_, _| false);
+        assert_eq!(l.core.fault(), None, "{tof_dead:?}");
+        assert_eq!(l.core.state(), DaemonState::Holding, "{tof_dead:?}");
+        assert_eq!(l.core.counters().approach_timeouts, 0, "{tof_dead:?}");
+        (
+            l.gripper.plant().contact_force(),
+            l.core.snapshot().record.c.k_i,
+        )
+    };
+    let (f_clean, k_clean) = run([false, false]);
+    for dead in [[true, false], [false, true], [true, true]] {
+        let (f, k) = run(dead);
+        println!("O-ToF dead {dead:?}: K_i {k:.3} (clean {k_clean:.3}), force {f:.4} N (clean {f_clean:.4})");
+        assert!(
+            (k - k_clean).abs() < 0.02 * k_clean,
+            "{dead:?}: K_i {k} vs {k_clean}"
+        );
+        assert!(
+            (f - f_clean).abs() < 0.02 * f_clean,
+            "{dead:?}: force {f} vs {f_clean}"
+        );
+    }
 }

@@ -13,7 +13,9 @@
 //!   of finger j outwards, away from the object, which brakes the approach.
 //! - f_pd ≤ 0 while the fingertips sink in (ξ rising), so K_i decreases.
 //!
-//! # Layers of one step (sample k, interval [t_{k−1}, t_k])
+//! # Stages of one step (sample k, interval [t_{k−1}, t_k])
+//! (The paper's layers are named in the helpers: layer 1 impedance, layer 2
+//! impact reduction, layer 3 simultaneous contact, layer A deformation.)
 //! 0. [`SampleGate`]: an implausible ξ_j or l_j is held (docs/robustness.md).
 //! 1. ξ̇_j/ξ_j = (ln ξ_j,k − ln ξ_j,k−1)/(t_j,k − t_j,k−1) from each sensor's
 //!    own sample times (two sensor boards, two clocks).
@@ -394,16 +396,21 @@ impl Running {
     /// The contact condition of eq. 6, latched: opens at l₁ + l₂ ≤ ε (plus
     /// the O-ToF tolerance), closes only when both O-ToF validly read beyond
     /// ε + hysteresis. An invalid reading (dropout) changes nothing once open.
+    /// While an O-ToF reads invalid the encoders stand in for opening:
+    /// l₁ + l₂ = (x₁ − x₂) − W for the rigid object of width W measured at
+    /// start (eq. 12), so an O-ToF lost on the approach still lets the
+    /// adaptation start at contact. The returned l₁ + l₂ is the measured one
+    /// (∞ while invalid).
     #[inline]
     fn contact_gate(&mut self, p: &Params, s: &Sample) -> (bool, f64) {
         let valid = s.l_valid[0] && s.l_valid[1];
-        let l_sum = if valid {
-            s.l[0] + s.l[1]
+        let (l_sum, l_gate) = if valid {
+            (s.l[0] + s.l[1], s.l[0] + s.l[1])
         } else {
-            f64::INFINITY // no object seen
+            (f64::INFINITY, (s.x[0] - s.x[1]) - self.width) // eq. 12
         };
         let eps = p.epsilon + p.epsilon_tolerance;
-        if l_sum <= eps {
+        if l_gate <= eps {
             self.gate_open = true;
         } else if valid && l_sum > eps + p.gate_hysteresis {
             self.gate_open = false;

@@ -112,7 +112,7 @@ fn schema_value(t: Topic) -> Value {
                 "d_i": num("D_i [N·s/m] (eq. 11)"), "f_s": num("f_s, simultaneous-contact force [N] (eq. 2)"),
                 "f_p": pair("f_pj, impact-reduction forces [N] (eq. 4)"), "f_pd": num("f_pd, deformation force [N] (eq. 6)"),
                 "x_d": num("x_d [m] (eq. 3)"), "x_v1": pair("x_v,j,1 [m]"), "x_v2": num("x_v,2 [m]"),
-                "l_sum": num("l_1 + l_2 [m]"), "gate": {"type": "boolean", "description": "l_1 + l_2 <= epsilon"},
+                "l_sum": num("l_1 + l_2 [m]"), "gate": {"type": "boolean", "description": "contact gate of eq. 6, latched (docs/reproduction.md)"},
                 "clamped": {"type": "boolean", "description": "a clamp acted this step"}}),
         ),
         Topic::State => object(
