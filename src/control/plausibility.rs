@@ -17,8 +17,7 @@
 //! - [`StuckMonitor`] (per tick, in the daemon's supervisor): a frozen or
 //!   drifting sensor is found from the cross-checks (ξ_j against l_j; l₁ + l₂
 //!   against the encoder gap x₁ − x₂, which for a rigid object between the
-//!   fingers differ by the constant width W; in contact, where the O-ToF
-//!   reads its minimum, Σ ln ξ_j/|c| against the same gap), and a value held for longer than
+//!   fingers differ by the constant width W), and a value held for longer than
 //!   [`PlausibilityParams::max_hold`] during a grasp is a dropout too long to
 //!   ride through. Either is the `sensor_implausible` fault.
 //!
@@ -358,13 +357,6 @@ pub struct StuckMonitor {
     xi_l_over: [Option<f64>; 2],
     /// Recent change of each finger's O-ToF reading (0 for a frozen one) [m].
     activity: [f64; 2],
-    /// ln ξ_j at which ξ_j saturates (eq. 14 at the saturation sinkage), or
-    /// +∞ where the ξ-sum check does not apply (eq. 7).
-    ln_xi_sat: f64,
-    /// ξ-sum residual Σ ln ξ_j/|c| + (x₁ − x₂): (anchor, filtered) [m].
-    xi_sum: Option<(f64, f64)>,
-    /// Recent change of each finger's ln ξ (0 for a frozen one).
-    xi_activity: [f64; 2],
     verdict: Option<usize>,
 }
 
@@ -372,18 +364,13 @@ impl StuckMonitor {
     /// A monitor for a validated configuration.
     pub fn new(c: &Config) -> Self {
         let n = &c.sensor;
-        let ln_xi_sat = match n.rli_model {
-            RliModel::Exponential => n.rli_a.ln() + n.rli_c.abs() * n.rli_saturation_sinkage,
-            RliModel::Power => f64::INFINITY,
-        };
         Self::with(
             PlausibilityParams::from_config(c),
             (n.rli_model, n.rli_c.abs(), n.power_n, n.power_l0),
-            ln_xi_sat,
         )
     }
 
-    fn with(p: PlausibilityParams, model: (RliModel, f64, f64, f64), ln_xi_sat: f64) -> Self {
+    fn with(p: PlausibilityParams, model: (RliModel, f64, f64, f64)) -> Self {
         Self {
             p,
             model,
@@ -398,9 +385,6 @@ impl StuckMonitor {
             anchor: [None; 2],
             xi_l_over: [None; 2],
             activity: [0.0; 2],
-            ln_xi_sat,
-            xi_sum: None,
-            xi_activity: [0.0; 2],
             verdict: None,
         }
     }
@@ -427,7 +411,7 @@ impl StuckMonitor {
     pub fn update(&mut self, s: &Sample, skew: f64, phase: Phase) {
         if phase == Phase::Off || !self.p.enabled {
             if self.last_t.is_some() || self.verdict.is_some() {
-                *self = Self::with(self.p, self.model, self.ln_xi_sat);
+                *self = Self::with(self.p, self.model);
             }
             return;
         }
@@ -463,11 +447,6 @@ impl StuckMonitor {
                 let d = (s.l[j] - prev.l[j]).abs();
                 if d.is_finite() {
                     self.activity[j] = ema(self.activity[j], d, dt, p.filter_time);
-                }
-                // The ξ-sum check is about ξ: a frozen O-RLI has none.
-                if s.xi[j] > 0.0 && prev.xi[j] > 0.0 {
-                    let d = (s.xi[j].ln() - prev.xi[j].ln()).abs();
-                    self.xi_activity[j] = ema(self.xi_activity[j], d, dt, p.filter_time);
                 }
             }
         }
@@ -543,30 +522,6 @@ impl StuckMonitor {
             } else if s.t - a.t > XI_L_WINDOW {
                 self.anchor[j] = None;
             }
-        }
-
-        // ξ-sum against the encoder gap in contact, where the O-ToF reads its
-        // minimum and says nothing: eq. 14 with l_j signed (l_j < 0 is the
-        // sinkage) gives Σ ln ξ_j = 2 ln a − |c|·(l₁ + l₂), and l₁ + l₂ =
-        // (x₁ − x₂) − W for the object of width W, rigid motion and
-        // deformation alike. So Σ ln ξ_j/|c| + (x₁ − x₂) stays constant; a ξ
-        // frozen while its fingertip sinks on moves it by that sinkage.
-        // Not while a ξ is held, non-positive or within 2 mm of saturating
-        // (eq. 14 ends there), and not for eq. 7 (no single slope).
-        let margin = self.model.1 * 2e-3;
-        let xi_ok = |j: usize| {
-            v.held & (HELD_XI << j) == 0 && s.xi[j] > 0.0 && s.xi[j].ln() < self.ln_xi_sat - margin
-        };
-        if phase == Phase::Contact && self.ln_xi_sat.is_finite() && xi_ok(0) && xi_ok(1) {
-            let r = (s.xi[0].ln() + s.xi[1].ln()) / self.model.1 + gap;
-            let (anchor, f) = self.xi_sum.unwrap_or((r, r));
-            let f = ema(f, r, dt, p.filter_time);
-            self.xi_sum = Some((anchor, f));
-            if over.is_none() && (f - anchor).abs() > tol {
-                over = Some(usize::from(self.xi_activity[1] < self.xi_activity[0]));
-            }
-        } else {
-            self.xi_sum = None;
         }
 
         match (over, self.over) {
