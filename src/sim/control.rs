@@ -92,6 +92,10 @@ pub struct BusCountersReport {
     pub flood: u64,
     /// Floods stopped by their time bound.
     pub flood_timeouts: u64,
+    /// Sensor frames waiting in the delay queue now (after a delay is
+    /// removed, the backlog still drains in order, then in one burst).
+    #[serde(default)]
+    pub queued: u64,
 }
 
 impl From<BusCounters> for BusCountersReport {
@@ -112,6 +116,7 @@ impl From<BusCounters> for BusCountersReport {
             garbage,
             flood,
             flood_timeouts,
+            queued: c.queued as u64,
         }
     }
 }

@@ -340,8 +340,19 @@ impl Sim {
     }
 
     /// All faults off.
+    /// Clears every fault and waits (≤ 2 s) until the delay queue has
+    /// drained: a removed sensor delay leaves a backlog that still arrives
+    /// in order and then in one burst (up to ~900 frames after a 450 ms
+    /// delay). A case that starts before it is gone grasps on samples from
+    /// before the delay and sees the burst overflow the sockets (seen under
+    /// TCG: the case after the delay step ended in e2e_errors or
+    /// sensor_implausible).
     pub fn clear(&mut self) {
         self.ctl.clear().expect("sim clear");
+        let drained = wait_for(Duration::from_secs(2), || {
+            (self.report().bus.queued == 0).then_some(())
+        });
+        assert!(drained.is_some(), "sim delay queue did not drain in 2 s");
     }
 
     /// SIGTERM; returns the final report it prints (exit status 0 asserted).
