@@ -309,6 +309,10 @@ const WIDTH_TIME: f64 = 0.5;
 const XI_L_WINDOW: f64 = 0.5;
 /// ξ_j and l_j disagree when one moved less than this fraction of the other.
 const XI_L_AGREE: f64 = 0.25;
+/// In contact, ξ_j is frozen when it moved less than this fraction of the
+/// other finger's ξ while the gap closed: a ratio, so neither eq. 14's slope
+/// nor the object's reflectance enter (only that both fingertips sink in).
+const XI_PAIR_RATIO: f64 = 0.1;
 
 /// Which cross-checks apply: the grasp phase the supervisor is in.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -357,6 +361,13 @@ pub struct StuckMonitor {
     xi_l_over: [Option<f64>; 2],
     /// Recent change of each finger's O-ToF reading (0 for a frozen one) [m].
     activity: [f64; 2],
+    /// Filtered ln ξ_j for the ξ-pair check (contact).
+    pair_filt: Option<[f64; 2]>,
+    /// Where the ξ-pair window started: sample time, filtered ln ξ, gap
+    /// x₁ − x₂, the O-ToF readings.
+    pair_anchor: Option<(f64, [f64; 2], f64, [f64; 2])>,
+    /// Since when the ξ-pair check has found finger j frozen.
+    pair_over: Option<(f64, usize)>,
     verdict: Option<usize>,
 }
 
@@ -385,6 +396,9 @@ impl StuckMonitor {
             anchor: [None; 2],
             xi_l_over: [None; 2],
             activity: [0.0; 2],
+            pair_filt: None,
+            pair_anchor: None,
+            pair_over: None,
             verdict: None,
         }
     }
@@ -406,9 +420,11 @@ impl StuckMonitor {
 
     /// Takes the sample of this tick. `skew` is how far apart in time the
     /// sensor and encoder values of `s` were received [s] (their mismatch
-    /// while moving is not a sensor's fault); `phase` selects the checks
-    /// ([`Phase::Off`]: the monitor rests and forgets).
-    pub fn update(&mut self, s: &Sample, skew: f64, phase: Phase) {
+    /// while moving is not a sensor's fault); `rli_saturated` is each
+    /// sensor's own flag that ξ_j is at its top (it then stops following
+    /// the sinkage); `phase` selects the checks ([`Phase::Off`]: the monitor
+    /// rests and forgets).
+    pub fn update(&mut self, s: &Sample, skew: f64, rli_saturated: [bool; 2], phase: Phase) {
         if phase == Phase::Off || !self.p.enabled {
             if self.last_t.is_some() || self.verdict.is_some() {
                 *self = Self::with(self.p, self.model);
@@ -524,6 +540,8 @@ impl StuckMonitor {
             }
         }
 
+        self.xi_pair(&s, v.held, rli_saturated, phase, dt);
+
         match (over, self.over) {
             (None, _) => self.over = None,
             (Some(j), None) => self.over = Some((s.t, j)),
@@ -532,6 +550,74 @@ impl StuckMonitor {
                     self.verdict.get_or_insert(j);
                 }
             }
+        }
+    }
+}
+
+impl StuckMonitor {
+    /// The ξ-pair check (contact and holding, both O-ToF at their minimum):
+    /// there the checks above have nothing to compare, but both
+    /// fingertips sink into the object as the gap x₁ − x₂ closes, and each
+    /// ξ_j rises with its sinkage (eq. 14, the premise of eq. 6). Over a
+    /// window in which the gap closed by `stuck_distance`, a ξ_j that moved
+    /// less than [`XI_PAIR_RATIO`] of the other — which itself moved at least
+    /// a quarter of the closure by eq. 14 — for `stuck_time` is frozen.
+    /// A ratio of the two sensors, so a slope or reflectance unlike the
+    /// configured model's changes nothing; not while a ξ is held,
+    /// non-positive or saturated (its own flag).
+    fn xi_pair(&mut self, s: &Sample, held: u8, sat: [bool; 2], phase: Phase, dt: f64) {
+        let p = self.p;
+        let ok = |j: usize| held & (HELD_XI << j) == 0 && s.xi[j] > 0.0 && !sat[j];
+        if phase != Phase::Contact || !(ok(0) && ok(1)) {
+            self.pair_filt = None;
+            self.pair_anchor = None;
+            self.pair_over = None;
+            return;
+        }
+        let ln = [s.xi[0].ln(), s.xi[1].ln()];
+        let f = match self.pair_filt {
+            Some(f) => [
+                ema(f[0], ln[0], dt, p.filter_time),
+                ema(f[1], ln[1], dt, p.filter_time),
+            ],
+            None => ln,
+        };
+        self.pair_filt = Some(f);
+        let gap = s.x[0] - s.x[1];
+        // Both fingertips touch: each O-ToF reads its minimum, or the very
+        // value it read when the window began (a frozen one). While one reads
+        // a changing distance, that finger still closes alone — the first to
+        // touch pushes the massless object along without sinking in, its ξ
+        // still — and the window starts over (the ξ-against-l check covers
+        // a finger that still sees the object).
+        let touching =
+            |j: usize, l0: f64| s.l_valid[j] && (s.l[j] <= p.tof_min + p.l_margin || s.l[j] == l0);
+        let (t0, f0, gap0, _) = match self.pair_anchor {
+            Some(a) if touching(0, a.3[0]) && touching(1, a.3[1]) => a,
+            _ => {
+                self.pair_over = None;
+                *self.pair_anchor.insert((s.t, f, gap, s.l))
+            }
+        };
+        let closed = gap0 - gap;
+        if closed >= p.stuck_distance {
+            let d = [(f[0] - f0[0]).abs(), (f[1] - f0[1]).abs()];
+            // The finger whose ξ moved less, against the one that moved.
+            let (j, k) = if d[0] < d[1] { (0, 1) } else { (1, 0) };
+            let moved = d[k] / self.slope(0.0) >= XI_L_AGREE * closed;
+            if moved && d[j] < XI_PAIR_RATIO * d[k] {
+                let (since, _) = *self.pair_over.get_or_insert((s.t, j));
+                if s.t - since >= p.stuck_time {
+                    self.verdict.get_or_insert(j);
+                }
+            } else {
+                self.pair_anchor = None;
+                self.pair_over = None;
+            }
+        } else if s.t - t0 > XI_L_WINDOW || closed < -p.stuck_distance {
+            // Too slow, or opening: start over.
+            self.pair_anchor = None;
+            self.pair_over = None;
         }
     }
 }

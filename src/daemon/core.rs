@@ -1295,7 +1295,8 @@ impl Core {
                 DaemonState::Releasing if self.grasp.is_some() => Phase::Release,
                 _ => Phase::Off,
             };
-            self.monitor.update(s, self.frame_skew_s(), phase);
+            let sat = [0, 1].map(|j| self.sensors[j].is_some_and(|x| x.msg.rli_saturated));
+            self.monitor.update(s, self.frame_skew_s(), sat, phase);
         }
         let mut rec = Record {
             t_ns: now_ns,

@@ -108,7 +108,7 @@ pub fn run_grasp_with(
     let mut last = None;
     for k in 0..=steps {
         let t = k as f64 * dt;
-        let (mut s, _) = plant.sample(t);
+        let (mut s, reading) = plant.sample(t);
         tamper(&mut s);
         let out = ctrl.step(&s);
         held_steps += u64::from(out.internals.held != 0);
@@ -118,7 +118,7 @@ pub fn run_grasp_with(
         } else {
             Phase::Approach
         };
-        monitor.update(&s, 0.0, phase);
+        monitor.update(&s, 0.0, reading.rli_saturated, phase);
         let force = plant.contact_force();
         peak = peak.max(force);
         if let Some(rec) = record.as_deref_mut() {
