@@ -17,7 +17,8 @@
 //! - [`StuckMonitor`] (per tick, in the daemon's supervisor): a frozen or
 //!   drifting sensor is found from the cross-checks (ξ_j against l_j; l₁ + l₂
 //!   against the encoder gap x₁ − x₂, which for a rigid object between the
-//!   fingers differ by the constant width W), and a value held for longer than
+//!   fingers differ by the constant width W; in contact, where the O-ToF
+//!   reads its minimum, ξ₁ against ξ₂ while the gap closes), and a value held for longer than
 //!   [`PlausibilityParams::max_hold`] during a grasp is a dropout too long to
 //!   ride through. Either is the `sensor_implausible` fault.
 //!
