@@ -474,50 +474,52 @@ fn an_o_tof_lost_on_the_approach_does_not_give_up_a_held_object() {
 fn stuck_sensor_during_contact_is_detected_within_100_ms() {
     // In contact the fingertips still sink into the object (ξ and l move
     // with the encoders): a reading frozen there contradicts the others.
-    let cfg = Config::default();
-    for kind in [Stuck::Both, Stuck::Xi, Stuck::Tof] {
-        for j in 0..2 {
-            for after_ms in [5, 20, 50] {
-                let mut l = ready(&cfg);
-                l.command(grasp()).unwrap();
-                let n = l.run_until(6000, |l, _| l.core.state() == DaemonState::Contact);
-                assert!(n < 6000, "never in contact");
-                l.run_until(after_ms, |_, _| false);
-                assert_eq!(l.core.state(), DaemonState::Contact);
-                l.gripper.set_faults(stuck(kind, j));
-                let (n, f) = until_fault(&mut l, 1000);
-                eprintln!(
-                    "{kind:?} sensor {j} stuck {after_ms} ms into contact: {f:?} after {n} ms"
-                );
-                let what = format!("{kind:?} sensor {j} stuck {after_ms} ms into contact");
-                match kind {
-                    // A frozen ξ biases f_s (eq. 2) and f_pd (eq. 6): the grip
-                    // drifts sideways until a finger leaves its travel range
-                    // (travel_limit after ~0.7 s before this check existed).
-                    Stuck::Both | Stuck::Xi => {
-                        let f = f.unwrap_or_else(|| panic!("{what}: not detected"));
-                        assert_eq!(
-                            (f.code, f.finger),
-                            (FaultCode::SensorImplausible, Some(j as u8)),
-                            "{what}"
-                        );
-                        assert!(n <= 100, "{what}: after {n} ms");
-                    }
-                    // In contact the O-ToF reads its minimum and nothing uses
-                    // it (the gate is latched): a frozen one is harmless and
-                    // may or may not be found; it must not lead anywhere else.
-                    Stuck::Tof => assert!(
-                        f.is_none_or(
-                            |f| (f.code, f.finger) == (FaultCode::SensorImplausible, Some(j as u8))
+    let sim = Config::from_file(std::path::Path::new("config/sim.toml")).unwrap();
+    for (cfg, name) in [(Config::default(), "paper"), (sim, "sim.toml")] {
+        for kind in [Stuck::Both, Stuck::Xi, Stuck::Tof] {
+            for j in 0..2 {
+                for after_ms in [5, 20, 50] {
+                    let mut l = ready(&cfg);
+                    l.command(grasp()).unwrap();
+                    let n = l.run_until(6000, |l, _| l.core.state() == DaemonState::Contact);
+                    assert!(n < 6000, "never in contact");
+                    l.run_until(after_ms, |_, _| false);
+                    assert_eq!(l.core.state(), DaemonState::Contact);
+                    l.gripper.set_faults(stuck(kind, j));
+                    let (n, f) = until_fault(&mut l, 1000);
+                    eprintln!(
+                        "{kind:?} sensor {j} stuck {after_ms} ms into contact: {f:?} after {n} ms"
+                    );
+                    let what =
+                        format!("{name} {kind:?} sensor {j} stuck {after_ms} ms into contact");
+                    match kind {
+                        // A frozen ξ biases f_s (eq. 2) and f_pd (eq. 6): the grip
+                        // drifts sideways until a finger leaves its travel range
+                        // (travel_limit after ~0.7 s before this check existed).
+                        Stuck::Both | Stuck::Xi => {
+                            let f = f.unwrap_or_else(|| panic!("{what}: not detected"));
+                            assert_eq!(
+                                (f.code, f.finger),
+                                (FaultCode::SensorImplausible, Some(j as u8)),
+                                "{what}"
+                            );
+                            assert!(n <= 100, "{what}: after {n} ms");
+                        }
+                        // In contact the O-ToF reads its minimum and nothing uses
+                        // it (the gate is latched): a frozen one is harmless and
+                        // may or may not be found; it must not lead anywhere else.
+                        Stuck::Tof => assert!(
+                            f.is_none_or(|f| (f.code, f.finger)
+                                == (FaultCode::SensorImplausible, Some(j as u8))),
+                            "{what}: {f:?}"
                         ),
-                        "{what}: {f:?}"
-                    ),
+                    }
+                    assert_eq!(
+                        l.core.counters().faults[FaultCode::TravelLimit.index()],
+                        0,
+                        "{what}"
+                    );
                 }
-                assert_eq!(
-                    l.core.counters().faults[FaultCode::TravelLimit.index()],
-                    0,
-                    "{what}"
-                );
             }
         }
     }
@@ -525,39 +527,46 @@ fn stuck_sensor_during_contact_is_detected_within_100_ms() {
 
 #[test]
 fn a_miscalibrated_sensor_model_is_no_stuck_sensor() {
-    // Eq. 14's a and c are a fit to one object: a real object may reflect
-    // less or more (a) and its in-contact slope may differ (c). The monitor
-    // keeps the configured model; the samples carry another one:
-    // ln ξ' = ln(g·a) + ρ·(ln ξ − ln a). No sensor fault may follow.
-    let base = Config::default();
-    let ln_a = base.sensor.rli_a.ln();
-    for k in [50.0, 100.0, 1000.0] {
-        for d_pd in [0.0, 300.0, 900.0] {
-            // Per sensor slope factors ρ_j and one reflectance factor g.
-            for (rho, g) in [
-                ([0.75_f64, 0.75], 1.0_f64),
-                ([1.25, 1.25], 1.0),
-                ([1.0, 1.0], 0.8),
-                ([1.0, 1.0], 1.2),
-                ([0.75, 0.75], 0.8),
-                ([0.5, 1.5], 1.0),
-                ([1.5, 0.5], 1.2),
-            ] {
-                let mut cfg = base.clone();
-                cfg.object.stiffness = k;
-                cfg.control.deformation.d_pd = d_pd;
-                let s = proxgrip::sim::run_grasp_with(&cfg, None, |s| {
-                    for (xi, r) in s.xi.iter_mut().zip(rho) {
-                        if *xi > 0.0 {
-                            *xi = (g.ln() + ln_a + r * (xi.ln() - ln_a)).exp();
+    // Eq. 14's a and c are a fit to one object: a real sensor or object may
+    // reflect less or more (a, per side) and its in-contact slope may differ
+    // (c, per sensor). The monitor keeps the configured model; the samples
+    // carry another one: ln ξ'_j = ln(g_j·a) + ρ_j·(ln ξ_j − ln a). A
+    // reflectance that differs per side makes f_s (eq. 2) bring one finger
+    // to the object first, which then pushes it along. No sensor fault may
+    // follow, with the paper's sensors and with config/sim.toml's (O-ToF
+    // blind below 2.5 mm).
+    let sim = Config::from_file(std::path::Path::new("config/sim.toml")).unwrap();
+    for base in [Config::default(), sim] {
+        let ln_a = base.sensor.rli_a.ln();
+        for k in [50.0, 100.0, 1000.0] {
+            for d_pd in [0.0, 300.0, 900.0] {
+                for (rho, g) in [
+                    ([0.75_f64, 0.75], [1.0_f64, 1.0]),
+                    ([1.25, 1.25], [1.0, 1.0]),
+                    ([1.0, 1.0], [0.8, 0.8]),
+                    ([1.0, 1.0], [1.0, 1.3]),
+                    ([1.0, 1.0], [1.3, 1.0]),
+                    ([0.75, 0.75], [0.8, 1.2]),
+                    ([0.5, 1.5], [1.0, 1.0]),
+                    ([1.5, 0.5], [1.2, 1.0]),
+                ] {
+                    let mut cfg = base.clone();
+                    cfg.object.stiffness = k;
+                    cfg.control.deformation.d_pd = d_pd;
+                    let s = proxgrip::sim::run_grasp_with(&cfg, None, |s| {
+                        for j in 0..2 {
+                            if s.xi[j] > 0.0 {
+                                s.xi[j] = (g[j].ln() + ln_a + rho[j] * (s.xi[j].ln() - ln_a)).exp();
+                            }
                         }
-                    }
-                })
-                .unwrap();
-                assert_eq!(
-                    s.sensor_implausible, None,
-                    "K {k} D_pd {d_pd}: slope x{rho:?}, gain x{g}"
-                );
+                    })
+                    .unwrap();
+                    assert_eq!(
+                        s.sensor_implausible, None,
+                        "tof_min {} K {k} D_pd {d_pd}: slope x{rho:?}, gain x{g:?}",
+                        base.sensor.tof_min
+                    );
+                }
             }
         }
     }

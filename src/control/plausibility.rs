@@ -367,8 +367,8 @@ pub struct StuckMonitor {
     /// Where the ξ-pair window started: sample time, filtered ln ξ, gap
     /// x₁ − x₂, the O-ToF readings.
     pair_anchor: Option<(f64, [f64; 2], f64, [f64; 2])>,
-    /// Since when the ξ-pair check has found finger j frozen.
-    pair_over: Option<(f64, usize)>,
+    /// Since when the ξ-pair check has found a ξ frozen (sample time).
+    pair_over: Option<f64>,
     verdict: Option<usize>,
 }
 
@@ -591,23 +591,41 @@ impl StuckMonitor {
         // touch pushes the massless object along without sinking in, its ξ
         // still — and the window starts over (the ξ-against-l check covers
         // a finger that still sees the object).
+        // And the encoders agree: the gap is below the width W learned on the
+        // approach, so both tips are in the object (a pushed object keeps the
+        // gap at W; an O-ToF with a blind zone, tof_min 2.5 mm, reads its
+        // minimum while its finger is still up to 3.5 mm away). No W learned:
+        // no check.
         let touching =
             |j: usize, l0: f64| s.l_valid[j] && (s.l[j] <= p.tof_min + p.l_margin || s.l[j] == l0);
+        let Some(w) = self.width else {
+            self.pair_anchor = None;
+            self.pair_over = None;
+            return;
+        };
+        let compressed = gap < w - 0.1 * p.stuck_distance;
         let (t0, f0, gap0, _) = match self.pair_anchor {
-            Some(a) if touching(0, a.3[0]) && touching(1, a.3[1]) => a,
+            Some(a) if compressed && touching(0, a.3[0]) && touching(1, a.3[1]) => a,
+            _ if !compressed => {
+                self.pair_anchor = None;
+                self.pair_over = None;
+                return;
+            }
             _ => {
                 self.pair_over = None;
                 *self.pair_anchor.insert((s.t, f, gap, s.l))
             }
         };
         let closed = gap0 - gap;
-        if closed >= p.stuck_distance {
+        // Half of stuck_distance: the gap closure is the encoders' (no O-ToF
+        // noise), and a live ξ moves by |c|·(its share) over it, ≫ its noise.
+        if closed >= 0.5 * p.stuck_distance {
             let d = [(f[0] - f0[0]).abs(), (f[1] - f0[1]).abs()];
             // The finger whose ξ moved less, against the one that moved.
             let (j, k) = if d[0] < d[1] { (0, 1) } else { (1, 0) };
             let moved = d[k] / self.slope(0.0) >= XI_L_AGREE * closed;
             if moved && d[j] < XI_PAIR_RATIO * d[k] {
-                let (since, _) = *self.pair_over.get_or_insert((s.t, j));
+                let since = *self.pair_over.get_or_insert(s.t);
                 if s.t - since >= p.stuck_time {
                     self.verdict.get_or_insert(j);
                 }
@@ -615,10 +633,12 @@ impl StuckMonitor {
                 self.pair_anchor = None;
                 self.pair_over = None;
             }
-        } else if s.t - t0 > XI_L_WINDOW || closed < -p.stuck_distance {
-            // Too slow, or opening: start over.
-            self.pair_anchor = None;
+        } else {
             self.pair_over = None;
+            if s.t - t0 > XI_L_WINDOW || closed < -p.stuck_distance {
+                // Too slow, or opening: start over.
+                self.pair_anchor = None;
+            }
         }
     }
 }
