@@ -36,6 +36,38 @@ fn glitches_keep_the_grip() {
 }
 
 #[test]
+fn glitches_of_finger_2_alone_keep_the_grip() {
+    // The table's one-finger rows glitch finger 1; finger 2 has the other
+    // sign of D_p (eq. 4) and of the f_s it moves: the same bounds, clean
+    // and under 1 % ξ noise.
+    let mut noisy = Config::default();
+    noisy.sensor.rli_noise = 0.01;
+    noisy.sensor.noise_seed = 7;
+    for (name, cfg) in [("clean", Config::default()), ("1 % ξ noise", noisy)] {
+        let clean = robustness::reference(&cfg).unwrap();
+        let mut n = 0;
+        for mut sc in robustness::scenarios() {
+            if sc.fingers != [true, false] {
+                continue;
+            }
+            sc.fingers = [false, true];
+            let o = robustness::run(&cfg, &clean, sc).unwrap();
+            n += 1;
+            assert!(
+                (o.k_i_ratio - 1.0).abs() <= 0.02 && o.min_force_ratio >= 0.8,
+                "{name}: {} at +{} ms finger 2: K_i {:.2} ({:.3}), force ratio min {:.3}",
+                sc.glitch.name(),
+                sc.after_ms,
+                o.k_i_final,
+                o.k_i_ratio,
+                o.min_force_ratio
+            );
+        }
+        assert_eq!(n, robustness::scenarios().len() / 2);
+    }
+}
+
+#[test]
 fn glitches_keep_the_grip_under_1_percent_xi_noise() {
     let mut cfg = Config::default();
     cfg.sensor.rli_noise = 0.01;
