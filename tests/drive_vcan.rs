@@ -20,7 +20,6 @@ use embedded_can::Frame as _;
 use proxgrip::can::socket::monotonic_now_ns;
 use proxgrip::config::Config;
 use proxgrip::sim::node::SimFaults;
-use proxgrip::sim::run_grasp;
 use scenarios::*;
 use std::path::Path;
 use std::time::{Duration, Instant};
@@ -242,30 +241,9 @@ fn hil_cia402_grasp_matches_offline() {
     std::thread::sleep(Duration::from_secs_f64(hold).saturating_sub(t0.elapsed()));
     let st = api.status().expect("status");
     let truth = sim.report();
-    let mut off_cfg = cfg.clone();
-    off_cfg.sim.duration = hold;
-    let off = run_grasp(&off_cfg, None).unwrap();
-    note(
-        env.test,
-        &format!(
-            "grasp accepted {:?} after the idle heartbeat; K_i {:.3} (offline {:.3}); force {:.4} N (offline {:.4}); sinkage {:.3} mm (offline {:.3})",
-            accepted_after,
-            st.k_i,
-            off.k_i_final,
-            truth.contact_force,
-            off.force_n,
-            truth.sinkage * 1e3,
-            off.sinkage_m * 1e3
-        ),
-    );
+    let what = format!("grasp accepted {accepted_after:?} after the idle heartbeat");
+    assert_matches_offline(&env, &cfg, hold, &what, &st, &truth, false);
     assert_eq!(st.state, "holding");
-    assert!(
-        rel(st.k_i, off.k_i_final) < 0.05,
-        "K_i {} vs {}",
-        st.k_i,
-        off.k_i_final
-    );
-    assert!(rel(truth.contact_force, off.force_n) < 0.05, "force");
     assert!(d.alive(), "{}", d.tail());
 }
 

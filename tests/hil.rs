@@ -26,7 +26,6 @@ mod hostile;
 use proxgrip::can::candump::decode_log;
 use proxgrip::can::socket::monotonic_now_ns;
 use proxgrip::config::Config;
-use proxgrip::sim::run_grasp;
 use scenarios::*;
 use std::process::Command;
 use std::time::{Duration, Instant};
@@ -83,26 +82,10 @@ fn hil_grasp_matches_offline() {
     let st = api.status().expect("status");
     let truth = sim.report();
     let (_, _, _, ki_bus) = bus.status().unwrap();
-    let mut off_cfg = cfg.clone();
-    off_cfg.sim.duration = hold;
-    let off = run_grasp(&off_cfg, None).unwrap();
-    note(
-        env.test,
-        &format!(
-            "K_i {:.3} (bus {ki_bus:.2}, offline {:.3}); force {:.4} N (offline {:.4}); sinkage {:.3} mm (offline {:.3})",
-            st.k_i, off.k_i_final, truth.contact_force, off.force_n, truth.sinkage * 1e3, off.sinkage_m * 1e3
-        ),
-    );
+    let what = format!("grasp (bus K_i {ki_bus:.2})");
+    let off = assert_matches_offline(&env, &cfg, hold, &what, &st, &truth, true);
     assert_eq!(st.state, "holding");
-    assert!(
-        rel(st.k_i, off.k_i_final) < 0.05,
-        "K_i {} vs {}",
-        st.k_i,
-        off.k_i_final
-    );
     assert!(rel(ki_bus, off.k_i_final) < 0.05, "bus K_i");
-    assert!(rel(truth.contact_force, off.force_n) < 0.05, "force");
-    assert!(rel(truth.sinkage, off.sinkage_m) < 0.05, "sinkage");
     assert!(d.alive());
 }
 

@@ -133,29 +133,12 @@ fn hil_inproc_grasp_candump_latency_clean_run() {
     std::thread::sleep(Duration::from_secs_f64(hold).saturating_sub(t0.elapsed()));
     let st = api.status().unwrap();
     let truth = sim.report();
-    let mut off_cfg = cfg.clone();
-    off_cfg.sim.duration = hold;
-    let off = run_grasp(&off_cfg, None).unwrap();
-    note(
-        env.test,
-        &format!(
-            "grasp after {hold} s: K_i {:.3} (offline {:.3}, {:+.2} %), force {:.4} N (offline {:.4}, {:+.2} %), \
-             sinkage {:.3} mm (offline {:.3}, {:+.2} %); daemon estimates force {:?} N, sinkage {:?} m",
-            st.k_i, off.k_i_final, 100.0 * (st.k_i / off.k_i_final - 1.0),
-            truth.contact_force, off.force_n, 100.0 * (truth.contact_force / off.force_n - 1.0),
-            truth.sinkage * 1e3, off.sinkage_m * 1e3, 100.0 * (truth.sinkage / off.sinkage_m - 1.0),
-            st.force, st.sinkage
-        ),
+    let what = format!(
+        "grasp after {hold} s (daemon estimates force {:?} N, sinkage {:?} m)",
+        st.force, st.sinkage
     );
+    assert_matches_offline(&env, &cfg, hold, &what, &st, &truth, true);
     assert_eq!(st.state, "holding");
-    assert!(
-        rel(st.k_i, off.k_i_final) < 0.05,
-        "K_i {} vs {}",
-        st.k_i,
-        off.k_i_final
-    );
-    assert!(rel(truth.contact_force, off.force_n) < 0.05, "force");
-    assert!(rel(truth.sinkage, off.sinkage_m) < 0.05, "sinkage");
 
     // Keep holding: the clean run.
     let clean_s: f64 = std::env::var("PROXGRIP_HIL_CLEAN_S")

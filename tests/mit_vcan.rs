@@ -20,7 +20,6 @@ use proxgrip::can::socket::monotonic_now_ns;
 use proxgrip::config::Config;
 use proxgrip::daemon::FaultCode;
 use proxgrip::sim::node::SimFaults;
-use proxgrip::sim::run_grasp;
 use scenarios::*;
 use std::path::Path;
 use std::time::{Duration, Instant};
@@ -119,38 +118,15 @@ fn hil_mit_grasp_matches_offline() {
     std::thread::sleep(Duration::from_secs_f64(hold).saturating_sub(t0.elapsed()));
     let st = api.status().expect("status");
     let truth = sim.report();
-    let mut off_cfg = cfg.clone();
-    off_cfg.sim.duration = hold;
-    let off = run_grasp(&off_cfg, None).unwrap();
-    note(
-        env.test,
-        &format!(
-            "K_i {:.3} (offline {:.3}, {:+.2} %); force {:.4} N (offline {:.4}, {:+.2} %); sinkage {:.3} mm (offline {:.3})",
-            st.k_i,
-            off.k_i_final,
-            (st.k_i / off.k_i_final - 1.0) * 100.0,
-            truth.contact_force,
-            off.force_n,
-            (truth.contact_force / off.force_n - 1.0) * 100.0,
-            truth.sinkage * 1e3,
-            off.sinkage_m * 1e3
-        ),
-    );
+    assert_matches_offline(&env, &cfg, hold, "grasp", &st, &truth, false);
     // Holding, or still in contact: the MIT grasp under TCG sometimes does
     // not pass the settle test (docs/drives.md, "Still owed"); the outcome
-    // compared below is the same.
+    // compared above is the same.
     assert!(
         st.state == "holding" || st.state == "contact",
         "{}",
         st.state
     );
-    assert!(
-        rel(st.k_i, off.k_i_final) < 0.05,
-        "K_i {} vs {}",
-        st.k_i,
-        off.k_i_final
-    );
-    assert!(rel(truth.contact_force, off.force_n) < 0.05, "force");
     assert!(d.alive(), "{}", d.tail());
 }
 

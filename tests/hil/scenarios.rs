@@ -565,3 +565,61 @@ pub fn latencies(frames: &[Seen], cfg: &Config) -> Vec<f64> {
     }
     out
 }
+
+/// A grasp held for `hold` s against the offline run of the same
+/// configuration (virtual time, `sim.duration = hold`): notes K_i, the true
+/// contact force and sinkage with their differences after `what`, and
+/// asserts K_i and the force within 5 % (the sinkage too with `sinkage`).
+/// `st` is the daemon's status and `truth` the simulator's report at the end
+/// of the hold. Returns the offline summary for further checks.
+pub fn assert_matches_offline(
+    env: &Env,
+    cfg: &Config,
+    hold: f64,
+    what: &str,
+    st: &Status,
+    truth: &proxgrip::sim::control::SimReport,
+    sinkage: bool,
+) -> proxgrip::sim::Summary {
+    let mut off_cfg = cfg.clone();
+    off_cfg.sim.duration = hold;
+    let off = proxgrip::sim::run_grasp(&off_cfg, None).expect("offline grasp");
+    let pct = |a: f64, b: f64| 100.0 * (a / b - 1.0);
+    note(
+        env.test,
+        &format!(
+            "{what}: K_i {:.3} (offline {:.3}, {:+.2} %), force {:.4} N (offline {:.4}, {:+.2} %), \
+             sinkage {:.3} mm (offline {:.3}, {:+.2} %)",
+            st.k_i,
+            off.k_i_final,
+            pct(st.k_i, off.k_i_final),
+            truth.contact_force,
+            off.force_n,
+            pct(truth.contact_force, off.force_n),
+            truth.sinkage * 1e3,
+            off.sinkage_m * 1e3,
+            pct(truth.sinkage, off.sinkage_m)
+        ),
+    );
+    assert!(
+        rel(st.k_i, off.k_i_final) < 0.05,
+        "{what}: K_i {} vs {}",
+        st.k_i,
+        off.k_i_final
+    );
+    assert!(
+        rel(truth.contact_force, off.force_n) < 0.05,
+        "{what}: force {} vs {}",
+        truth.contact_force,
+        off.force_n
+    );
+    if sinkage {
+        assert!(
+            rel(truth.sinkage, off.sinkage_m) < 0.05,
+            "{what}: sinkage {} vs {}",
+            truth.sinkage,
+            off.sinkage_m
+        );
+    }
+    off
+}
