@@ -559,8 +559,10 @@ impl StuckMonitor {
     /// The ξ-pair check (contact and holding, both O-ToF at their minimum):
     /// there the checks above have nothing to compare, but both
     /// fingertips sink into the object as the gap x₁ − x₂ closes, and each
-    /// ξ_j rises with its sinkage (eq. 14, the premise of eq. 6). Over a
-    /// window in which the gap closed by `stuck_distance`, a ξ_j that moved
+    /// ξ_j rises with its sinkage (eq. 14, the premise of eq. 6). Only while
+    /// the gap is below the width W learned on the approach (both tips in
+    /// the object; no W learned: no check). Over a window in which the gap
+    /// closed by half of `stuck_distance`, a ξ_j that moved
     /// less than [`XI_PAIR_RATIO`] of the other — which itself moved at least
     /// a quarter of the closure by eq. 14 — for `stuck_time` is frozen.
     /// A ratio of the two sensors, so a slope or reflectance unlike the

@@ -588,8 +588,10 @@ pub fn assert_matches_offline(
     note(
         env.test,
         &format!(
-            "{what}: K_i {:.3} (offline {:.3}, {:+.2} %), force {:.4} N (offline {:.4}, {:+.2} %), \
+            "{what}: state {} fault {:?}; K_i {:.3} (offline {:.3}, {:+.2} %), force {:.4} N (offline {:.4}, {:+.2} %), \
              sinkage {:.3} mm (offline {:.3}, {:+.2} %)",
+            st.state,
+            st.fault,
             st.k_i,
             off.k_i_final,
             pct(st.k_i, off.k_i_final),
@@ -601,22 +603,25 @@ pub fn assert_matches_offline(
             pct(truth.sinkage, off.sinkage_m)
         ),
     );
+    // The state and fault in every message: a grasp that faulted during the
+    // hold shows why, not only that K_i is off.
+    let why = format!("state {} fault {:?}", st.state, st.fault);
     assert!(
         rel(st.k_i, off.k_i_final) < 0.05,
-        "{what}: K_i {} vs {}",
+        "{what}: K_i {} vs {} ({why})",
         st.k_i,
         off.k_i_final
     );
     assert!(
         rel(truth.contact_force, off.force_n) < 0.05,
-        "{what}: force {} vs {}",
+        "{what}: force {} vs {} ({why})",
         truth.contact_force,
         off.force_n
     );
     if sinkage {
         assert!(
             rel(truth.sinkage, off.sinkage_m) < 0.05,
-            "{what}: sinkage {} vs {}",
+            "{what}: sinkage {} vs {} ({why})",
             truth.sinkage,
             off.sinkage_m
         );
