@@ -405,7 +405,8 @@ impl Running {
     fn contact_gate(&mut self, p: &Params, s: &Sample) -> (bool, f64) {
         let valid = s.l_valid[0] && s.l_valid[1];
         let (l_sum, l_gate) = if valid {
-            (s.l[0] + s.l[1], s.l[0] + s.l[1])
+            let l = s.l[0] + s.l[1];
+            (l, l)
         } else {
             (f64::INFINITY, (s.x[0] - s.x[1]) - self.width) // eq. 12
         };

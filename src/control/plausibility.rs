@@ -541,7 +541,7 @@ impl StuckMonitor {
             }
         }
 
-        self.xi_pair(&s, v.held, rli_saturated, phase, dt);
+        self.xi_pair(&s, v.ln_xi, v.held, rli_saturated, phase, dt);
 
         match (over, self.over) {
             (None, _) => self.over = None,
@@ -567,8 +567,17 @@ impl StuckMonitor {
     /// a quarter of the closure by eq. 14 — for `stuck_time` is frozen.
     /// A ratio of the two sensors, so a slope or reflectance unlike the
     /// configured model's changes nothing; not while a ξ is held,
-    /// non-positive or saturated (its own flag).
-    fn xi_pair(&mut self, s: &Sample, held: u8, sat: [bool; 2], phase: Phase, dt: f64) {
+    /// non-positive or saturated (its own flag). `ln_xi` is the gate's
+    /// ln ξ_j of `s`.
+    fn xi_pair(
+        &mut self,
+        s: &Sample,
+        ln_xi: [f64; 2],
+        held: u8,
+        sat: [bool; 2],
+        phase: Phase,
+        dt: f64,
+    ) {
         let p = self.p;
         let ok = |j: usize| held & (HELD_XI << j) == 0 && s.xi[j] > 0.0 && !sat[j];
         if phase != Phase::Contact || !(ok(0) && ok(1)) {
@@ -577,42 +586,34 @@ impl StuckMonitor {
             self.pair_over = None;
             return;
         }
-        let ln = [s.xi[0].ln(), s.xi[1].ln()];
         let f = match self.pair_filt {
             Some(f) => [
-                ema(f[0], ln[0], dt, p.filter_time),
-                ema(f[1], ln[1], dt, p.filter_time),
+                ema(f[0], ln_xi[0], dt, p.filter_time),
+                ema(f[1], ln_xi[1], dt, p.filter_time),
             ],
-            None => ln,
+            None => ln_xi,
         };
         self.pair_filt = Some(f);
         let gap = s.x[0] - s.x[1];
-        // Both fingertips touch: each O-ToF reads its minimum, or the very
+        // Both tips are in the object by the encoders: the gap is below the
+        // width W learned on the approach (a pushed object keeps the gap at
+        // W; an O-ToF with a blind zone, tof_min 2.5 mm, reads its minimum
+        // while its finger is still up to 3.5 mm away). No W learned: no check.
+        if !self.width.is_some_and(|w| gap < w - 0.1 * p.stuck_distance) {
+            self.pair_anchor = None;
+            self.pair_over = None;
+            return;
+        }
+        // And both fingertips touch: each O-ToF reads its minimum, or the very
         // value it read when the window began (a frozen one). While one reads
         // a changing distance, that finger still closes alone — the first to
         // touch pushes the massless object along without sinking in, its ξ
         // still — and the window starts over (the ξ-against-l check covers
         // a finger that still sees the object).
-        // And the encoders agree: the gap is below the width W learned on the
-        // approach, so both tips are in the object (a pushed object keeps the
-        // gap at W; an O-ToF with a blind zone, tof_min 2.5 mm, reads its
-        // minimum while its finger is still up to 3.5 mm away). No W learned:
-        // no check.
         let touching =
             |j: usize, l0: f64| s.l_valid[j] && (s.l[j] <= p.tof_min + p.l_margin || s.l[j] == l0);
-        let Some(w) = self.width else {
-            self.pair_anchor = None;
-            self.pair_over = None;
-            return;
-        };
-        let compressed = gap < w - 0.1 * p.stuck_distance;
         let (t0, f0, gap0, _) = match self.pair_anchor {
-            Some(a) if compressed && touching(0, a.3[0]) && touching(1, a.3[1]) => a,
-            _ if !compressed => {
-                self.pair_anchor = None;
-                self.pair_over = None;
-                return;
-            }
+            Some(a) if touching(0, a.3[0]) && touching(1, a.3[1]) => a,
             _ => {
                 self.pair_over = None;
                 *self.pair_anchor.insert((s.t, f, gap, s.l))
