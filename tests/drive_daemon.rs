@@ -778,3 +778,79 @@ fn an_overheating_mit_actuator_latches_drive_fault_with_its_temperature() {
     assert!(n < 300, "{:?}", l.core.snapshot().drives[1]);
     assert!(l.core.fault().is_none());
 }
+
+/// Drive 0 stops sending one TPDO while the other keeps coming; returns the
+/// steps until the daemon faulted (at most `max`), and the largest distance
+/// of the plant's finger 0 outside its travel meanwhile [m].
+fn drop_one_tpdo(l: &mut InLoop, cfg: &Config, tpdo1: bool, max: u64) -> (u64, f64) {
+    let mut f = l.gripper.faults();
+    if tpdo1 {
+        f.drive_tpdo1_silent = [true, false];
+    } else {
+        f.drive_tpdo2_silent = [true, false];
+    }
+    l.gripper.set_faults(f);
+    let (lo, hi) = (cfg.gripper.travel_min[0], cfg.gripper.travel_max[0]);
+    let mut outside = 0.0f64;
+    let mut n = max + 1;
+    for i in 1..=max {
+        l.step();
+        let x = l.gripper.plant().state().x[0];
+        outside = outside.max(lo - x).max(x - hi);
+        if l.core.state() == DaemonState::Fault {
+            n = i;
+            break;
+        }
+    }
+    (n, outside)
+}
+
+/// Issue 21, item 1: a drive whose TPDO1 (statusword, position) stops while
+/// TPDO2 keeps coming froze x and the statusword behind a fresh-looking
+/// stamp: released, the hold law drove the finger off its travel, no fault.
+/// Now each mapped TPDO has its own stamp: the oldest decides the feedback
+/// age, so the fault comes within the timeout, naming the drive.
+#[test]
+fn a_drive_that_stops_one_tpdo_is_a_feedback_timeout_within_the_timeout() {
+    let cfg = cia_cfg();
+    // Core and backend timeout: can.feedback_timeout_ms, drive.cia402.feedback_timeout_ms.
+    let timeout_ms = (cfg.can.feedback_timeout_ms.max(f64::from(
+        cfg.drive.cia402.unwrap().feedback_timeout_ms,
+    )))
+    .ceil() as u64;
+    for tpdo1 in [true, false] {
+        for phase in ["releasing", "holding"] {
+            let (mut l, _) = ready(&cfg);
+            l.command(grasp()).unwrap();
+            l.run_until(1500, |_, _| false);
+            if phase == "releasing" {
+                l.command(Command::Stop).unwrap();
+                l.command(Command::Release).unwrap();
+            }
+            let (n, outside) = drop_one_tpdo(&mut l, &cfg, tpdo1, 500);
+            let what = format!("TPDO{} dropped while {phase}", if tpdo1 { 1 } else { 2 });
+            assert!(
+                n <= timeout_ms + 3,
+                "{what}: no fault within {n} ms (state {:?})",
+                l.core.state()
+            );
+            let f = l.core.fault().unwrap();
+            assert_eq!(
+                (f.code, f.finger),
+                (FaultCode::FeedbackTimeout, Some(0)),
+                "{what}"
+            );
+            assert!(outside <= 0.0, "{what}: finger {outside} m off its travel");
+            // The backend's own timeout may be the longer one.
+            l.run_until(timeout_ms, |_, _| false);
+            // The backend names the TPDO that stopped by its COB-ID.
+            let cob = if tpdo1 { 0x185 } else { 0x285 };
+            assert_eq!(
+                l.core.snapshot().drives[0].latched.map(|f| (f.cause, f.code)),
+                Some((FaultCause::FeedbackTimeout, cob)),
+                "{what}"
+            );
+            assert_eq!(l.gripper.applied(), [0.0, 0.0], "{what}: zero torque");
+        }
+    }
+}

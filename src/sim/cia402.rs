@@ -34,6 +34,9 @@ pub struct SimCia402 {
     /// Heartbeats (and boot-up messages) suppressed: a lost drive as its
     /// master's heartbeat consumer sees it.
     pub heartbeat_silent: [bool; 2],
+    /// `[k][j]`: drive j's TPDO k + 1 suppressed, the other still sent
+    /// (`sim.faults.drive_tpdo1_silent` / `drive_tpdo2_silent`).
+    pub tpdo_silent: [[bool; 2]; 2],
 }
 
 impl SimCia402 {
@@ -54,6 +57,7 @@ impl SimCia402 {
             fault_injected: [false; 2],
             silent: [false; 2],
             heartbeat_silent: [false; 2],
+            tpdo_silent: [[false; 2]; 2],
         }
     }
 
@@ -137,9 +141,13 @@ impl SimCia402 {
         for j in 0..2 {
             let n = u32::from(self.nodes[j]);
             for f in self.out[j].iter() {
-                let tpdo = f.raw_id() == 0x180 + n || f.raw_id() == 0x280 + n;
+                let tpdo1 = f.raw_id() == 0x180 + n;
+                let tpdo2 = f.raw_id() == 0x280 + n;
                 let heartbeat = f.raw_id() == 0x700 + n;
-                let dropped = (tpdo && self.silent[j]) || (heartbeat && self.heartbeat_silent[j]);
+                let dropped = ((tpdo1 || tpdo2) && self.silent[j])
+                    || (tpdo1 && self.tpdo_silent[0][j])
+                    || (tpdo2 && self.tpdo_silent[1][j])
+                    || (heartbeat && self.heartbeat_silent[j]);
                 if !dropped {
                     send(f);
                 }

@@ -65,6 +65,12 @@ pub struct SimFaults {
     pub drive_sdo_silent: [bool; 2],
     /// CiA 402 drive j sends no heartbeat (nor boot-up message).
     pub drive_heartbeat_silent: [bool; 2],
+    /// CiA 402 drive j sends no TPDO1 (statusword, position) while its
+    /// TPDO2 keeps coming.
+    pub drive_tpdo1_silent: [bool; 2],
+    /// CiA 402 drive j sends no TPDO2 (velocity, torque) while its TPDO1
+    /// keeps coming.
+    pub drive_tpdo2_silent: [bool; 2],
     /// Probability that a sent frame's CRC byte is corrupted.
     pub corrupt_rate: f64,
     /// Sensor frames are held this long before they go on the bus [ms]
@@ -99,6 +105,8 @@ impl Default for SimFaults {
             drive_temperature_c: [0; 2],
             drive_sdo_silent: [false; 2],
             drive_heartbeat_silent: [false; 2],
+            drive_tpdo1_silent: [false; 2],
+            drive_tpdo2_silent: [false; 2],
             corrupt_rate: 0.0,
             sensor_delay_ms: 0.0,
             sensor_jitter_ms: 0.0,
@@ -635,6 +643,7 @@ impl SimGripper {
             let st = self.plant.state();
             let f = self.faults;
             c.silent = f.feedback_silent;
+            c.tpdo_silent = [f.drive_tpdo1_silent, f.drive_tpdo2_silent];
             c.sync(now_ns, st.x, st.v, f.drive_fault, f.drive_no_enable);
             c.poll(now_ns);
         }

@@ -231,7 +231,9 @@ pub struct Cia402Drive {
     position: i32,
     velocity: i32,
     torque_pm: Option<i16>,
-    last_tpdo_ns: Option<u64>,
+    /// Receive time of TPDO1 and TPDO2 (each maps other objects): the
+    /// feedback is as old as the older of the mapped ones.
+    tpdo_ns: [Option<u64>; 2],
     operational_since: u64,
     fault: Option<DriveFault>,
     stuck: bool,
@@ -276,7 +278,7 @@ impl Cia402Drive {
             position: 0,
             velocity: 0,
             torque_pm: None,
-            last_tpdo_ns: None,
+            tpdo_ns: [None; 2],
             operational_since: 0,
             fault: None,
             stuck: false,
@@ -339,7 +341,7 @@ impl Cia402Drive {
         self.sdo.cancel();
         self.hb.reset(0);
         self.statusword = None;
-        self.last_tpdo_ns = None;
+        self.tpdo_ns = [None; 2];
         self.torque_pm = None;
         self.stuck = false;
         self.armed = false;
@@ -347,7 +349,27 @@ impl Cia402Drive {
         self.hb_operational = false;
     }
 
-    fn on_tpdo(&mut self, now_ns: u64, map: &Mapping, data: &[u8]) {
+    /// Receive time of the oldest mapped TPDO, `None` while one of them
+    /// has not arrived since the start-up; and which TPDO that is (0, 1).
+    fn oldest_tpdo(&self) -> (Option<u64>, usize) {
+        let Phase::Operational(r) = &self.phase else {
+            return (None, 0);
+        };
+        let mut oldest = (Some(u64::MAX), 0);
+        for (k, map) in [r.tpdo1, r.tpdo2].iter().enumerate() {
+            if map.is_empty() {
+                continue;
+            }
+            match (self.tpdo_ns[k], oldest.0) {
+                (None, _) => return (None, k),
+                (Some(t), Some(o)) if t < o => oldest = (Some(t), k),
+                _ => {}
+            }
+        }
+        oldest
+    }
+
+    fn on_tpdo(&mut self, now_ns: u64, k: usize, map: &Mapping, data: &[u8]) {
         if data.len() < map.bytes() {
             self.bad_frames += 1;
             return;
@@ -364,7 +386,7 @@ impl Cia402Drive {
         if let Some(v) = map.read_i64(data, 0x6077) {
             self.torque_pm = Some(v as i16);
         }
-        self.last_tpdo_ns = Some(now_ns);
+        self.tpdo_ns[k] = Some(now_ns);
     }
 }
 
@@ -433,8 +455,12 @@ impl DriveBackend for Cia402Drive {
         }
         if id == 0x180 + node || id == 0x280 + node {
             if let Phase::Operational(r) = &self.phase {
-                let map = if id == 0x180 + node { r.tpdo1 } else { r.tpdo2 };
-                self.on_tpdo(stamp, &map, frame.data());
+                let (k, map) = if id == 0x180 + node {
+                    (0, r.tpdo1)
+                } else {
+                    (1, r.tpdo2)
+                };
+                self.on_tpdo(stamp, k, &map, frame.data());
             }
             return true;
         }
@@ -534,10 +560,16 @@ impl DriveBackend for Cia402Drive {
             }
             _ => {}
         }
+        // Every mapped TPDO must keep coming: one that stops while the
+        // other goes on freezes the objects it maps (TPDO1: statusword and
+        // position) behind a fresh-looking stamp. The code names the COB-ID.
         let fb_timeout = u64::from(self.cfg.feedback_timeout_ms) * 1_000_000;
-        let newest = self.last_tpdo_ns.unwrap_or(self.operational_since);
-        if now_ns.saturating_sub(newest) > fb_timeout {
-            self.latch(DriveFault::new(FaultCause::FeedbackTimeout));
+        let (oldest, k) = self.oldest_tpdo();
+        if now_ns.saturating_sub(oldest.unwrap_or(self.operational_since)) > fb_timeout {
+            self.latch(DriveFault {
+                cause: FaultCause::FeedbackTimeout,
+                code: u32::from([0x180u16, 0x280][k] + u16::from(self.node)),
+            });
         }
         let pstate = self
             .statusword
@@ -690,6 +722,10 @@ impl DriveBackend for Cia402Drive {
             (Phase::Operational(_), None) => {
                 match self.statusword.map(PowerState::from_statusword) {
                     None => DriveState::NotReady(NotReady::NoResponse),
+                    // Until every mapped TPDO arrived the feedback is incomplete.
+                    Some(_) if self.oldest_tpdo().0.is_none() => {
+                        DriveState::NotReady(NotReady::NoResponse)
+                    }
                     Some(PowerState::OperationEnabled) => DriveState::Enabled,
                     Some(PowerState::QuickStopActive) => DriveState::QuickStopActive,
                     Some(_) if self.stuck => DriveState::NotReady(NotReady::PowerStage),
@@ -710,7 +746,7 @@ impl DriveBackend for Cia402Drive {
                 .torque_pm
                 .filter(|_| rated > 0.0)
                 .map(|pm| self.trans.torque_to_force(permille_to_torque(pm, rated))),
-            stamp_ns: self.last_tpdo_ns.unwrap_or(0),
+            stamp_ns: self.oldest_tpdo().0.unwrap_or(0),
             state,
         }
     }
