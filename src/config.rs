@@ -983,8 +983,12 @@ impl Config {
         }
         let f = &self.safety;
         c.num("safety.e2e_window_ms", f.e2e_window_ms, Positive);
-        if f.e2e_error_threshold == 0 {
-            c.fail("safety.e2e_error_threshold", 0, "an integer >= 1");
+        if !(1..=crate::daemon::fault::E2E_THRESHOLD_MAX).contains(&f.e2e_error_threshold) {
+            c.fail(
+                "safety.e2e_error_threshold",
+                f.e2e_error_threshold,
+                "an integer in 1..=64",
+            );
         }
         c.num("safety.settle_velocity", f.settle_velocity, Positive);
         c.num("safety.settle_time_ms", f.settle_time_ms, NonNegative);

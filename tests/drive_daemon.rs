@@ -814,9 +814,10 @@ fn drop_one_tpdo(l: &mut InLoop, cfg: &Config, tpdo1: bool, max: u64) -> (u64, f
 fn a_drive_that_stops_one_tpdo_is_a_feedback_timeout_within_the_timeout() {
     let cfg = cia_cfg();
     // Core and backend timeout: can.feedback_timeout_ms, drive.cia402.feedback_timeout_ms.
-    let timeout_ms = (cfg.can.feedback_timeout_ms.max(f64::from(
-        cfg.drive.cia402.unwrap().feedback_timeout_ms,
-    )))
+    let timeout_ms = (cfg
+        .can
+        .feedback_timeout_ms
+        .max(f64::from(cfg.drive.cia402.unwrap().feedback_timeout_ms)))
     .ceil() as u64;
     for tpdo1 in [true, false] {
         for phase in ["releasing", "holding"] {
@@ -846,7 +847,9 @@ fn a_drive_that_stops_one_tpdo_is_a_feedback_timeout_within_the_timeout() {
             // The backend names the TPDO that stopped by its COB-ID.
             let cob = if tpdo1 { 0x185 } else { 0x285 };
             assert_eq!(
-                l.core.snapshot().drives[0].latched.map(|f| (f.cause, f.code)),
+                l.core.snapshot().drives[0]
+                    .latched
+                    .map(|f| (f.cause, f.code)),
                 Some((FaultCause::FeedbackTimeout, cob)),
                 "{what}"
             );

@@ -26,7 +26,7 @@
 //! backend keeps trying, a grasp is refused with the reason, and
 //! [`Snapshot::drives`] shows it.
 
-use super::fault::{Fault, FaultCode, FaultSet};
+use super::fault::{E2eWindow, Fault, FaultCode, FaultSet};
 use crate::can::codec::{DaemonState, DaemonStatus, GraspPhase, SensorSample};
 use crate::can::{BusState, Codec, DecodeError, DecodeStats, E2eMonitor, Frame, Message};
 use crate::config::{Config, SafeState, SafetyConfig, StartPolicy};
@@ -480,7 +480,6 @@ pub struct Core {
     sensor_timeout_ns: u64,
     feedback_timeout_ns: u64,
     status_period_ns: u64,
-    e2e_window_ns: u64,
     drive_enable_timeout_ns: u64,
     /// One backend per finger.
     drives: DriveSet,
@@ -517,8 +516,8 @@ pub struct Core {
     hold_target: [f64; 2],
     settle_since_ns: Option<u64>,
     grasp: Option<GraspReport>,
-    e2e_window_start_ns: u64,
-    e2e_window_errors: u32,
+    /// Bad frames on our IDs (`e2e_errors`).
+    e2e_window: E2eWindow,
     /// Rolling counter of the `Status` stream.
     status_counter: u8,
     next_status_ns: u64,
@@ -541,7 +540,6 @@ impl Core {
             sensor_timeout_ns: ms(cfg.can.sensor_timeout_ms),
             feedback_timeout_ns: ms(cfg.can.feedback_timeout_ms),
             status_period_ns: ms(cfg.can.status_period_ms),
-            e2e_window_ns: ms(cfg.safety.e2e_window_ms),
             drive_enable_timeout_ns: ms(cfg.safety.drive_enable_timeout_ms),
             drives: DriveSet::from_config(cfg),
             drive_state: [None; 2],
@@ -567,8 +565,10 @@ impl Core {
             hold_target: cfg.gripper.x_init,
             settle_since_ns: None,
             grasp: None,
-            e2e_window_start_ns: 0,
-            e2e_window_errors: 0,
+            e2e_window: E2eWindow::new(
+                cfg.safety.e2e_error_threshold,
+                ms(cfg.safety.e2e_window_ms),
+            ),
             status_counter: 0,
             next_status_ns: 0,
             counters: Counters::default(),
@@ -830,11 +830,7 @@ impl Core {
     }
 
     fn e2e_error(&mut self, now_ns: u64) {
-        if now_ns.saturating_sub(self.e2e_window_start_ns) > self.e2e_window_ns {
-            self.e2e_window_start_ns = now_ns;
-            self.e2e_window_errors = 0;
-        }
-        self.e2e_window_errors += 1;
+        self.e2e_window.record(now_ns);
     }
 
     /// Takes a bus state change reported by the transport.
@@ -994,7 +990,7 @@ impl Core {
                     }
                     return Err(CommandError::FaultPersists(p.code));
                 }
-                self.e2e_window_errors = 0;
+                self.e2e_window.reset();
                 self.fault = None;
                 self.causes = FaultSet::EMPTY;
                 self.drive_latched = [None; 2];
@@ -1117,9 +1113,7 @@ impl Core {
         if self.bus == BusState::BusOff {
             d.add(FaultCode::BusOff, None);
         }
-        if self.e2e_window_errors >= self.safety.e2e_error_threshold
-            && now_ns.saturating_sub(self.e2e_window_start_ns) <= self.e2e_window_ns
-        {
+        if self.e2e_window.present(now_ns) {
             d.add(FaultCode::E2eErrors, None);
         }
         if self.ready_since_ns.is_none() {
@@ -1461,6 +1455,7 @@ mod tests {
     use crate::config::StartPolicy;
     use crate::sim::inloop::InLoop;
     use crate::sim::node::SimFaults;
+    use embedded_can::Frame as _;
 
     /// Eq. 5 behind u only where the controller evaluated it at this
     /// sample and did not clamp it: a held encoder sample (u = u_raw = 0)
@@ -1614,7 +1609,7 @@ mod tests {
             n = (k * 5) & 0x0F;
             core.handle_frame(1_000 * u64::from(k), &codec.encode(&sample, n).unwrap());
         }
-        assert_eq!(core.e2e_window_errors, 0);
+        assert_eq!(core.e2e_window.recent(7_000), 0);
         assert_eq!(core.counters.lost_frames, 6);
         core.tick(10_000);
         for k in 0..6u8 {
@@ -1624,7 +1619,69 @@ mod tests {
                 &codec.encode(&sample, n).unwrap(),
             );
         }
-        assert_eq!(core.e2e_window_errors, 6);
+        assert_eq!(core.counters.bad_frames, 6);
+        assert!(core.e2e_window.present(30_000));
+    }
+
+    /// Issue 21, item 6: E2E errors count in a sliding window. One bad
+    /// frame, then 3 + 4 within 1 ms around the 100 ms mark of the first:
+    /// a fixed window restarted there and never reached 5; eight bad
+    /// frames within 100 ms latch `e2e_errors`.
+    #[test]
+    fn a_burst_of_e2e_errors_across_a_window_boundary_latches() {
+        use crate::can::codec::SensorSample;
+        use crate::can::{Codec, Finger, Message};
+        let cfg = Config::default();
+        let codec = Codec::from_config(&cfg.can);
+        let mut l = ready(&cfg);
+        let bad = || {
+            let sample = Message::SensorSample(
+                Finger::ALL[0],
+                SensorSample {
+                    rli: 0.01,
+                    tof: 0.05,
+                    tof_below_min: false,
+                    tof_out_of_range: false,
+                    rli_saturated: false,
+                    sensor_fault: false,
+                    sample_time_us: 0,
+                },
+            );
+            let f = codec.encode(&sample, 0).unwrap();
+            let mut d = [0u8; 8];
+            d[..f.data().len()].copy_from_slice(f.data());
+            d[0] ^= 0xFF; // CRC byte
+            Frame::new_standard(f.raw_id() as u16, &d[..f.data().len()]).unwrap()
+        };
+        let window_ns = (cfg.safety.e2e_window_ms * 1e6) as u64;
+        let t0 = l.now_ns();
+        l.core.handle_frame(t0, &bad());
+        // Up to the 100 ms mark, three bad frames in its last 0.5 ms, four in the next 0.5 ms.
+        while l.now_ns() + 1_000_000 < t0 + window_ns {
+            l.step();
+        }
+        let edge = t0 + window_ns;
+        for k in 0..3u64 {
+            l.core.handle_frame(edge - 400_000 + k * 100_000, &bad());
+        }
+        for k in 0..4u64 {
+            l.core.handle_frame(edge + 100_000 + k * 100_000, &bad());
+        }
+        l.step();
+        l.step();
+        assert_eq!(l.core.counters.bad_frames, 8);
+        assert_eq!(
+            l.core.fault().map(|f| f.code),
+            Some(FaultCode::E2eErrors),
+            "8 bad frames within 1 ms"
+        );
+        // A clear is refused until a window passed since the fifth in a row.
+        assert_eq!(
+            l.command(Command::ClearFault),
+            Err(CommandError::FaultPersists(FaultCode::E2eErrors))
+        );
+        l.run_until(105, |_, _| false);
+        l.command(Command::ClearFault).unwrap();
     }
 
     /// The enable-timer generation: an e-stop and its clear taken before

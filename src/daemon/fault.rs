@@ -165,6 +165,79 @@ impl FaultSet {
     }
 }
 
+/// Most bad frames `safety.e2e_error_threshold` may ask for (the size of
+/// [`E2eWindow`]'s ring).
+pub const E2E_THRESHOLD_MAX: u32 = 64;
+
+/// The E2E error rule, "at least `threshold` bad frames within `window`",
+/// as a sliding window: a ring of the newest bad frames' times, so a burst
+/// that straddles any instant counts whole. Fixed size, no allocation.
+#[derive(Debug, Clone, Copy)]
+pub struct E2eWindow {
+    times: [u64; E2E_THRESHOLD_MAX as usize],
+    threshold: usize,
+    window_ns: u64,
+    /// Ring: the next slot to write, and how many are filled.
+    next: usize,
+    len: usize,
+    /// When the threshold was last reached within the window.
+    tripped_ns: Option<u64>,
+}
+
+impl E2eWindow {
+    /// `threshold` bad frames (1..=[`E2E_THRESHOLD_MAX`], clamped) within `window_ns`.
+    pub fn new(threshold: u32, window_ns: u64) -> Self {
+        Self {
+            times: [0; E2E_THRESHOLD_MAX as usize],
+            threshold: threshold.clamp(1, E2E_THRESHOLD_MAX) as usize,
+            window_ns,
+            next: 0,
+            len: 0,
+            tripped_ns: None,
+        }
+    }
+
+    /// A bad frame at `now_ns`.
+    pub fn record(&mut self, now_ns: u64) {
+        self.times[self.next] = now_ns;
+        self.next = (self.next + 1) % self.threshold;
+        self.len = (self.len + 1).min(self.threshold);
+        // The oldest of the newest `threshold` is the slot written next.
+        let oldest = self.times[if self.len < self.threshold {
+            0
+        } else {
+            self.next
+        }];
+        if self.len == self.threshold && now_ns.saturating_sub(oldest) <= self.window_ns {
+            self.tripped_ns = Some(now_ns);
+        }
+    }
+
+    /// The threshold was reached within the last window before `now_ns`:
+    /// the condition is present (a clear is refused) until a whole window
+    /// passed since.
+    pub fn present(&self, now_ns: u64) -> bool {
+        self.tripped_ns
+            .is_some_and(|t| now_ns.saturating_sub(t) <= self.window_ns)
+    }
+
+    /// Bad frames within the window before `now_ns` (of the newest
+    /// `threshold`: the ring holds no more).
+    pub fn recent(&self, now_ns: u64) -> usize {
+        self.times[..self.len]
+            .iter()
+            .filter(|&&t| now_ns.saturating_sub(t) <= self.window_ns)
+            .count()
+    }
+
+    /// Forgets every bad frame (a clear that succeeded).
+    pub fn reset(&mut self) {
+        self.len = 0;
+        self.next = 0;
+        self.tripped_ns = None;
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -187,5 +260,42 @@ mod tests {
         for c in FaultCode::ALL {
             assert!(c.index() < 32, "FaultSet holds 32 codes");
         }
+    }
+
+    #[test]
+    fn the_e2e_window_slides() {
+        const MS: u64 = 1_000_000;
+        // 5 within 100 ms, at any offset: 0, then 4 at 99.x ms.
+        let mut w = E2eWindow::new(5, 100 * MS);
+        w.record(0);
+        for k in 0..4 {
+            w.record(99 * MS + k * 100_000);
+        }
+        assert!(w.present(100 * MS));
+        // The fifth 100.1 ms after the first: four within the window only.
+        let mut w = E2eWindow::new(5, 100 * MS);
+        w.record(0);
+        for k in 0..4 {
+            w.record(100 * MS + 100_000 + k);
+        }
+        assert!(!w.present(101 * MS));
+        assert_eq!(w.recent(101 * MS), 4);
+        w.record(101 * MS);
+        assert!(w.present(101 * MS));
+        assert!(w.present(201 * MS));
+        assert!(!w.present(201 * MS + 1), "a whole window after the trip");
+        w.reset();
+        assert_eq!(w.recent(201 * MS), 0);
+        // A threshold of 1 and the largest one.
+        let mut w = E2eWindow::new(1, MS);
+        w.record(5);
+        assert!(w.present(5));
+        let mut w = E2eWindow::new(E2E_THRESHOLD_MAX, MS);
+        for k in 0..u64::from(E2E_THRESHOLD_MAX) - 1 {
+            w.record(k);
+        }
+        assert!(!w.present(100));
+        w.record(100);
+        assert!(w.present(100));
     }
 }
