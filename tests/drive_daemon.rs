@@ -857,3 +857,145 @@ fn a_drive_that_stops_one_tpdo_is_a_feedback_timeout_within_the_timeout() {
         }
     }
 }
+
+fn mit_ready(cfg: &Config) -> InLoop {
+    let mut l = InLoop::new(cfg);
+    let n = l.run_until(500, |l, _| {
+        l.core.ready()
+            && l.core
+                .snapshot()
+                .drives
+                .iter()
+                .all(|d| d.state == Some(DriveState::Enabled))
+    });
+    assert!(n < 500);
+    l
+}
+
+/// Issue 21, item 2: a clear is refused while a feedback timeout persists
+/// (it ran under the post-clear grace, which skipped the feedback age), and
+/// a backend that has not heard from its actuator since the reset is never
+/// `Ready`. Before: clear #1 accepted, `feedback_timeout` again 102 ms
+/// later; clear #2 accepted and `idle`, drives `[Ready, Ready]`, next to a
+/// dead actuator.
+#[test]
+fn a_clear_is_refused_while_an_actuator_stays_silent() {
+    let cfg = drives_cfg::mit_cfg();
+    let mut l = mit_ready(&cfg);
+    l.command(grasp()).unwrap();
+    l.run_until(200, |_, _| false);
+    l.gripper.mit_mut().unwrap().actuators[0].faults.no_reply = true;
+    let n = l.run_until(60, |l, _| l.core.state() == DaemonState::Fault);
+    assert!(n < 60);
+    for attempt in 0..3 {
+        l.run_until(150, |_, _| false);
+        assert_eq!(
+            l.command(Command::ClearFault),
+            Err(CommandError::FaultPersists(FaultCode::FeedbackTimeout)),
+            "clear #{attempt}"
+        );
+        l.run_until(500, |l, _| {
+            assert_eq!(l.core.state(), DaemonState::Fault);
+            assert_ne!(l.core.snapshot().drives[0].state, Some(DriveState::Ready));
+            false
+        });
+    }
+    // Back: the clear goes through and both actuators enable again.
+    l.gripper.mit_mut().unwrap().actuators[0].faults.no_reply = false;
+    l.run_until(5, |_, _| false);
+    l.command(Command::ClearFault).unwrap();
+    let n = l.run_until(300, |l, _| {
+        l.core
+            .snapshot()
+            .drives
+            .iter()
+            .all(|d| d.state == Some(DriveState::Enabled))
+    });
+    assert!(n < 300, "{:?}", l.core.snapshot().drives);
+    // Silent again right after a clear: not Ready, and the timeout again.
+    l.gripper.mit_mut().unwrap().actuators[0].faults.no_reply = true;
+    let n = l.run_until(60, |l, _| l.core.state() == DaemonState::Fault);
+    assert!(n < 60, "after {n} ms");
+    assert_eq!(l.core.fault().unwrap().code, FaultCode::FeedbackTimeout);
+}
+
+/// Issue 21, item 4: a refused clear changes nothing: no reset frames, no
+/// cause dropped, no backend state. CiA 402: node 5's heartbeat lost and
+/// sensor 1 silent, then the heartbeat back: the clear is refused for the
+/// sensor, `drive_fault` stays a cause, and node 5 is sent no NMT or SDO.
+#[test]
+fn a_refused_clear_changes_nothing_cia402() {
+    let cfg = cia_cfg();
+    let (mut l, _) = ready(&cfg);
+    let mut mon = l.bus.endpoint("monitor");
+    l.gripper.cia402_mut().unwrap().heartbeat_silent = [true, false];
+    l.run_until(100, |l, _| l.core.state() == DaemonState::Fault);
+    let mut f = l.gripper.faults();
+    f.sensor_silent = [false, true];
+    l.gripper.set_faults(f);
+    l.run_until(20, |_, _| false);
+    l.gripper.cia402_mut().unwrap().heartbeat_silent = [false, false];
+    l.run_until(20, |_, _| false);
+    while let Ok(Some(_)) = embedded_can_recv(&mut mon) {}
+    let causes = l.core.causes();
+    assert!(causes.contains(FaultCode::DriveFault) && causes.contains(FaultCode::SensorTimeout));
+    assert_eq!(
+        l.command(Command::ClearFault),
+        Err(CommandError::FaultPersists(FaultCode::SensorTimeout))
+    );
+    assert!(
+        l.core.causes().contains(FaultCode::DriveFault),
+        "drive_fault dropped out: {:?}",
+        l.core.causes()
+    );
+    l.run_until(50, |_, _| false);
+    let mut sent = Vec::new();
+    while let Ok(Some(fr)) = embedded_can_recv(&mut mon) {
+        sent.push(fr.raw_id());
+    }
+    assert!(
+        !sent.iter().any(|&id| id == 0x000 || id == 0x605),
+        "NMT or SDO to node 5 after a refused clear: {sent:x?}"
+    );
+    assert!(l.core.causes().contains(FaultCode::DriveFault));
+    assert!(matches!(
+        l.core.snapshot().drives[0].state,
+        Some(DriveState::Fault(_))
+    ));
+}
+
+/// Item 4 on MIT: a refused clear leaves the backend's latched fault.
+#[test]
+fn a_refused_clear_changes_nothing_mit() {
+    let cfg = drives_cfg::mit_cfg();
+    let mut l = mit_ready(&cfg);
+    l.gripper.mit_mut().unwrap().actuators[1].faults.error_byte = 3;
+    l.run_until(20, |l, _| l.core.state() == DaemonState::Fault);
+    let mut f = l.gripper.faults();
+    f.sensor_silent = [true, false];
+    l.gripper.set_faults(f);
+    l.run_until(20, |_, _| false);
+    l.gripper.mit_mut().unwrap().actuators[1].faults.error_byte = 0;
+    l.run_until(5, |_, _| false);
+    assert_eq!(
+        l.command(Command::ClearFault),
+        Err(CommandError::FaultPersists(FaultCode::SensorTimeout))
+    );
+    l.run_until(50, |_, _| false);
+    assert!(
+        matches!(
+            l.core.snapshot().drives[1].state,
+            Some(DriveState::Fault(f)) if f.cause == FaultCause::ErrorByte
+        ),
+        "{:?}",
+        l.core.snapshot().drives[1]
+    );
+    assert!(l.core.causes().contains(FaultCode::DriveFault));
+}
+
+fn embedded_can_recv(
+    ep: &mut proxgrip::can::MemEndpoint,
+) -> Result<Option<proxgrip::can::Frame>, proxgrip::can::TransportError> {
+    use proxgrip::can::CanTransport;
+    ep.try_recv()
+}

@@ -443,29 +443,39 @@ struct FeedbackIn {
     rx_ns: u64,
 }
 
-/// What [`Core::detect`] found: every cause present, the first with its finger.
+/// What [`Core::detect`] found: every cause present with its finger, and
+/// the first that blocks a clear.
 #[derive(Debug, Clone, Copy, Default)]
 struct Detected {
-    now_ns: u64,
     set: FaultSet,
     finger: [Option<u8>; FaultCode::COUNT],
-    first: Option<Fault>,
+    /// The first cause found that is not only a backend's latched fault
+    /// its own reset may remove (those do not block a clear).
+    blocking: Option<FaultCode>,
 }
 
 impl Detected {
     fn add(&mut self, code: FaultCode, finger: Option<usize>) {
-        let finger = finger.map(|j| j as u8);
+        self.add_resettable(code, finger);
+        self.blocking.get_or_insert(code);
+    }
+
+    /// A cause a clear's fault reset may remove.
+    fn add_resettable(&mut self, code: FaultCode, finger: Option<usize>) {
         if self.set.insert(code) {
-            self.finger[code.index()] = finger;
-        }
-        if self.first.is_none() {
-            self.first = Some(Fault {
-                code,
-                finger,
-                at_ns: self.now_ns,
-            });
+            self.finger[code.index()] = finger.map(|j| j as u8);
         }
     }
+}
+
+/// For whom [`Core::detect`] judges.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Judge {
+    /// The tick's supervision: backend faults wait out the post-clear grace.
+    Tick,
+    /// A `clear`: every fact, no grace; backend faults their reset may
+    /// remove do not block ([`Detected::blocking`]).
+    Clear,
 }
 
 /// The daemon core for one gripper.
@@ -943,14 +953,6 @@ impl Core {
                     }
                     return Err(wrong(self.state));
                 }
-                // The backends' fault reset (CiA 402: controlword bit 7
-                // edge; a lost drive is configured again; proxgrip has
-                // none), and where it acts later, time for it to act before
-                // their faults count again.
-                self.drive_reset = true;
-                if self.drives.fault_reset_grace() {
-                    self.drive_reset_since = Some(now_ns);
-                }
                 // The clear re-arms the drives: a backend with a re-enable
                 // grace (proxgrip's watchdog handshake) restarts it from
                 // here, and the fault re-latches if the drive does not come
@@ -969,12 +971,16 @@ impl Core {
                 }
                 self.refresh_supervised(now_ns);
                 // Refused while any cause is present (E2E errors count until
-                // their window expires); the causes that are gone leave the
+                // their window expires), judged on the facts: no post-clear
+                // grace, and a backend fault blocks unless the backend's own
+                // reset may remove it. The causes that are gone leave the
                 // set, so `status` shows what still blocks. An e-stop is a
                 // request, not a condition: only a clear that succeeds ends
-                // it, so a refused clear never lets the drives out of zero torque.
-                let present = self.detect(now_ns);
-                if let Some(p) = present.first {
+                // it, so a refused clear never lets the drives out of zero
+                // torque. A refused clear changes nothing else: no reset
+                // goes to the backends, no present cause leaves the set.
+                let present = self.detect(now_ns, Judge::Clear);
+                if let Some(code) = present.blocking {
                     self.ready_since_ns = saved;
                     self.drive_epoch = saved_epoch;
                     self.refresh_supervised(now_ns);
@@ -988,7 +994,15 @@ impl Core {
                             self.counters.faults[c.index()] += 1;
                         }
                     }
-                    return Err(CommandError::FaultPersists(p.code));
+                    return Err(CommandError::FaultPersists(code));
+                }
+                // The backends' fault reset (CiA 402: controlword bit 7
+                // edge; a lost drive is configured again; MIT: the latched
+                // fault; proxgrip has none), and where it acts later, time
+                // for it to act before their faults count again.
+                self.drive_reset = true;
+                if self.drives.fault_reset_grace() {
+                    self.drive_reset_since = Some(now_ns);
                 }
                 self.e2e_window.reset();
                 self.fault = None;
@@ -1105,11 +1119,8 @@ impl Core {
     }
 
     /// Every fault condition present now, and the first of them.
-    fn detect(&self, now_ns: u64) -> Detected {
-        let mut d = Detected {
-            now_ns,
-            ..Detected::default()
-        };
+    fn detect(&self, now_ns: u64, judge: Judge) -> Detected {
+        let mut d = Detected::default();
         if self.bus == BusState::BusOff {
             d.add(FaultCode::BusOff, None);
         }
@@ -1128,7 +1139,7 @@ impl Core {
                     d.add(FaultCode::SensorFault, Some(j));
                 }
             }
-            self.detect_drive(now_ns, j, &mut d);
+            self.detect_drive(now_ns, j, judge, &mut d);
         }
         if let Some(j) = self.monitor.implausible() {
             d.add(FaultCode::SensorImplausible, Some(j));
@@ -1140,13 +1151,17 @@ impl Core {
     /// "not ready") and the travel range. After a `clear` a backend whose
     /// fault reset acts later ([`DriveSet::fault_reset_grace`]) gets
     /// `safety.drive_enable_timeout_ms` to leave its fault; still faulted
-    /// then, it latches again.
-    fn detect_drive(&self, now_ns: u64, j: usize, d: &mut Detected) {
-        let grace = self
-            .drive_reset_since
-            .is_some_and(|t| now_ns.saturating_sub(t) <= self.drive_enable_timeout_ns);
+    /// then, it latches again. The grace delays only that: the feedback
+    /// age is a fact no reset changes (a backend that has not heard from
+    /// its drive since keeps the old stamp, or has none: no sample, zero
+    /// torque).
+    fn detect_drive(&self, now_ns: u64, j: usize, judge: Judge, d: &mut Detected) {
+        let grace = judge == Judge::Tick
+            && self
+                .drive_reset_since
+                .is_some_and(|t| now_ns.saturating_sub(t) <= self.drive_enable_timeout_ns);
         let feedback = self.feedback[j];
-        if let (Some(f), false) = (feedback, grace) {
+        if let Some(f) = feedback {
             if now_ns.saturating_sub(f.rx_ns) > self.feedback_timeout_ns {
                 d.add(FaultCode::FeedbackTimeout, Some(j));
             }
@@ -1156,7 +1171,13 @@ impl Core {
                 FaultCause::FeedbackTimeout => FaultCode::FeedbackTimeout,
                 _ => FaultCode::DriveFault,
             };
-            d.add(code, Some(j));
+            // What the backend's own reset may clear (not a feedback age
+            // the core measured itself, added above) does not block a clear.
+            if judge == Judge::Clear && self.drives.fault_reset_grace() {
+                d.add_resettable(code, Some(j));
+            } else {
+                d.add(code, Some(j));
+            }
         }
         let Some(f) = feedback else { return };
         let x = f.position;
@@ -1273,7 +1294,7 @@ impl Core {
         }
         self.counters.drive_bad_frames = self.drives.bad_frames();
         // Every cause is latched as it appears, also while another is latched.
-        let found = self.detect(now_ns);
+        let found = self.detect(now_ns, Judge::Tick);
         for code in found.set.iter() {
             if !self.causes.contains(code) {
                 self.latch(now_ns, code, found.finger[code.index()]);

@@ -751,6 +751,13 @@ pub struct MitDrive {
     mode: Mode,
     fault: Option<DriveFault>,
     last_reply_ns: Option<u64>,
+    /// When the last fault reset went out: until a reply stamped after it
+    /// the actuator is not `Ready` (its stamp stays, so its age shows).
+    reset_ns: Option<u64>,
+    /// No reply within the feedback timeout as of the last poll (also out
+    /// of motor mode, where it is no fault of the backend's: the core's
+    /// feedback age is); never `Ready` then.
+    silent: bool,
     last: Option<MitReply>,
     reset_prev: bool,
     impedance_on_drive: bool,
@@ -786,6 +793,8 @@ impl MitDrive {
             mode: Mode::Off,
             fault: None,
             last_reply_ns: None,
+            reset_ns: None,
+            silent: true,
             last: None,
             reset_prev: false,
             impedance_on_drive: cfg.impedance_on_drive,
@@ -883,6 +892,17 @@ impl MitDrive {
     }
 }
 
+impl MitDrive {
+    /// A reply arrived, and after the last fault reset if there was one.
+    fn heard_since_reset(&self) -> bool {
+        match (self.last_reply_ns, self.reset_ns) {
+            (None, _) => false,
+            (Some(_), None) => true,
+            (Some(t), Some(r)) => t > r,
+        }
+    }
+}
+
 impl DriveBackend for MitDrive {
     fn on_frame(&mut self, now_ns: u64, frame: &Frame) -> bool {
         if frame.raw_id() != u32::from(self.codec.reply_id) || frame.is_extended() {
@@ -944,8 +964,11 @@ impl DriveBackend for MitDrive {
         }
         if reset_edge && self.fault.is_some() {
             self.fault = None;
-            self.last_reply_ns = None;
+            self.reset_ns = Some(now_ns);
         }
+        self.silent = self
+            .last_reply_ns
+            .is_none_or(|t| now_ns.saturating_sub(t) > self.timeout_ns);
         // Supervise the reply stream while the actuator should be answering.
         let waiting_since = match self.mode {
             Mode::On => self.last_reply_ns,
@@ -1006,7 +1029,9 @@ impl DriveBackend for MitDrive {
             (Some(f), _) => DriveState::Fault(f),
             (None, Mode::On) => DriveState::Enabled,
             (None, Mode::Entering { .. }) => DriveState::NotReady(NotReady::NoResponse),
-            (None, Mode::Off) if self.last.is_none() => DriveState::NotReady(NotReady::NoResponse),
+            (None, Mode::Off) if self.silent || !self.heard_since_reset() => {
+                DriveState::NotReady(NotReady::NoResponse)
+            }
             (None, Mode::Off) => DriveState::Ready,
         };
         let (position, velocity, force) = match self.last {
