@@ -382,6 +382,102 @@ fn hil_cia402_heartbeat_loss_faults_clear_reconfigures() {
     assert!(d.alive(), "{}", d.tail());
 }
 
+/// Issue 21, item 1 on vcan0: a drive that stops TPDO1 (statusword,
+/// position) while TPDO2 keeps coming, dropped as the grasp is released.
+/// Before, the frozen position turned the hold law into a 0.54 m/s command
+/// and the finger left its travel with no fault; now `feedback_timeout` of
+/// that drive, naming the TPDO's COB-ID, within the detection bound, zero
+/// torque, the finger inside its travel; `clear` once the TPDO is back.
+#[test]
+#[ignore = "needs vcan0 (kernel CAN): tests/hil/run, see the module docs"]
+fn hil_cia402_one_tpdo_lost_is_a_feedback_timeout() {
+    let Some(env) = env("hil_cia402_one_tpdo_lost_is_a_feedback_timeout") else {
+        return;
+    };
+    let (cfg_path, cfg) = env.config(&cia402_extra(&env));
+    let (mut d, mut sim, bus) = cia_pair(&env, &cfg_path, &cfg);
+    let mut api = CtlCli::new(&cfg.api.socket);
+    wait_ready(&env, &api, 0, Duration::from_secs(10), "start-up");
+    cia_grasp(&env, &bus, &mut api, &mut sim, &d, "grasp");
+    let t = sim.inject(
+        &SimFaults {
+            drive_tpdo1_silent: [true, false],
+            ..Default::default()
+        },
+        None,
+    );
+    api.command(Cmd::Release).expect("release");
+    let (drive, detected) = wait_drive_fault_or_timeout(&env, &bus, &api, 0, t, "TPDO1 lost");
+    let node = cfg.drive.cia402.expect("[drive.cia402]").node_ids[0];
+    assert_eq!(
+        drive["code"],
+        0x180 + u32::from(node),
+        "the latched code names TPDO1's COB-ID: {drive}"
+    );
+    let timeout_ms = cfg.can.feedback_timeout_ms.max(f64::from(
+        cfg.drive
+            .cia402
+            .expect("[drive.cia402]")
+            .feedback_timeout_ms,
+    ));
+    let bound = detection_bound(&env, &cfg, timeout_ms);
+    assert!(
+        detected <= bound,
+        "TPDO1 loss seen {detected:?}, bound {bound:?}"
+    );
+    let zero = wait_for(env.patient(Duration::from_secs(2)), || {
+        (sim.report().applied == [0.0, 0.0]).then_some(())
+    });
+    assert!(zero.is_some(), "torque after the fault: {:?}", sim.report());
+    let x = sim.report().x[0];
+    let (lo, hi) = (cfg.gripper.travel_min[0], cfg.gripper.travel_max[0]);
+    assert!(
+        (lo..=hi).contains(&x),
+        "finger 0 at {x} m, outside its travel {lo}..={hi}"
+    );
+    sim.clear();
+    let cleared = wait_for(env.patient(Duration::from_secs(3)), || {
+        api.command(Cmd::Clear).ok()
+    });
+    assert!(cleared.is_some(), "clear refused: {:?}", api.status_json());
+    let back = wait_ready(&env, &api, 0, Duration::from_secs(15), "after clear");
+    note(
+        env.test,
+        &format!("TPDO1 loss seen {detected:?} after the injection (bound {bound:?}); finger at {x:.4} m; ready {back:?} after clear"),
+    );
+    assert!(d.alive(), "{}", d.tail());
+}
+
+/// [`wait_drive_fault`] where the first fault may be the core's own
+/// `feedback_timeout` (its timeout may be the shorter one) or the drive's:
+/// either names finger j, and the drive's cause is `feedback_timeout`.
+fn wait_drive_fault_or_timeout(
+    env: &Env,
+    bus: &Bus,
+    api: &CtlCli,
+    j: usize,
+    after_ns: u64,
+    what: &str,
+) -> (serde_json::Value, Duration) {
+    let (t_fault, ..) = bus
+        .wait_status(after_ns, env.patient(Duration::from_secs(5)), |s, _| {
+            s == proxgrip::can::codec::DaemonState::Fault
+        })
+        .unwrap_or_else(|| panic!("{what}: no fault: {:?}", bus.status()));
+    let latched = wait_for(env.patient(Duration::from_secs(2)), || {
+        let (d, v) = drive_json(api, j);
+        (d["cause"] == "feedback_timeout").then_some((d, v))
+    });
+    let (d, v) = latched
+        .unwrap_or_else(|| panic!("{what}: drive fault not latched: {:?}", drive_json(api, j)));
+    assert!(
+        v["fault"]["code"] == "feedback_timeout" || v["fault"]["code"] == "drive_fault",
+        "{what}: {v}"
+    );
+    assert_eq!(v["fault"]["finger"], j, "{what}: {v}");
+    (d, Duration::from_nanos(t_fault.saturating_sub(after_ns)))
+}
+
 #[test]
 #[ignore = "needs vcan0 (kernel CAN): tests/hil/run, see the module docs"]
 fn hil_cia402_sdo_failure_at_start_up_is_retried() {

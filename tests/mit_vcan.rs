@@ -188,6 +188,23 @@ fn hil_mit_silent_actuator_and_error_byte_fault() {
         let st = api.status().expect("status");
         assert_eq!(st.state, "fault", "{what}");
         note(env.test, &format!("{what}: {:?}", st.fault));
+        if code == FaultCode::FeedbackTimeout {
+            // Issue 21, item 2: while the actuator stays silent every clear
+            // is refused (twice, further apart than the post-clear grace,
+            // which used to hide the cause), and it never reads `ready`.
+            let grace = Duration::from_secs_f64(cfg.safety.drive_enable_timeout_ms * 1e-3);
+            for attempt in 0..2 {
+                let r = api.command(Cmd::Clear);
+                assert!(
+                    r.as_ref().is_err_and(|e| e.contains("feedback_timeout")),
+                    "{what}: clear #{attempt} while silent: {r:?}"
+                );
+                std::thread::sleep(grace + Duration::from_millis(100));
+                let v = api.status_json().expect("status --json");
+                assert_eq!(v["state"], "fault", "{what}: after clear #{attempt}: {v}");
+                assert_ne!(v["drives"][0]["state"], "ready", "{what}: {v}");
+            }
+        }
         sim.clear();
         let t1 = monotonic_now_ns();
         let cleared = wait_for(env.patient(Duration::from_secs(3)), || {
