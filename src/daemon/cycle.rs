@@ -15,8 +15,11 @@
 //! own `SampleTime` keeps saying when it sampled; the controller goes on
 //! using it unchanged. A frame that misses the window is not lost: it is
 //! the newest value at the next tick, and a stream that stays silent trips
-//! the usual receive timeouts (`can.sensor_timeout_ms`, …): the cycle adds
-//! no fault of its own.
+//! the usual receive timeouts (`can.sensor_timeout_ms`, …): every input the
+//! cycle waits for has its own receive stamp (each sensor, each drive's
+//! feedback, and for CiA 402 each TPDO), so a run of cycles that miss one
+//! input beyond its timeout is that stream's timeout fault, naming it; the
+//! cycle adds no fault of its own.
 //!
 //! No clock, no I/O, no allocation: times are passed in.
 
