@@ -399,6 +399,9 @@ fn hil_cia402_one_tpdo_lost_is_a_feedback_timeout() {
     let mut api = CtlCli::new(&cfg.api.socket);
     wait_ready(&env, &api, 0, Duration::from_secs(10), "start-up");
     cia_grasp(&env, &bus, &mut api, &mut sim, &d, "grasp");
+    // Released first: the injection takes a control-socket round trip, and
+    // the fault may come before a release sent after it.
+    api.command(Cmd::Release).expect("release");
     let t = sim.inject(
         &SimFaults {
             drive_tpdo1_silent: [true, false],
@@ -406,7 +409,6 @@ fn hil_cia402_one_tpdo_lost_is_a_feedback_timeout() {
         },
         None,
     );
-    api.command(Cmd::Release).expect("release");
     let (drive, detected) = wait_drive_fault_or_timeout(&env, &bus, &api, 0, t, "TPDO1 lost");
     let node = cfg.drive.cia402.expect("[drive.cia402]").node_ids[0];
     assert_eq!(

@@ -196,7 +196,9 @@ fn hil_mit_silent_actuator_and_error_byte_fault() {
             for attempt in 0..2 {
                 let r = api.command(Cmd::Clear);
                 assert!(
-                    r.as_ref().is_err_and(|e| e.contains("feedback_timeout")),
+                    r.as_ref().is_err_and(
+                        |e| e.contains("fault_persists") && e.contains("FeedbackTimeout")
+                    ),
                     "{what}: clear #{attempt} while silent: {r:?}"
                 );
                 std::thread::sleep(grace + Duration::from_millis(100));
