@@ -189,6 +189,16 @@ pub enum FixedMapping {
     /// The RPDO also carries target velocity 0x60FF (32 bit), which a
     /// torque master has no value for.
     RpdoWithTargetVelocity,
+    /// RPDO 0x6040 + 0x6071, TPDO1 0x6041 + 0x6064, TPDO2 0x606C + 0x6077,
+    /// with `index` mapped as `bits` bits (appended to the RPDO if not among
+    /// them, e.g. 0x6060): a drive whose fixed mapping does not match the
+    /// object's data type.
+    MappedAs {
+        /// The object.
+        index: u16,
+        /// Its mapped length [bit].
+        bits: u8,
+    },
 }
 
 /// What the simulated drive does to its master.
@@ -347,12 +357,44 @@ impl SimDrive {
                 (0x1A00, &[0x6041_0010, 0x6064_0020, 0x6077_0010]),
                 (0x1A01, &[0x606C_0020]),
             ],
+            FixedMapping::MappedAs { index, bits } => return self.apply_mapped_as(index, bits),
         };
         for (idx, entries) in maps {
-            self.set(idx, 0, entries.len() as u32);
-            for (i, v) in entries.iter().enumerate() {
-                self.set(idx, i as u8 + 1, *v);
+            self.set_mapping(idx, entries);
+        }
+    }
+
+    fn set_mapping(&mut self, idx: u16, entries: &[u32]) {
+        self.set(idx, 0, entries.len() as u32);
+        for (i, v) in entries.iter().enumerate() {
+            self.set(idx, i as u8 + 1, *v);
+        }
+    }
+
+    /// [`FixedMapping::MappedAs`]. 0x6077 is in TPDO2, so that any one
+    /// entry up to 32 bits keeps every PDO within 8 bytes.
+    fn apply_mapped_as(&mut self, index: u16, bits: u8) {
+        let mut maps: [(u16, [u32; 4], usize); 3] = [
+            (0x1600, [0x6040_0010, 0x6071_0010, 0, 0], 2),
+            (0x1A00, [0x6041_0010, 0x6064_0020, 0, 0], 2),
+            (0x1A01, [0x606C_0020, 0x6077_0010, 0, 0], 2),
+        ];
+        let entry = u32::from(index) << 16 | u32::from(bits);
+        let mut found = false;
+        for (_, entries, n) in &mut maps {
+            for e in &mut entries[..*n] {
+                if (*e >> 16) as u16 == index {
+                    *e = entry;
+                    found = true;
+                }
             }
+        }
+        if !found {
+            maps[0].1[2] = entry;
+            maps[0].2 = 3;
+        }
+        for (idx, entries, n) in maps {
+            self.set_mapping(idx, &entries[..n]);
         }
     }
 
