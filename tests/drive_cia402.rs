@@ -341,6 +341,81 @@ fn fixed_mapping_without_velocity_is_refused_naming_the_object() {
     assert_eq!(f.cause, FaultCause::Configuration);
 }
 
+/// A fixed mapping entry whose length is not its object's data type length
+/// would be packed/unpacked at that length: 0x6071 as 8 bits sends the low
+/// byte of the torque (-300 ‰ = 0xFED4 arrives as 0xD4 = -44, +200 ‰ as
+/// 0xC8 = -56: sign flipped), 0x6064 as 16 bits wraps the position.
+#[test]
+fn a_fixed_mapping_entry_of_the_wrong_length_is_refused_naming_pdo_object_and_lengths() {
+    // (object, the PDO the simulated drive maps it in, its data type length [bit])
+    let objects: [(u16, u16, u8); 9] = [
+        (0x6040, 0x1600, 16),
+        (0x6071, 0x1600, 16),
+        (0x6060, 0x1600, 8),
+        (0x6072, 0x1600, 16),
+        (0x60B2, 0x1600, 16),
+        (0x6041, 0x1A00, 16),
+        (0x6064, 0x1A00, 32),
+        (0x606C, 0x1A01, 32),
+        (0x6077, 0x1A01, 16),
+    ];
+    for (index, pdo, expected) in objects {
+        for bits in [8u8, 16, 24, 32] {
+            let mut rig = Rig::new(SimPitfalls {
+                fixed_mapping: Some(FixedMapping::MappedAs { index, bits }),
+                ..Default::default()
+            });
+            if bits == expected {
+                // The same layout at the right length is used.
+                rig.run_until(300, DriveRequest::force(1.0), enabled);
+                continue;
+            }
+            rig.run(300, DriveRequest::force(1.0));
+            let err = rig.master.startup_error().unwrap_or_else(|| {
+                panic!(
+                    "{index:#06x} mapped as {bits} bits (data type {expected}) accepted: {:?}",
+                    rig.state()
+                )
+            });
+            let text = err.to_string();
+            let (p, i) = (format!("{pdo:#06x}"), format!("{index:#06x} ("));
+            let (b, e) = (format!(" {bits} bits"), format!(" {expected}"));
+            for part in [&p, &i, &b, &e] {
+                assert!(text.contains(part.as_str()), "{part:?} not in {text}");
+            }
+            let DriveState::Fault(f) = rig.state() else {
+                panic!("{index:#06x} as {bits} bits: {:?}", rig.state())
+            };
+            assert_eq!(f.cause, FaultCause::Configuration);
+            assert_ne!(rig.sim.power_state(), PowerState::OperationEnabled);
+            assert_eq!(rig.sim.torque(), 0.0);
+        }
+    }
+    // The review's case, in full.
+    let mut rig = Rig::new(SimPitfalls {
+        fixed_mapping: Some(FixedMapping::MappedAs {
+            index: 0x6071,
+            bits: 8,
+        }),
+        ..Default::default()
+    });
+    rig.run(300, DriveRequest::force(1.0));
+    let err = rig.master.startup_error().expect("refused");
+    assert_eq!(
+        err,
+        StartupError::MappingLength {
+            pdo: 0x1600,
+            index: 0x6071,
+            bits: 8,
+            expected: 16
+        }
+    );
+    assert_eq!(
+        err.to_string(),
+        "0x1600: the drive's fixed PDO mapping maps 0x6071 (target torque) with 8 bits, its data type has 16; refused"
+    );
+}
+
 #[test]
 fn refused_heartbeat_producer_is_logged_and_guarded_by_tpdo_timeout() {
     let mut rig = Rig::new(SimPitfalls {

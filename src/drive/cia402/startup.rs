@@ -20,7 +20,10 @@
 //!    A fixed RPDO mapping may carry more than the two objects only if
 //!    the master has a defined value for each extra one ([`rpdo_extra`]:
 //!    0x6060 = 10, 0x6072 = the max torque of step 10, 0x60B2 torque
-//!    offset = 0); any other object is refused by name.
+//!    offset = 0); any other object is refused by name. Each object the
+//!    master writes or reads must be mapped with its data type's length
+//!    ([`object_bits`]), else the start-up is refused naming PDO, object
+//!    and both lengths.
 //! 5. RPDO1 event timer 0x1400:05 = the RPDO timeout, so the drive itself
 //!    stops the torque when the master stops sending, **read back**: it
 //!    must be 1..=`rpdo_timeout_ms`. If the drive refuses the write, the
@@ -74,6 +77,23 @@ pub fn rpdo_extra(index: u16, max_torque: u16) -> Option<i64> {
         0x6060 => Some(10),
         0x60B2 => Some(0),
         0x6072 => Some(i64::from(max_torque)),
+        _ => None,
+    }
+}
+
+/// Objects the master reads from the TPDOs (0x6077 when mapped).
+pub const TPDO_READ: [u16; 4] = [0x6041, 0x6064, 0x606C, 0x6077];
+
+/// Length [bit] of the data type of an object the master packs into or
+/// unpacks from a PDO (CiA 402: UNSIGNED16 controlword/statusword, INTEGER16
+/// target torque/torque actual/torque offset, UNSIGNED16 max torque,
+/// INTEGER32 position/velocity actual, INTEGER8 modes of operation); `None`
+/// for any other object.
+pub fn object_bits(index: u16) -> Option<u8> {
+    match index {
+        0x6060 => Some(8),
+        0x6040 | 0x6041 | 0x6071 | 0x6072 | 0x6077 | 0x60B2 => Some(16),
+        0x6064 | 0x606C => Some(32),
         _ => None,
     }
 }
@@ -311,6 +331,20 @@ pub enum StartupError {
         pdo: u16,
         /// What is missing.
         missing: Missing,
+    },
+    /// A fixed mapping carries an object the master uses with another
+    /// length than its data type's: it would be packed/unpacked at that
+    /// length (0x6071 as 8 bits: the torque's low byte, sign flipped).
+    #[error("{pdo:#06x}: the drive's fixed PDO mapping maps {index:#06x} ({}) with {bits} bits, its data type has {expected}; refused", object_name(*index))]
+    MappingLength {
+        /// Mapping object (0x1600, 0x1A00 or 0x1A01).
+        pdo: u16,
+        /// The object.
+        index: u16,
+        /// Its length in the mapping [bit].
+        bits: u8,
+        /// Its data type's length [bit].
+        expected: u8,
     },
     /// The drive's mapping cannot be used.
     #[error("{pdo:#06x}: {err}")]
@@ -970,6 +1004,27 @@ impl Startup {
 
     /// The mappings in effect hold what the master needs; else the error naming what is missing.
     fn check_mappings(&self) -> Result<(), StartupError> {
+        // Lengths first: an object present at the wrong length is no better
+        // than a missing one, and this names the PDO it is in. Objects the
+        // master neither reads nor writes only shift the others' offsets.
+        for p in Pdo::ALL {
+            for e in self.maps[p as usize].entries() {
+                // The RPDO's known objects are all written (unknown ones are
+                // refused below); the TPDOs' are read only if in TPDO_READ.
+                let used = p == Pdo::Rpdo1 || TPDO_READ.contains(&e.index);
+                match object_bits(e.index) {
+                    Some(expected) if used && e.bits != expected => {
+                        return Err(StartupError::MappingLength {
+                            pdo: p.map_index(),
+                            index: e.index,
+                            bits: e.bits,
+                            expected,
+                        })
+                    }
+                    _ => {}
+                }
+            }
+        }
         let check = |maps: &[Mapping], needed: &[u16]| {
             let mut missing = [None; 4];
             let mut n = 0;
@@ -1039,4 +1094,27 @@ pub fn max_torque_permille(limit_nm: f64, rated_nm: f64, max: u16) -> Result<u16
 fn ul_at(sdo: &mut SdoClient, now_ns: u64, step: Step) -> Option<Frame> {
     let (i, s) = step.object();
     sdo.upload(now_ns, i, s).ok().flatten()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_object_the_master_maps_has_its_data_type_length() {
+        for p in Pdo::ALL {
+            for e in p.wanted() {
+                assert_eq!(object_bits(e.index), Some(e.bits), "{:#06x}", e.index);
+            }
+        }
+        for i in RPDO_NEEDED.iter().chain(&TPDO_READ) {
+            assert!(object_bits(*i).is_some(), "{i:#06x}");
+        }
+        // An object rpdo_extra accepts has a length to check it against.
+        for i in 0..=u16::MAX {
+            if rpdo_extra(i, 0).is_some() {
+                assert!(object_bits(i).is_some(), "{i:#06x}");
+            }
+        }
+    }
 }
