@@ -334,6 +334,143 @@ fn enter_motor_mode_is_repeated_until_a_reply_after_it() {
     assert_eq!(rig.drive.feedback().state, DriveState::Enabled);
 }
 
+/// The actuator's link with `delay` [ns] from its reply to the master (the
+/// bus, the socket queues) and the first `drop_enters` enter frames lost on
+/// the way to it; one 1 ms cycle reads the replies due, then polls.
+struct DelayedRig {
+    drive: MitDrive,
+    sim: MitSimActuator,
+    now: u64,
+    delay: u64,
+    drop_enters: usize,
+    /// The next this many replies are lost.
+    drop_replies: usize,
+    /// Every frame the master sent, with its time.
+    sent: Vec<(u64, proxgrip::can::Frame)>,
+    /// Replies on their way: (due [ns], frame).
+    replies: std::collections::VecDeque<(u64, proxgrip::can::Frame)>,
+}
+
+impl DelayedRig {
+    fn new(delay: u64, drop_enters: usize) -> Self {
+        let rig = Rig::new();
+        Self {
+            drive: rig.drive,
+            sim: rig.sim,
+            now: 0,
+            delay,
+            drop_enters,
+            drop_replies: 0,
+            sent: Vec::new(),
+            replies: Default::default(),
+        }
+    }
+
+    fn cycle(&mut self, req: DriveRequest) {
+        self.now += MS;
+        while self
+            .replies
+            .front()
+            .is_some_and(|(due, _)| *due <= self.now)
+        {
+            let (due, r) = self.replies.pop_front().unwrap();
+            assert!(self.drive.on_frame(self.now, &r.with_timestamp(due)));
+        }
+        self.sim.advance(self.now);
+        let mut tx = TxFrames::new();
+        self.drive.poll(self.now, &req, &mut tx);
+        for f in tx.iter() {
+            self.sent.push((self.now, *f));
+            if decoded(f) == MitIncoming::Special(Special::EnterMotorMode) && self.drop_enters > 0 {
+                self.drop_enters -= 1;
+                continue;
+            }
+            let mut out = TxFrames::new();
+            self.sim.on_frame(self.now, f, &mut out);
+            for r in out.iter() {
+                if self.drop_replies > 0 {
+                    self.drop_replies -= 1;
+                    continue;
+                }
+                self.replies.push_back((self.now + self.delay, *r));
+            }
+        }
+    }
+}
+
+/// With more than one period between a frame and its answer, the answer to
+/// the last exit frame arrives after the first enter went out: it is no
+/// proof of motor mode (MIT replies carry no mode and no sequence number).
+/// Failed before the fix at 1.5 ms: with the first enter lost, that late
+/// answer to an exit was taken as proof, the backend reported `Enabled` and
+/// sent commands the actuator ignored out of motor mode (zero torque) for
+/// as long as it ran. Now `Enabled` only ever follows a reply to an enter.
+#[test]
+fn a_late_answer_to_an_exit_frame_is_no_proof_of_motor_mode() {
+    for delay in [MS / 2, 3 * MS / 2, 5 * MS / 2, 7 * MS] {
+        for drop_enters in [0, 1, 3] {
+            let mut rig = DelayedRig::new(delay, drop_enters);
+            // Out of motor mode: exit every cycle, answered `delay` later.
+            for _ in 0..20 {
+                rig.cycle(DriveRequest::DISABLED);
+            }
+            let case = format!("delay {} µs, {drop_enters} enter(s) lost", delay / 1000);
+            let mut enabled_at = None;
+            for k in 0..60 {
+                rig.cycle(DriveRequest::force(10.0));
+                if rig.drive.feedback().state == DriveState::Enabled {
+                    assert!(
+                        rig.sim.motor_mode(),
+                        "{case}: Enabled after {} cycles with the actuator out of motor mode",
+                        k + 1
+                    );
+                    enabled_at.get_or_insert(k + 1);
+                }
+            }
+            let at = enabled_at.unwrap_or_else(|| panic!("{case}: never enabled"));
+            assert!(rig.sim.commands > 0, "{case}");
+            assert!((rig.sim.torque() - 0.1).abs() < 36.0 / 4095.0, "{case}");
+            println!("{case}: enabled after {at} cycles");
+        }
+    }
+}
+
+/// An answer lost on its way leaves a frame that is never answered: the
+/// replies after it are matched to frames one older than they answer (so
+/// never too new), until that frame is a feedback timeout (10 ms) old and
+/// taken as lost. The enter goes out at once and every cycle, nothing is
+/// held back, and the proof comes at most a few cycles later.
+#[test]
+fn answers_lost_before_the_enter_only_delay_the_proof() {
+    for lost in [0, 1, 2, 5] {
+        let mut rig = DelayedRig::new(3 * MS / 2, 0);
+        for k in 0..20 {
+            if k == 15 {
+                rig.drop_replies = lost;
+            }
+            rig.cycle(DriveRequest::DISABLED);
+        }
+        let t = rig.now;
+        let mut enabled_at = None;
+        for k in 0..30 {
+            rig.cycle(DriveRequest::force(10.0));
+            if rig.drive.feedback().state == DriveState::Enabled {
+                assert!(rig.sim.motor_mode(), "{lost} lost");
+                enabled_at.get_or_insert(k + 1);
+            }
+        }
+        let sent: Vec<_> = rig.sent.iter().filter(|(at, _)| *at > t).collect();
+        assert_eq!(sent.len(), 30, "{lost} lost: one frame every cycle");
+        assert_eq!(
+            decoded(&sent[0].1),
+            MitIncoming::Special(Special::EnterMotorMode)
+        );
+        let at = enabled_at.unwrap_or_else(|| panic!("{lost} lost: never enabled"));
+        assert!(at <= 3 + lost, "{lost} lost: enabled after {at} cycles");
+        println!("{lost} answer(s) lost: enabled after {at} cycles");
+    }
+}
+
 /// `Disabled` in motor mode is exactly zero torque. Failed before the fix:
 /// the backend sent a "zero" t_ff command, which packs to raw 2048 =
 /// +t_max/4095 (4.4 mN·m with AK80-9's ±18 N·m), not zero; zero is not on

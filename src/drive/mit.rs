@@ -725,6 +725,64 @@ pub enum MitEvent {
     },
 }
 
+/// Frames the backend keeps track of for their answers (beyond: the
+/// oldest is taken as lost, so with the feedback timeout this bounds the
+/// round trip the proof of motor mode holds for: 64 ms at 1 kHz).
+const IN_FLIGHT_CAP: usize = 64;
+
+/// Send times of the frames not answered yet, oldest first. MIT replies
+/// carry neither the mode nor a sequence number, but the actuator answers
+/// each frame once and in order (and CAN keeps the order): a reply answers
+/// the oldest frame still waiting, or a later one if that one was lost. So
+/// the send time it is matched to is never later than that of the frame it
+/// answers, and a match at or after the first enter proves an enter arrived.
+#[derive(Debug, Clone)]
+struct InFlight {
+    at: [u64; IN_FLIGHT_CAP],
+    head: usize,
+    len: usize,
+}
+
+impl InFlight {
+    const fn new() -> Self {
+        Self {
+            at: [0; IN_FLIGHT_CAP],
+            head: 0,
+            len: 0,
+        }
+    }
+
+    fn pop(&mut self) {
+        self.head = (self.head + 1) % IN_FLIGHT_CAP;
+        self.len -= 1;
+    }
+
+    /// A frame went out at `t`.
+    fn sent(&mut self, t: u64) {
+        if self.len == IN_FLIGHT_CAP {
+            self.pop();
+        }
+        self.at[(self.head + self.len) % IN_FLIGHT_CAP] = t;
+        self.len += 1;
+    }
+
+    /// The send time a reply stamped `stamp` is matched to, after dropping
+    /// the frames sent more than `window` before it (taken as lost: a
+    /// later answer would make the match too new). `None` if no frame was
+    /// waiting or all went out after `stamp` (it answers none of them).
+    fn answer(&mut self, stamp: u64, window: u64) -> Option<u64> {
+        while self.len > 0 && self.at[self.head].saturating_add(window) < stamp {
+            self.pop();
+        }
+        let t = self.at[self.head];
+        if self.len == 0 || t > stamp {
+            return None;
+        }
+        self.pop();
+        Some(t)
+    }
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Mode {
     /// Out of motor mode (power stage off).
@@ -738,7 +796,8 @@ enum Mode {
 
 /// The torque-mode MIT backend of one finger: K_p = K_d = 0, t_ff from the
 /// force through the transmission; enter motor mode repeated each cycle
-/// until a reply after it; out of motor mode (before the first enter, on
+/// until a reply that answers one (matched to the frames in flight, in
+/// order); out of motor mode (before the first enter, on
 /// quick stop, on every fault) exit motor mode every cycle, whatever the
 /// backend believes the actuator's mode to be; a missing reply within the
 /// feedback timeout is a fault.
@@ -752,6 +811,7 @@ pub struct MitDrive {
     fault: Option<DriveFault>,
     last_reply_ns: Option<u64>,
     last: Option<MitReply>,
+    in_flight: InFlight,
     reset_prev: bool,
     impedance_on_drive: bool,
     /// In a run of refused impedance setpoints.
@@ -787,6 +847,7 @@ impl MitDrive {
             fault: None,
             last_reply_ns: None,
             last: None,
+            in_flight: InFlight::new(),
             reset_prev: false,
             impedance_on_drive: cfg.impedance_on_drive,
             refusing: false,
@@ -881,6 +942,13 @@ impl MitDrive {
         }
         self.mode = Mode::Off;
     }
+
+    /// Queue `f`, remembered as waiting for its answer.
+    fn send(&mut self, now_ns: u64, tx: &mut TxFrames, f: Frame) {
+        if tx.push(f) {
+            self.in_flight.sent(now_ns);
+        }
+    }
 }
 
 impl DriveBackend for MitDrive {
@@ -897,6 +965,9 @@ impl DriveBackend for MitDrive {
                     t => t,
                 };
                 self.last_reply_ns = Some(stamp);
+                // A frame unanswered for the feedback timeout is taken as
+                // lost (an answer that late is stale feedback anyway).
+                let answers = self.in_flight.answer(stamp, self.timeout_ns);
                 if self.impedance_on_drive && self.mode == Mode::On && !self.impedance_inhibited {
                     let force = self.trans.torque_to_force(r.torque);
                     if force.is_nan() || force.abs() > self.force_bound {
@@ -916,9 +987,10 @@ impl DriveBackend for MitDrive {
                         code: u32::from(t),
                     });
                 } else if let Mode::Entering { since_ns } = self.mode {
-                    // Only a reply from after the first enter frame proves it
-                    // arrived (a late answer to an earlier exit does not).
-                    if stamp >= since_ns {
+                    // Only an answer to a frame from the first enter on
+                    // proves an enter arrived: a reply after it may answer
+                    // an exit sent before it (more than a period of delay).
+                    if answers.is_some_and(|t| t >= since_ns) {
                         self.mode = Mode::On;
                         self.events.push(MitEvent::Enabled);
                     }
@@ -973,7 +1045,7 @@ impl DriveBackend for MitDrive {
                 (DriveCommand::Force(force), Mode::On) => {
                     match self.setpoint(force, req.impedance) {
                         Ok(f) => {
-                            tx.push(f);
+                            self.send(now_ns, tx, f);
                             return;
                         }
                         // Never clamp a setpoint silently: fault, and exit
@@ -997,7 +1069,7 @@ impl DriveBackend for MitDrive {
             Mode::Off | Mode::On => Special::ExitMotorMode,
         };
         if let Ok(f) = self.codec.special(special) {
-            tx.push(f);
+            self.send(now_ns, tx, f);
         }
     }
 
@@ -1034,6 +1106,25 @@ mod tests {
 
     fn codec() -> MitCodec {
         MitCodec::new(1, 0, MitRanges::AK80_9)
+    }
+
+    #[test]
+    fn a_reply_is_matched_to_the_oldest_frame_waiting_never_a_newer_one() {
+        let mut f = InFlight::new();
+        for t in [10, 20, 30] {
+            f.sent(t);
+        }
+        // Older than every frame waiting: answers none of them.
+        assert_eq!(f.answer(5, 100), None);
+        assert_eq!(f.answer(25, 100), Some(10));
+        // 20 is taken as lost once more than the window old.
+        assert_eq!(f.answer(125, 100), Some(30));
+        assert_eq!(f.answer(140, 100), None);
+        // Full: the oldest makes room.
+        for t in 0..IN_FLIGHT_CAP as u64 + 2 {
+            f.sent(1000 + t);
+        }
+        assert_eq!(f.answer(2000, 1000), Some(1002));
     }
 
     #[test]
