@@ -778,3 +778,43 @@ fn an_overheating_mit_actuator_latches_drive_fault_with_its_temperature() {
     assert!(n < 300, "{:?}", l.core.snapshot().drives[1]);
     assert!(l.core.fault().is_none());
 }
+
+/// `node_ids` is `[right, left]` for both protocols: finger j = 0 (right)
+/// talks to `node_ids[0]`, j = 1 (left) to `node_ids[1]` (docs/config.md);
+/// the direction and open position of a per-finger `[drive.transmission]`
+/// follow the same order, so a swapped reading would swap the torque signs.
+/// Checked on the backends' own frames, not through the simulated gripper
+/// (which takes its node IDs from the same array).
+#[test]
+fn node_ids_are_right_then_left_finger_0_talks_to_the_first() {
+    use proxgrip::can::Frame;
+    use proxgrip::drive::{DriveRequest, DriveSet, TxFrames};
+    let first_frame = |s: &mut DriveSet, j: usize| {
+        let mut tx = TxFrames::new();
+        s.poll(j, 1_000_000, &DriveRequest::DISABLED, &mut tx);
+        let f = *tx.iter().next().expect("a frame");
+        f
+    };
+    let mit = drives_cfg::MIT.replace("node_ids = [1, 2]", "node_ids = [7, 3]");
+    assert_ne!(mit, drives_cfg::MIT);
+    let mut s = DriveSet::from_config(&Config::from_toml_str(&mit, "mit ids").unwrap());
+    for (j, id) in [(0, 7u8), (1, 3)] {
+        // Exit motor mode, on the actuator's ID.
+        assert_eq!(first_frame(&mut s, j).raw_id(), u32::from(id), "finger {j}");
+        // Its reply (byte 0 the actuator ID, on the shared reply ID 0).
+        let reply = Frame::new_standard(0, &[id, 0x80, 0, 0x80, 0x08, 0, 30, 0]).unwrap();
+        assert_eq!(s.on_frame(2_000_000, &reply), Some(j), "reply of {id}");
+    }
+    let cia = drives_cfg::CIA402.replace("node_ids = [5, 6]", "node_ids = [9, 4]");
+    assert_ne!(cia, drives_cfg::CIA402);
+    let mut s = DriveSet::from_config(&Config::from_toml_str(&cia, "cia402 ids").unwrap());
+    for (j, id) in [(0, 9u8), (1, 4)] {
+        // NMT reset communication addressed to the node.
+        let f = first_frame(&mut s, j);
+        assert_eq!(
+            (f.raw_id(), &f.data8()[..2]),
+            (0, &[0x82, id][..]),
+            "finger {j}"
+        );
+    }
+}
