@@ -341,5 +341,6 @@ fn send_estop(
     main: &std::path::Path,
 ) -> Result<std::path::PathBuf, String> {
     proxgrip::daemon::api::ApiClient::estop(estop, main, Duration::from_secs(1))
+        .map(|c| c.via)
         .map_err(|e| e.to_string())
 }

@@ -471,6 +471,12 @@ pub struct SafetyConfig {
     /// Where a latched e-stop is persisted, so a restarted daemon starts
     /// latched until `clear` (none: beside the API socket, `estop.latch`).
     pub latch_file: Option<PathBuf>,
+    /// Refuse to start when the latch file cannot be created (its directory
+    /// is created if missing; a probe file proves it takes a synced write).
+    /// `false`: start anyway with a loud error; every e-stop is then answered
+    /// `persisted: false` and a restart forgets it. Checked at start, not by
+    /// `check-config` (the file system is the target machine's).
+    pub require_latch_file: bool,
     /// A drive commanded enabled that does not report `Enabled` for this long
     /// is a drive fault [ms] (covers the re-enable handshake).
     pub drive_enable_timeout_ms: f64,
@@ -497,6 +503,7 @@ impl Default for SafetyConfig {
             open_tolerance: 0.001,
             start_policy: StartPolicy::Hold,
             latch_file: None,
+            require_latch_file: true,
             drive_enable_timeout_ms: 100.0,
             min_object_width: 0.005,
         }

@@ -15,7 +15,7 @@ use std::time::{Duration, Instant};
 use proxgrip::config::{ApiConfig, Config};
 use proxgrip::daemon::api::{
     ApiClient, ApiError, ApiServer, ApiTimeouts, Backend, BackendError, ClientError, ErrorKind,
-    Reply, Request,
+    Persistence, Reply, Request,
 };
 use proxgrip::daemon::{Command, Snapshot};
 use proxgrip::sim::inloop::InLoop;
@@ -702,13 +702,13 @@ impl Backend for Recorder {
         self.commands.lock().unwrap().push(cmd);
         Ok(())
     }
-    fn estop(&self) -> Result<(), BackendError> {
+    fn estop(&self) -> Result<Persistence, BackendError> {
         self.estops.lock().unwrap().push(Instant::now());
         let end = Instant::now() + TIMEOUT;
         while self.estop_hold.load(Ordering::Acquire) && Instant::now() < end {
             std::thread::sleep(Duration::from_millis(1));
         }
-        Ok(())
+        Ok(Persistence::NotConfigured)
     }
     fn snapshot(&self) -> Snapshot {
         self.snapshot
@@ -1226,7 +1226,9 @@ fn estop_gets_through_sixteen_hostile_clients() {
     assert!(refused, "the main socket was not full");
 
     let t0 = Instant::now();
-    let via = ApiClient::estop(s.estop_path(), s.path(), TIMEOUT).unwrap();
+    let via = ApiClient::estop(s.estop_path(), s.path(), TIMEOUT)
+        .unwrap()
+        .via;
     let arrived = rec.estops();
     assert_eq!(via, s.estop_path());
     assert_eq!(arrived.len(), 1, "Backend::estop() was not reached");
@@ -1305,7 +1307,9 @@ fn estop_client_tries_both_sockets_again_until_its_timeout() {
         std::thread::sleep(Duration::from_millis(300));
         drop(holder);
     });
-    let via = ApiClient::estop(s.estop_path(), s.path(), TIMEOUT).unwrap();
+    let via = ApiClient::estop(s.estop_path(), s.path(), TIMEOUT)
+        .unwrap()
+        .via;
     assert_eq!(via, s.path());
     assert!(t0.elapsed() >= Duration::from_millis(300));
     assert_eq!(rec.estops().len(), 1);

@@ -531,3 +531,254 @@ fn decode_names_canopen_and_mit_frames_from_the_config() {
     let o = run("proxgripctl", &["decode", &l]);
     assert!(String::from_utf8_lossy(&o.stdout).contains(" 0 drive-protocol frames"));
 }
+
+// ---- the e-stop latch file as an operator meets it (issue 21, item 5) ----
+
+/// `proxgripd --sim` serving on a socket in `dir`, killed on drop.
+struct Served {
+    child: Option<std::process::Child>,
+    sock: PathBuf,
+    log: PathBuf,
+}
+
+impl Served {
+    /// Starts it with `safety` lines appended to `[safety]`; does not wait.
+    fn spawn(dir: &Path, safety: &str) -> Self {
+        let sock = dir.join("p.sock");
+        let cfg = format!(
+            "[rt]\nrequire_realtime = false\nlock_memory = false\n\n\
+             [can]\nsensor_timeout_ms = 50.0\nfeedback_timeout_ms = 50.0\ncommand_watchdog_ms = 100.0\n\n\
+             [safety]\ndrive_enable_timeout_ms = 500.0\n{safety}\n\n\
+             [api]\nsocket = \"{}\"\n",
+            sock.display()
+        );
+        let path = dir.join("served.toml");
+        std::fs::write(&path, cfg).unwrap();
+        let log = dir.join("proxgripd.log");
+        let child = Command::new(exe("proxgripd"))
+            .args(["--sim", "--config"])
+            .arg(&path)
+            .env("NO_COLOR", "1")
+            .env_remove("STATE_DIRECTORY")
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(std::fs::File::create(&log).unwrap())
+            .spawn()
+            .unwrap();
+        Self {
+            child: Some(child),
+            sock,
+            log,
+        }
+    }
+
+    /// Waits until `status` answers (true) or the daemon exited (false).
+    fn up(&mut self) -> bool {
+        let t0 = std::time::Instant::now();
+        while t0.elapsed() < std::time::Duration::from_secs(20) {
+            if self.exited(std::time::Duration::ZERO).is_some() {
+                return false;
+            }
+            if self.status().is_some() {
+                return true;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(50));
+        }
+        panic!("proxgripd neither answered nor exited:\n{}", self.log());
+    }
+
+    /// The exit status if it exits within `t`.
+    fn exited(&mut self, t: std::time::Duration) -> Option<std::process::ExitStatus> {
+        let t0 = std::time::Instant::now();
+        loop {
+            if let Some(st) = self.child.as_mut()?.try_wait().unwrap() {
+                return Some(st);
+            }
+            if t0.elapsed() >= t {
+                return None;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(20));
+        }
+    }
+
+    fn status(&self) -> Option<serde_json::Value> {
+        let mut c = proxgrip::daemon::api::ApiClient::connect(
+            &self.sock,
+            std::time::Duration::from_secs(2),
+        )
+        .ok()?;
+        c.request(&proxgrip::daemon::api::Request::Status {}).ok()
+    }
+
+    fn ctl(&self, args: &[&str]) -> Output {
+        let s = self.sock.display().to_string();
+        let mut a = vec!["--socket", s.as_str()];
+        a.extend_from_slice(args);
+        run("proxgripctl", &a)
+    }
+
+    fn pid(&self) -> u32 {
+        self.child.as_ref().unwrap().id()
+    }
+
+    fn log(&self) -> String {
+        std::fs::read_to_string(&self.log).unwrap_or_default()
+    }
+
+    /// Waits up to 5 s for `f(status)`.
+    fn wait_status(&self, what: &str, f: impl Fn(&serde_json::Value) -> bool) -> serde_json::Value {
+        let t0 = std::time::Instant::now();
+        loop {
+            if let Some(v) = self.status().filter(|v| f(v)) {
+                return v;
+            }
+            assert!(
+                t0.elapsed() < std::time::Duration::from_secs(5),
+                "timed out: {what}; last status {:?}\n{}",
+                self.status(),
+                self.log()
+            );
+            std::thread::sleep(std::time::Duration::from_millis(20));
+        }
+    }
+}
+
+impl Drop for Served {
+    fn drop(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+fn toml_path(p: &Path) -> String {
+    format!("latch_file = \"{}\"", p.display())
+}
+
+fn estop_cause(v: &serde_json::Value) -> bool {
+    v["causes"]
+        .as_array()
+        .is_some_and(|c| c.iter().any(|c| c == "estop"))
+}
+
+/// Issue 21 item 5: the latch file's directory vanished after start (a
+/// cleaned runtime directory, a full or read-only state file system fails
+/// alike): `proxgripctl estop` said `ok: estop accepted`, exit 0, while the
+/// log said the file could not be written. Now the e-stop still takes
+/// effect, the answer says it was not persisted (exit 4), the status counts
+/// the failed write, and housekeeping's retry persists it once it can.
+#[test]
+fn an_estop_that_cannot_be_persisted_is_not_acknowledged_as_ok() {
+    let _serial = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let state = dir.path().join("state");
+    std::fs::create_dir(&state).unwrap();
+    let latch = state.join("estop.latch");
+    let mut d = Served::spawn(dir.path(), &toml_path(&latch));
+    assert!(d.up(), "did not start:\n{}", d.log());
+    std::fs::remove_dir(&state).unwrap();
+
+    let o = d.ctl(&["estop"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(4), "{}", text(&o));
+    assert!(
+        err.contains("NOT persisted") && err.contains(latch.to_str().unwrap()),
+        "{}",
+        text(&o)
+    );
+    assert!(!latch.exists());
+    // In effect at once all the same, and the status says it is not on disk.
+    let v = d.wait_status("e-stop latched", estop_cause);
+    let l = &v["estop_latch"];
+    assert_eq!(l["file"], latch.to_str().unwrap(), "{v}");
+    assert_eq!(l["present"], false, "{v}");
+    assert!(l["write_failures"].as_u64() >= Some(1), "{v}");
+    assert!(
+        l["last_error"]
+            .as_str()
+            .is_some_and(|e| e.contains(latch.to_str().unwrap())),
+        "{v}"
+    );
+    let o = d.ctl(&["status"]);
+    assert!(
+        String::from_utf8_lossy(&o.stdout).contains("NOT persisted"),
+        "{}",
+        text(&o)
+    );
+    // Housekeeping retries every second: the directory back, the file follows.
+    std::fs::create_dir(&state).unwrap();
+    d.wait_status("latch file written late", |v| {
+        v["estop_latch"]["present"] == true
+    });
+    assert!(latch.exists());
+}
+
+/// Issue 21 item 5: start-up accepted a latch file it could never write (its
+/// parent a regular file: fails for root too), so every e-stop after it was
+/// forgotten by a restart. Now the daemon refuses to start and names the
+/// path; `safety.require_latch_file = false` starts it with a loud error,
+/// and then an e-stop, by the API or by SIGUSR1, shows the failed persist.
+#[test]
+fn start_up_refuses_a_latch_file_it_cannot_create() {
+    let _serial = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("a-file");
+    std::fs::write(&file, "not a directory").unwrap();
+    let latch = file.join("estop.latch");
+    let mut d = Served::spawn(dir.path(), &toml_path(&latch));
+    let st = d.exited(std::time::Duration::from_secs(10));
+    assert!(
+        st.is_some_and(|s| !s.success()),
+        "started with a latch file it cannot create ({st:?}):\n{}",
+        d.log()
+    );
+    let log = d.log();
+    assert!(
+        log.contains(latch.to_str().unwrap()) && log.contains("require_latch_file"),
+        "{log}"
+    );
+    drop(d);
+
+    let mut d = Served::spawn(
+        dir.path(),
+        &format!("{}\nrequire_latch_file = false", toml_path(&latch)),
+    );
+    assert!(d.up(), "did not start:\n{}", d.log());
+    assert!(d.log().contains("ERROR"), "no loud warning:\n{}", d.log());
+    // SIGUSR1: housekeeping's write fails, counted and shown.
+    let k = Command::new("kill")
+        .args(["-USR1", &d.pid().to_string()])
+        .status()
+        .unwrap();
+    assert!(k.success());
+    let v = d.wait_status("SIGUSR1 e-stop with a failed write", |v| {
+        estop_cause(v) && v["estop_latch"]["write_failures"].as_u64() >= Some(1)
+    });
+    assert_eq!(v["estop_latch"]["present"], false, "{v}");
+    let o = d.ctl(&["estop"]);
+    assert_eq!(o.status.code(), Some(4), "{}", text(&o));
+    let o = d.ctl(&["stats", "--json"]);
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["api"]["estops_not_persisted"], 1, "{v}");
+}
+
+/// Issue 21 item 5: a latch file under a missing directory was accepted and
+/// then never written (`ok`, exit 0, no file). Start-up now creates the
+/// directory, as it does for the API socket's.
+#[test]
+fn a_latch_file_under_a_missing_directory_is_created_at_start() {
+    let _serial = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let latch = dir.path().join("missing/deeper/estop.latch");
+    let mut d = Served::spawn(dir.path(), &toml_path(&latch));
+    assert!(d.up(), "did not start:\n{}", d.log());
+    let o = d.ctl(&["estop"]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(
+        String::from_utf8_lossy(&o.stdout).contains("ok: estop accepted"),
+        "{}",
+        text(&o)
+    );
+    assert!(latch.exists(), "not persisted:\n{}", d.log());
+}

@@ -203,3 +203,79 @@ fn an_unvalidated_config_is_refused_at_start() {
         Ok(_) => panic!("an invalid configuration started the daemon"),
     }
 }
+
+/// Issue 21 item 5, library side: the e-stop takes effect whatever the
+/// disk does, and its answer, the counter and the latch status say that it
+/// was not persisted; SIGUSR1's e-stop (housekeeping writes the file) too.
+#[test]
+fn an_estop_that_cannot_be_persisted_says_so() {
+    use proxgrip::daemon::api::Persistence;
+    let dir = tempfile::tempdir().unwrap();
+    let state = dir.path().join("state");
+    let latch = state.join("estop.latch");
+    let cfg = cfg();
+    // A missing directory is created at start.
+    let (daemon, sim) = start(&cfg, &latch);
+    assert!(state.is_dir());
+    std::fs::remove_dir(&state).unwrap();
+    let ctl = daemon.control();
+    match ctl
+        .estop(Duration::from_secs(2))
+        .expect("taken by the loop")
+    {
+        Persistence::Failed(e) => assert!(e.contains(latch.to_str().unwrap()), "{e}"),
+        p => panic!("{p:?}"),
+    }
+    wait("e-stop in the snapshot", 2, || estop_latched(&daemon));
+    let l = ctl.latch_status().expect("a latch file");
+    assert!(!l.present && l.write_failures >= 1, "{l:?}");
+    daemon
+        .control()
+        .submit(Command::ClearFault, Duration::from_secs(1))
+        .expect("clear");
+    wait("cleared", 2, || !estop_latched(&daemon));
+    let before = ctl.latch_status().unwrap().write_failures;
+    ctl.estop_line()
+        .signal_flag()
+        .store(true, std::sync::atomic::Ordering::Release);
+    wait("SIGUSR1's failed write counted", 3, || {
+        estop_latched(&daemon) && ctl.latch_status().unwrap().write_failures > before
+    });
+    stop(daemon, sim);
+}
+
+/// Issue 21 item 5: a latch file whose parent is a regular file (fails for
+/// root as well) is refused at start, naming the file and the option.
+#[test]
+fn a_latch_file_that_cannot_be_created_refuses_the_start() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("a-file");
+    std::fs::write(&file, "").unwrap();
+    let latch = file.join("estop.latch");
+    let (d, _g) = ringbus::link(16);
+    let opts = StartOptions {
+        latch_file: Some(latch.clone()),
+        ..StartOptions::default()
+    };
+    match Daemon::start(&cfg(), d, opts) {
+        Err(e @ proxgrip::daemon::runtime::RuntimeError::Latch(_)) => {
+            let msg = e.to_string();
+            assert!(
+                msg.contains(latch.to_str().unwrap()) && msg.contains("require_latch_file"),
+                "{msg}"
+            );
+        }
+        Err(e) => panic!("refused for another reason: {e}"),
+        Ok(_) => panic!("started with a latch file it cannot create"),
+    }
+    // With the option: started, and the e-stop answers that it is not persisted.
+    let mut c = cfg();
+    c.safety.require_latch_file = false;
+    let (daemon, sim) = start(&c, &latch);
+    let p = daemon.control().estop(Duration::from_secs(2)).unwrap();
+    assert!(
+        matches!(p, proxgrip::daemon::api::Persistence::Failed(_)),
+        "{p:?}"
+    );
+    stop(daemon, sim);
+}

@@ -3,7 +3,8 @@
 //!
 //! Exit codes: 0 ok; 1 the daemon refused (or a waited-for grasp did not
 //! reach holding); 2 usage or configuration error; 3 cannot talk to the daemon;
-//! 141 stdout was closed by its reader (`proxgripctl status | head -1`), quietly.
+//! 4 `estop` is in effect but the daemon could not persist it (its latch
+//! file); 141 stdout was closed by its reader (`proxgripctl status | head -1`), quietly.
 
 #[macro_use]
 #[path = "common/mod.rs"]
@@ -22,7 +23,14 @@ use serde_json::Value;
 
 /// Control client for proxgripd.
 #[derive(Debug, Parser)]
-#[command(name = "proxgripctl", version)]
+#[command(
+    name = "proxgripctl",
+    version,
+    after_help = "Exit codes: 0 ok; 1 the daemon refused, or a waited-for grasp did not reach holding; \
+2 usage or configuration error; 3 cannot talk to the daemon; \
+4 estop: in effect, but the daemon could not persist it (latch file), so a restart would forget it; \
+141 stdout closed by its reader."
+)]
 struct Cli {
     /// Control socket [default: [api].socket of --config, else /run/proxgrip/proxgripd.sock].
     #[arg(long, global = true, value_name = "PATH")]
@@ -65,7 +73,8 @@ enum Cmd {
     /// End the grasp and hold the fingers where they are.
     Stop,
     /// Emergency stop (zero torque, latched until `clear`), on the e-stop
-    /// socket first, then the main socket.
+    /// socket first, then the main socket. Exit 4: the e-stop is in effect
+    /// but the daemon could not write its latch file (a restart would forget it).
     Estop,
     /// Clear a latched fault.
     Clear,
@@ -117,6 +126,8 @@ enum Failure {
     Usage(String),
     /// 3: cannot talk to the daemon.
     Comm(String),
+    /// 4: the e-stop is in effect but not persisted.
+    NotPersisted(String),
 }
 
 impl From<ClientError> for Failure {
@@ -154,6 +165,7 @@ fn main() -> ExitCode {
                 Failure::Refused(m) => (1, m),
                 Failure::Usage(m) => (2, m),
                 Failure::Comm(m) => (3, m),
+                Failure::NotPersisted(m) => (4, m),
             };
             eprintln!("proxgripctl: {msg}");
             ExitCode::from(code)
@@ -240,12 +252,19 @@ fn run(cli: &Cli) -> Result<(), Failure> {
         Cmd::Stop => simple(Request::Stop {}),
         Cmd::Estop => {
             // The e-stop socket first: nothing on the main socket can block it.
-            let via = ApiClient::estop(
+            let done = ApiClient::estop(
                 &estop_socket_path(cli)?,
                 &socket_path(cli)?,
                 Duration::from_secs_f64(cli.timeout),
             )?;
-            println!("ok: estop accepted (via {})", via.display());
+            if let Some(why) = done.not_persisted() {
+                return Err(Failure::NotPersisted(format!(
+                    "estop accepted (via {}) and in effect, but NOT persisted: {why}; \
+                     a restart of the daemon would come up without it (see `proxgripctl status`)",
+                    done.via.display()
+                )));
+            }
+            println!("ok: estop accepted (via {})", done.via.display());
             Ok(())
         }
         Cmd::Clear => simple(Request::Clear {}),
@@ -367,6 +386,9 @@ fn print_status(v: &Value) {
         Value::Null => outln!("grasp      none"),
         g => outln!("grasp      {}", grasp_text(g)),
     }
+    if let Some(l) = v.get("estop_latch").filter(|l| l.is_object()) {
+        outln!("latch      {}", latch_text(l, &v["causes"]));
+    }
     let d = &c["decode"];
     outln!(
         "counters   ticks {}, rx {}, decoded {}, bad {}, lost {}, foreign master {}, clamped {}, resyncs {}",
@@ -394,6 +416,29 @@ fn print_status(v: &Value) {
             faults.join(", ")
         }
     );
+}
+
+/// The `estop_latch` line: where the e-stop is persisted, and whether a
+/// latched one is not.
+fn latch_text(l: &Value, causes: &Value) -> String {
+    let file = l["file"].as_str().unwrap_or("?");
+    let present = l["present"] == true;
+    let estop = causes
+        .as_array()
+        .is_some_and(|c| c.iter().any(|c| c == "estop"));
+    let failures = l["write_failures"].as_u64().unwrap_or(0);
+    let mut t = match (estop, present) {
+        (true, false) => format!("e-stop latched but NOT persisted: {file} absent"),
+        (_, true) => format!("{file} present"),
+        (false, false) => format!("{file} absent"),
+    };
+    if failures > 0 {
+        t += &format!(
+            ", {failures} failed writes (last: {})",
+            l["last_error"].as_str().unwrap_or("?")
+        );
+    }
+    t
 }
 
 /// Prints any JSON value as an indented `key: value` tree; scalar arrays inline.

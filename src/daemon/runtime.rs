@@ -14,6 +14,7 @@
 //!   loop advances).
 //! - API client threads submit commands through [`ControlHandle`].
 
+use super::api::{LatchStatus, Persistence};
 use super::core::{state_name, Command, CommandError, Core, Record, Snapshot};
 use super::cycle::{Cycle, CycleCounters, CycleMode};
 use super::fault::{FaultCode, FaultSet};
@@ -78,6 +79,44 @@ pub enum RuntimeError {
     /// was started.
     #[error("invalid configuration: {0}")]
     Config(#[from] ConfigError),
+    /// The e-stop latch file cannot be created, so no e-stop would survive
+    /// a restart; nothing was started (`safety.require_latch_file`).
+    #[error("{0}; an e-stop would not survive a restart (set safety.require_latch_file = false to start anyway)")]
+    Latch(#[source] LatchError),
+}
+
+/// Why the e-stop latch file could not be written or prepared.
+#[derive(Debug, thiserror::Error)]
+pub enum LatchError {
+    /// Its directory is missing and could not be created.
+    #[error("cannot create the directory {dir} of the e-stop latch file {path}: {source}")]
+    CreateDir {
+        /// The latch file.
+        path: PathBuf,
+        /// Its directory.
+        dir: PathBuf,
+        /// OS error.
+        source: std::io::Error,
+    },
+    /// The file could not be written and synced.
+    #[error("cannot write the e-stop latch file {path}: {source}")]
+    Write {
+        /// The latch file.
+        path: PathBuf,
+        /// OS error.
+        source: std::io::Error,
+    },
+    /// At start, a probe file beside it could not be written and synced
+    /// (read-only or full file system).
+    #[error("cannot write a file beside the e-stop latch file {path} ({probe}): {source}")]
+    Probe {
+        /// The latch file.
+        path: PathBuf,
+        /// The probe written (removed again).
+        probe: PathBuf,
+        /// OS error.
+        source: std::io::Error,
+    },
 }
 
 /// Why a submitted command got no verdict.
@@ -777,7 +816,8 @@ impl ControlHandle {
     /// client was told timed out is never executed later.
     pub fn submit(&self, cmd: Command, timeout: Duration) -> Result<(), SubmitError> {
         if cmd == Command::EStop {
-            return self.estop(timeout);
+            // The loop's verdict only; persistence: `estop`, `latch_status`.
+            return self.estop(timeout).map(|_| ());
         }
         if self.stopping.load(Ordering::Relaxed) {
             return Err(SubmitError::ShuttingDown);
@@ -840,10 +880,11 @@ impl ControlHandle {
     /// Emergency stop: posted on the [`EStopLine`] (no queue, no lock), then
     /// waits up to `timeout` for the loop to confirm it acted. A timeout
     /// leaves the request posted: the loop acts on it when it next runs.
-    pub fn estop(&self, timeout: Duration) -> Result<(), SubmitError> {
+    /// Returns whether the latch file has it.
+    pub fn estop(&self, timeout: Duration) -> Result<Persistence, SubmitError> {
         // Persisted before the answer: an acknowledged e-stop survives a hung
         // loop (watchdog restart) or a crash right after.
-        let seq = self.post_estop();
+        let (seq, persisted) = self.post_estop();
         let t0 = Instant::now();
         while !self.estop.taken(seq) {
             if t0.elapsed() > timeout {
@@ -851,17 +892,28 @@ impl ControlHandle {
             }
             std::thread::sleep(Duration::from_micros(50));
         }
-        Ok(())
+        Ok(persisted)
     }
 
-    /// Posts an e-stop and persists it; returns without waiting for the
-    /// loop (which takes it at the top of its next tick's output).
-    pub fn post_estop(&self) -> u64 {
+    /// Posts an e-stop, then persists it; returns its sequence number and
+    /// whether the latch file has it, without waiting for the loop (which
+    /// takes it at its next tick). The post comes first: a slow or failing
+    /// disk never delays the e-stop itself.
+    pub fn post_estop(&self) -> (u64, Persistence) {
         let seq = self.estop.post();
-        if let Some(l) = &self.latch {
-            l.ensure("requested through the API");
-        }
-        seq
+        let persisted = match &self.latch {
+            None => Persistence::NotConfigured,
+            Some(l) => match l.ensure("requested through the API") {
+                Ok(()) => Persistence::Persisted,
+                Err(e) => Persistence::Failed(e.to_string()),
+            },
+        };
+        (seq, persisted)
+    }
+
+    /// The e-stop latch file, if one is configured.
+    pub fn latch_status(&self) -> Option<LatchStatus> {
+        self.latch.as_ref().map(|l| l.status())
     }
 
     /// The e-stop line (for a signal handler: [`EStopLine::signal_flag`]).
@@ -956,14 +1008,17 @@ impl super::api::Backend for ControlHandle {
         Ok(self.submit(cmd, Duration::from_millis(500))?)
     }
 
-    fn estop(&self) -> Result<(), super::api::BackendError> {
+    fn estop(&self) -> Result<Persistence, super::api::BackendError> {
         // Runs on the e-stop socket's only thread: answers once the e-stop is
         // posted on the lock-free line and persisted; the loop acts on it at
         // its next tick (seen on the bus, not waited for here, so a stalled
         // loop cannot delay the answer or the next client).
         // Not refused while shutting down: the stop is zero torque anyway.
-        self.post_estop();
-        Ok(())
+        Ok(self.post_estop().1)
+    }
+
+    fn latch_status(&self) -> Option<LatchStatus> {
+        ControlHandle::latch_status(self)
     }
 
     fn snapshot(&self) -> Snapshot {
@@ -1045,11 +1100,14 @@ struct Housekeeping {
 /// dies right after), and kept in step with the loop by housekeeping: created
 /// when a record shows an e-stop (SIGUSR1, or a post whose write failed) or a
 /// post is pending; removed only when the loop shows none and no post is
-/// pending. A failed write is retried every second, logged once per second.
+/// pending. A failed write is retried every second, logged once per second,
+/// counted and kept for `status` ([`LatchStatus`]).
 #[derive(Debug)]
 pub struct LatchFile {
     path: PathBuf,
     last_error_log: Mutex<Option<Instant>>,
+    write_failures: AtomicU64,
+    last_error: Mutex<Option<String>>,
 }
 
 impl LatchFile {
@@ -1057,6 +1115,8 @@ impl LatchFile {
         Self {
             path,
             last_error_log: Mutex::new(None),
+            write_failures: AtomicU64::new(0),
+            last_error: Mutex::new(None),
         }
     }
 
@@ -1070,19 +1130,60 @@ impl LatchFile {
         self.path.exists()
     }
 
+    /// At start: creates the directory if missing (0750, like the API
+    /// socket's) and proves it takes a synced file (a probe beside the latch
+    /// file, written and removed), so a read-only, full or impossible
+    /// location is found before an e-stop depends on it.
+    fn prepare(&self) -> Result<(), LatchError> {
+        let dir = match self.path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            Some(d) => d.to_path_buf(),
+            None => PathBuf::from("."),
+        };
+        if !dir.is_dir() {
+            use std::os::unix::fs::DirBuilderExt;
+            std::fs::DirBuilder::new()
+                .recursive(true)
+                .mode(0o750)
+                .create(&dir)
+                .map_err(|source| LatchError::CreateDir {
+                    path: self.path.clone(),
+                    dir: dir.clone(),
+                    source,
+                })?;
+        }
+        let name = self
+            .path
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let probe = dir.join(format!(".{name}.probe.{}", std::process::id()));
+        let written = write_latch(&probe, "start-up probe");
+        let _ = std::fs::remove_file(&probe);
+        written.map_err(|source| LatchError::Probe {
+            path: self.path.clone(),
+            probe,
+            source,
+        })
+    }
+
     /// Creates the file (fsync'ed, with its directory) unless it exists.
-    fn ensure(&self, why: &str) -> bool {
+    fn ensure(&self, why: &str) -> Result<(), LatchError> {
         if self.present() {
-            return true;
+            return Ok(());
         }
         match write_latch(&self.path, why) {
             Ok(()) => {
                 tracing::info!(file = %self.path.display(), why, "e-stop latch file written");
-                true
+                Ok(())
             }
-            Err(e) => {
-                self.log_error(&e, "cannot write the e-stop latch file: a restart would not remember this e-stop (retrying)");
-                false
+            Err(source) => {
+                let e = LatchError::Write {
+                    path: self.path.clone(),
+                    source,
+                };
+                self.write_failures.fetch_add(1, Ordering::Relaxed);
+                self.note_error(&e, "a restart would not remember this e-stop (retrying)");
+                Err(e)
             }
         }
     }
@@ -1094,22 +1195,42 @@ impl LatchFile {
                 tracing::info!(file = %self.path.display(), "e-stop latch file removed (cleared)")
             }
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
-            Err(e) => self.log_error(
-                &e,
-                "cannot remove the e-stop latch file: a restart would start latched",
+            Err(source) => self.note_error(
+                &format!(
+                    "cannot remove the e-stop latch file {}: {source}",
+                    self.path.display()
+                ),
+                "a restart would start latched",
             ),
         }
     }
 
-    fn log_error(&self, e: &std::io::Error, msg: &'static str) {
+    /// What `status` shows.
+    fn status(&self) -> LatchStatus {
+        LatchStatus {
+            file: self.path.clone(),
+            present: self.present(),
+            write_failures: self.write_failures.load(Ordering::Relaxed),
+            last_error: self
+                .last_error
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .clone(),
+        }
+    }
+
+    /// Keeps the error for `status`; logs it at most once a second.
+    fn note_error(&self, e: &dyn std::fmt::Display, consequence: &'static str) {
+        let text = e.to_string();
         let mut last = self
             .last_error_log
             .lock()
             .unwrap_or_else(|p| p.into_inner());
         if last.is_none_or(|t| t.elapsed() >= Duration::from_secs(1)) {
             *last = Some(Instant::now());
-            tracing::error!(file = %self.path.display(), error = %e, "{msg}");
+            tracing::error!(file = %self.path.display(), error = %text, "{consequence}");
         }
+        *self.last_error.lock().unwrap_or_else(|p| p.into_inner()) = Some(text);
     }
 }
 
@@ -1201,7 +1322,8 @@ impl Housekeeping {
                         } else {
                             "latched by the loop"
                         };
-                        l.ensure(why);
+                        // Failures are counted and logged inside.
+                        let _ = l.ensure(why);
                     }
                 } else if l.present() {
                     l.remove();
@@ -1376,6 +1498,19 @@ impl Daemon {
         T: CanTransport + Send + 'static,
     {
         cfg.validate()?;
+        // Before anything is opened or started: a latch file that cannot be
+        // created refuses the start with nothing to undo.
+        let latch = opts.latch_file.clone().map(|p| Arc::new(LatchFile::new(p)));
+        if let Some(l) = &latch {
+            if let Err(e) = l.prepare() {
+                if cfg.safety.require_latch_file {
+                    return Err(RuntimeError::Latch(e));
+                }
+                tracing::error!(error = %e, file = %l.path().display(),
+                    "E-STOPS WILL NOT BE PERSISTED: the latch file cannot be created (safety.require_latch_file = false); \
+                     a restart after an e-stop would come up unlatched");
+            }
+        }
         let csv_path = opts
             .telemetry_csv
             .clone()
@@ -1408,7 +1543,6 @@ impl Daemon {
         if let Some(flag) = &opts.estop_signal {
             task.estop = Arc::new(EStopLine::with_signal(flag.clone()));
         }
-        let latch = opts.latch_file.clone().map(|p| Arc::new(LatchFile::new(p)));
         if let Some(l) = latch.as_ref().filter(|l| l.present()) {
             tracing::warn!(file = %l.path().display(),
                 "an e-stop was latched before this start: starting latched at zero torque until `clear`");

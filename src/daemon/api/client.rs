@@ -83,6 +83,35 @@ pub enum ClientError {
     },
 }
 
+/// An e-stop the daemon confirmed ([`ApiClient::estop`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct EStopConfirmed {
+    /// The socket that confirmed it.
+    pub via: PathBuf,
+    /// Whether the daemon's latch file has it (`persisted`); `None` when the
+    /// reply does not say (no latch file configured, or an older daemon).
+    pub persisted: Option<bool>,
+    /// Why it could not be persisted (`persist_error`).
+    pub persist_error: Option<String>,
+}
+
+impl EStopConfirmed {
+    fn from_result(via: &Path, r: &Value) -> Self {
+        Self {
+            via: via.to_path_buf(),
+            persisted: r["persisted"].as_bool(),
+            persist_error: r["persist_error"].as_str().map(str::to_string),
+        }
+    }
+
+    /// The reason when the e-stop is in effect but not persisted (a restart
+    /// of the daemon would come up without it).
+    pub fn not_persisted(&self) -> Option<&str> {
+        (self.persisted == Some(false))
+            .then(|| self.persist_error.as_deref().unwrap_or("no reason given"))
+    }
+}
+
 /// One connection to the control API.
 pub struct ApiClient {
     path: PathBuf,
@@ -126,7 +155,9 @@ impl ApiClient {
     /// [`ESTOP_SOCKET_TIMEOUT`] (and half of what is left of `timeout`), on
     /// the main socket `main_path`. While neither confirmed it and `timeout`
     /// has not passed, both are tried again (a stalled host, a full main
-    /// socket). Returns the socket that confirmed it. A `forbidden` refusal
+    /// socket). Returns the socket that confirmed it and whether the daemon
+    /// persisted it (an e-stop that is in effect but not persisted is
+    /// confirmed, not retried: the other socket shares the disk). A `forbidden` refusal
     /// is final (the main socket applies the same check), and so is finding
     /// neither socket listening.
     ///
@@ -137,7 +168,7 @@ impl ApiClient {
         estop_path: &Path,
         main_path: &Path,
         timeout: Duration,
-    ) -> Result<PathBuf, ClientError> {
+    ) -> Result<EStopConfirmed, ClientError> {
         let end = Instant::now() + timeout;
         let left = || end.saturating_duration_since(Instant::now());
         let attempt = |path: &Path, t: Duration| {
@@ -156,13 +187,13 @@ impl ApiClient {
         loop {
             // Half of what is left at most: the main socket gets its turn.
             let on_estop = match attempt(estop_path, (left() / 2).min(ESTOP_SOCKET_TIMEOUT)) {
-                Ok(_) => return Ok(estop_path.to_path_buf()),
+                Ok(r) => return Ok(EStopConfirmed::from_result(estop_path, &r)),
                 Err(e) if forbidden(&e) => return Err(e),
                 Err(e) => e,
             };
             tracing::debug!(error = %on_estop, "e-stop socket failed; trying the main socket");
             let on_main = match attempt(main_path, left()) {
-                Ok(_) => return Ok(main_path.to_path_buf()),
+                Ok(r) => return Ok(EStopConfirmed::from_result(main_path, &r)),
                 Err(e) if forbidden(&e) => return Err(e),
                 Err(e) => e,
             };

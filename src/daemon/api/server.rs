@@ -34,7 +34,7 @@ use tracing::{debug, info, warn};
 
 use super::peer::{self, Peer, PeerPolicy, UnknownName};
 use super::protocol::{self, read_line_bounded_with, ErrorKind, LineRead, Reply, Request};
-use super::{Backend, BackendError, StatusView};
+use super::{Backend, BackendError, Persistence, StatusView};
 use crate::config::ApiConfig;
 use crate::daemon::Command;
 
@@ -164,6 +164,9 @@ pub struct ApiStats {
     pub too_large: u64,
     /// E-stop requests handed to the backend (both sockets).
     pub estops: u64,
+    /// E-stops accepted (in effect) whose latch file could not be written:
+    /// answered `persisted: false`.
+    pub estops_not_persisted: u64,
     /// E-stop socket connections closed without a line within their deadline
     /// (or pushed out by newer ones when too many were pending).
     pub estop_socket_dropped: u64,
@@ -180,6 +183,7 @@ struct Counters {
     bad_requests: AtomicU64,
     too_large: AtomicU64,
     estops: AtomicU64,
+    estops_not_persisted: AtomicU64,
     estop_socket_dropped: AtomicU64,
 }
 
@@ -200,6 +204,7 @@ impl Counters {
             bad_requests: r(&self.bad_requests),
             too_large: r(&self.too_large),
             estops: r(&self.estops),
+            estops_not_persisted: r(&self.estops_not_persisted),
             estop_socket_dropped: r(&self.estop_socket_dropped),
         }
     }
@@ -948,7 +953,14 @@ impl Shared {
     fn estop(&self, conn: u64, peer: &Peer, id: Option<u64>, via: &'static str) -> Reply {
         let r = self.backend.estop();
         bump(&self.counters.estops);
-        self.verdict(conn, peer, id, "estop", via, r)
+        if let Ok(Persistence::Failed(e)) = &r {
+            bump(&self.counters.estops_not_persisted);
+            if let Some(suppressed) = self.cmd_log.admit() {
+                warn!(conn, uid = peer.uid, pid = peer.pid, id, via, error = %e, suppressed,
+                    "API e-stop in effect but NOT persisted: a restart would forget it");
+            }
+        }
+        self.verdict(conn, peer, id, "estop", via, r.map(|p| p.to_result()))
     }
 
     fn verdict(
@@ -958,19 +970,19 @@ impl Shared {
         id: Option<u64>,
         cmd: &'static str,
         via: &'static str,
-        r: Result<(), BackendError>,
+        r: Result<Value, BackendError>,
     ) -> Reply {
         let (uid, pid) = (peer.uid, peer.pid);
         let log = self.cmd_log.admit();
         match r {
-            Ok(()) => {
+            Ok(result) => {
                 if let Some(suppressed) = log {
                     info!(
                         conn,
                         uid, pid, id, cmd, via, suppressed, "API command accepted"
                     );
                 }
-                Reply::ok(id, protocol::accepted())
+                Reply::ok(id, result)
             }
             Err(e) => {
                 let kind = ErrorKind::from(&e);
@@ -1002,7 +1014,10 @@ impl Shared {
                 debug!(conn, uid, pid, id, "API status");
                 let view = StatusView::from(&self.backend.snapshot());
                 // Infallible: string keys only; non-finite numbers become null.
-                let v = serde_json::to_value(view).expect("StatusView serializes");
+                let mut v = serde_json::to_value(view).expect("StatusView serializes");
+                if let (Value::Object(m), Some(l)) = (&mut v, self.backend.latch_status()) {
+                    m.insert("estop_latch".into(), json!(l));
+                }
                 return Reply::ok(id, v);
             }
             Request::Stats {} => {
@@ -1020,7 +1035,14 @@ impl Shared {
             Request::SetGains { f_d, d_pd } => Command::SetGains { f_d, d_pd },
         };
         let r = self.backend.command(cmd);
-        self.verdict(conn, peer, id, req.name(), "main", r)
+        self.verdict(
+            conn,
+            peer,
+            id,
+            req.name(),
+            "main",
+            r.map(|()| protocol::accepted()),
+        )
     }
 
     // ---- the e-stop socket ----
