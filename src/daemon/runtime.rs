@@ -1089,8 +1089,7 @@ struct Housekeeping {
     latest: Arc<ControlHandle>,
     /// Set after the loop has ended: a final drain, then the thread ends.
     stop: Arc<AtomicBool>,
-    latch: Option<Arc<LatchFile>>,
-    estop: Arc<EStopLine>,
+    latch: Option<LatchKeeper>,
     drive_events_rx: Consumer<(usize, DriveEvent)>,
     drive_events_dropped: Arc<AtomicU64>,
 }
@@ -1245,12 +1244,97 @@ fn write_latch(path: &std::path::Path, why: &str) -> std::io::Result<()> {
     Ok(())
 }
 
+/// Housekeeping's half of the latch file: kept in step with the e-stop the
+/// loop's records show and the posts still pending on the line.
+struct LatchKeeper {
+    file: Arc<LatchFile>,
+    line: Arc<EStopLine>,
+    /// Whether the newest record drained so far shows an e-stop (`None`
+    /// before the first record).
+    latched: Option<bool>,
+    /// The last write attempt (retried once a second while it fails).
+    last_try: Option<Instant>,
+}
+
+impl LatchKeeper {
+    fn new(file: Arc<LatchFile>, line: Arc<EStopLine>) -> Self {
+        Self {
+            file,
+            line,
+            latched: None,
+            last_try: None,
+        }
+    }
+
+    /// Runs `drain` (the telemetry drain: the newest record's e-stop bit,
+    /// `None` without records), then creates or removes the file.
+    fn sync(&mut self, drain: impl FnOnce() -> Option<bool>) {
+        if let Some(l) = drain() {
+            self.latched = Some(l);
+        }
+        let Some(loop_latched) = self.latched else {
+            return;
+        };
+        let pending = self.line.pending();
+        if loop_latched || pending {
+            if !self.file.present()
+                && self
+                    .last_try
+                    .is_none_or(|t| t.elapsed() >= Duration::from_secs(1))
+            {
+                self.last_try = Some(Instant::now());
+                let why = if pending {
+                    "requested"
+                } else {
+                    "latched by the loop"
+                };
+                // Failures are counted and logged inside.
+                let _ = self.file.ensure(why);
+            }
+        } else if self.file.present() {
+            self.file.remove();
+        }
+    }
+}
+
 impl Housekeeping {
+    /// Drains the telemetry ring into the log, CSV, sink and capture;
+    /// returns whether the newest record shows an e-stop (`None`: no record).
+    fn drain_telemetry(
+        &mut self,
+        rep: &mut HousekeepingReport,
+        last: &mut (u8, u8, u32),
+    ) -> Option<bool> {
+        let mut newest_causes = None;
+        while let Ok(r) = self.telem_rx.pop() {
+            newest_causes = Some(r.causes);
+            if (r.state, r.fault, r.causes) != *last {
+                log_change(*last, &r);
+                *last = (r.state, r.fault, r.causes);
+                if self.notify {
+                    let text = status_text(&r);
+                    let _ = sd_notify::notify(false, &[sd_notify::NotifyState::Status(&text)]);
+                }
+            }
+            if let Some(w) = &mut self.csv {
+                if write_record(w, &r).is_ok() {
+                    rep.written += 1;
+                }
+            }
+            if let Some(t) = &mut self.sink {
+                t.record(&r);
+            }
+            if self.capture {
+                rep.captured.push(r);
+            }
+        }
+        newest_causes.map(|c| FaultSet::from_bits(c).contains(FaultCode::EStop))
+    }
+
     fn run(mut self) -> HousekeepingReport {
         let mut rep = HousekeepingReport::default();
         let mut last = (u8::MAX, u8::MAX, u32::MAX);
-        let mut latched = None;
-        let mut last_latch_try = None::<Instant>;
+        let mut keeper = self.latch.take();
         let mut ready_sent = false;
         let mut last_bus = None;
         let mut beat = (self.heartbeat.ticks(), Instant::now());
@@ -1283,50 +1367,10 @@ impl Housekeeping {
                 );
                 drive_events_lost = lost;
             }
-            let mut newest_causes = None;
-            while let Ok(r) = self.telem_rx.pop() {
-                newest_causes = Some(r.causes);
-                if (r.state, r.fault, r.causes) != last {
-                    log_change(last, &r);
-                    last = (r.state, r.fault, r.causes);
-                    if self.notify {
-                        let text = status_text(&r);
-                        let _ = sd_notify::notify(false, &[sd_notify::NotifyState::Status(&text)]);
-                    }
-                }
-                if let Some(w) = &mut self.csv {
-                    if write_record(w, &r).is_ok() {
-                        rep.written += 1;
-                    }
-                }
-                if let Some(t) = &mut self.sink {
-                    t.record(&r);
-                }
-                if self.capture {
-                    rep.captured.push(r);
-                }
-            }
-            if let Some(c) = newest_causes {
-                latched = Some(FaultSet::from_bits(c).contains(FaultCode::EStop));
-            }
-            if let (Some(l), Some(loop_latched)) = (&self.latch, latched) {
-                let pending = self.estop.pending();
-                if loop_latched || pending {
-                    // Retried at most once a second while it fails.
-                    if !l.present()
-                        && last_latch_try.is_none_or(|t| t.elapsed() >= Duration::from_secs(1))
-                    {
-                        last_latch_try = Some(Instant::now());
-                        let why = if pending {
-                            "requested"
-                        } else {
-                            "latched by the loop"
-                        };
-                        // Failures are counted and logged inside.
-                        let _ = l.ensure(why);
-                    }
-                } else if l.present() {
-                    l.remove();
+            match &mut keeper {
+                Some(k) => k.sync(|| self.drain_telemetry(&mut rep, &mut last)),
+                None => {
+                    self.drain_telemetry(&mut rep, &mut last);
                 }
             }
             while let Some(Ok(f)) = self.can_rx.as_mut().map(|c| c.pop()) {
@@ -1581,8 +1625,7 @@ impl Daemon {
             heartbeat: loop_handle.heartbeat(),
             latest: control.clone(),
             stop: hk_stop.clone(),
-            latch,
-            estop,
+            latch: latch.map(|f| LatchKeeper::new(f, estop.clone())),
             drive_events_rx: outer.drive_events_rx,
             drive_events_dropped: outer.drive_events_dropped,
         };
