@@ -169,9 +169,17 @@ pub struct EStopLine {
     requested: AtomicU64,
     /// Requests the loop has acted on (the highest `requested` value seen).
     taken: AtomicU64,
+    /// E-stops the loop has taken, posted or signalled (each counted after
+    /// the record that shows it was published): housekeeping's "nothing
+    /// happened meanwhile" ([`EStopMark`]).
+    takes: AtomicU64,
     /// Set by the signal handler (async-signal-safe: one atomic store).
     signal: Arc<AtomicBool>,
 }
+
+/// The e-stops the loop had taken at some instant ([`EStopLine::mark`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct EStopMark(u64);
 
 impl EStopLine {
     /// Posts an e-stop; returns its sequence number.
@@ -202,6 +210,23 @@ impl EStopLine {
     pub fn pending(&self) -> bool {
         self.signal.load(Ordering::Acquire)
             || self.requested.load(Ordering::Acquire) != self.taken.load(Ordering::Acquire)
+    }
+
+    /// The e-stops taken so far. Every record published before them is
+    /// visible to whoever reads this (the loop counts a take after its record).
+    pub fn mark(&self) -> EStopMark {
+        EStopMark(self.takes.load(Ordering::Acquire))
+    }
+
+    /// Whether the loop took no e-stop since `mark` and none is pending.
+    pub fn quiet_since(&self, mark: EStopMark) -> bool {
+        !self.pending() && self.mark() == mark
+    }
+
+    /// The loop acted on post `seq` (or a signal), its record published.
+    fn ack(&self, seq: u64) {
+        self.taken.store(seq, Ordering::Release);
+        self.takes.fetch_add(1, Ordering::AcqRel);
     }
 }
 
@@ -450,7 +475,7 @@ impl<T: CanTransport> RtTask<T> {
 
     fn ack_estop(&self, taken: Option<u64>) {
         if let Some(seq) = taken {
-            self.estop.taken.store(seq, Ordering::Release);
+            self.estop.ack(seq);
         }
     }
 
@@ -1104,6 +1129,9 @@ struct Housekeeping {
 #[derive(Debug)]
 pub struct LatchFile {
     path: PathBuf,
+    /// Held across "is it there / write it" and "may it go / remove it", so
+    /// the API's write and housekeeping's removal never interleave.
+    io: Mutex<()>,
     last_error_log: Mutex<Option<Instant>>,
     write_failures: AtomicU64,
     last_error: Mutex<Option<String>>,
@@ -1113,6 +1141,7 @@ impl LatchFile {
     fn new(path: PathBuf) -> Self {
         Self {
             path,
+            io: Mutex::new(()),
             last_error_log: Mutex::new(None),
             write_failures: AtomicU64::new(0),
             last_error: Mutex::new(None),
@@ -1167,6 +1196,7 @@ impl LatchFile {
 
     /// Creates the file (fsync'ed, with its directory) unless it exists.
     fn ensure(&self, why: &str) -> Result<(), LatchError> {
+        let _io = self.io.lock().unwrap_or_else(|p| p.into_inner());
         if self.present() {
             return Ok(());
         }
@@ -1187,8 +1217,13 @@ impl LatchFile {
         }
     }
 
-    /// Removes the file if it exists.
-    fn remove(&self) {
+    /// Removes the file if it exists and `still` holds (checked under the
+    /// lock [`Self::ensure`] takes).
+    fn remove_if(&self, still: impl FnOnce() -> bool) {
+        let _io = self.io.lock().unwrap_or_else(|p| p.into_inner());
+        if !self.present() || !still() {
+            return;
+        }
         match std::fs::remove_file(&self.path) {
             Ok(()) => {
                 tracing::info!(file = %self.path.display(), "e-stop latch file removed (cleared)")
@@ -1268,7 +1303,14 @@ impl LatchKeeper {
 
     /// Runs `drain` (the telemetry drain: the newest record's e-stop bit,
     /// `None` without records), then creates or removes the file.
+    ///
+    /// The line is marked before the drain: an e-stop the loop takes after
+    /// the drain (its record not drained) changes the mark, so it keeps the
+    /// file until a later drain shows it. The removal re-checks under the
+    /// file's lock, which the API's write takes too: a post after that check
+    /// writes the file again after the removal.
     fn sync(&mut self, drain: impl FnOnce() -> Option<bool>) {
+        let mark = self.line.mark();
         if let Some(l) = drain() {
             self.latched = Some(l);
         }
@@ -1276,7 +1318,7 @@ impl LatchKeeper {
             return;
         };
         let pending = self.line.pending();
-        if loop_latched || pending {
+        if loop_latched || !self.line.quiet_since(mark) {
             if !self.file.present()
                 && self
                     .last_try
@@ -1291,8 +1333,9 @@ impl LatchKeeper {
                 // Failures are counted and logged inside.
                 let _ = self.file.ensure(why);
             }
-        } else if self.file.present() {
-            self.file.remove();
+        } else {
+            let line = &self.line;
+            self.file.remove_if(|| line.quiet_since(mark));
         }
     }
 }
@@ -1715,5 +1758,64 @@ impl Drop for Daemon {
         if self.loop_handle.is_some() {
             let _ = self.stop_threads();
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::can::ringbus::{self, RingEndpoint};
+
+    /// A loop body (for its e-stop line) and a latch keeper on `dir`.
+    fn rig(dir: &std::path::Path) -> (RtTask<RingEndpoint>, Arc<LatchFile>, LatchKeeper) {
+        let (d, _g) = ringbus::link(16);
+        let (task, _ends) = test_task(&Config::default(), d);
+        let file = Arc::new(LatchFile::new(dir.join("estop.latch")));
+        let keeper = LatchKeeper::new(file.clone(), task.estop_line());
+        (task, file, keeper)
+    }
+
+    /// What the loop does with an e-stop in one tick: take it, publish the
+    /// record (into a ring housekeeping has already drained), acknowledge.
+    fn loop_takes(task: &mut RtTask<RingEndpoint>) {
+        let taken = task.take_estop(1_000_000);
+        assert!(taken.is_some());
+        task.ack_estop(taken);
+    }
+
+    /// Also-check (a) of issue 21: housekeeping drained records without an
+    /// e-stop (a `clear`), then an API e-stop was posted, written and taken
+    /// by the loop before housekeeping looked at the line: it saw nothing
+    /// pending and removed the file the API had just answered "persisted"
+    /// for (until the next pass, 5 ms later, wrote it again).
+    #[test]
+    fn an_estop_taken_during_the_drain_keeps_the_latch_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let (mut task, file, mut keeper) = rig(dir.path());
+        let line = task.estop_line();
+        keeper.sync(|| Some(false));
+        keeper.sync(|| {
+            line.post();
+            file.ensure("requested through the API").unwrap();
+            loop_takes(&mut task);
+            Some(false)
+        });
+        assert!(
+            file.present(),
+            "removed a file an acknowledged e-stop needs"
+        );
+
+        // The same for SIGUSR1 (no post: only the signal flag), with the
+        // file still there from an e-stop whose clear is in the drain.
+        keeper.sync(|| {
+            line.signal_flag().store(true, Ordering::Release);
+            loop_takes(&mut task);
+            Some(false)
+        });
+        assert!(file.present(), "removed the file under a SIGUSR1 e-stop");
+
+        // A clear with nothing taken since: removed.
+        keeper.sync(|| Some(false));
+        assert!(!file.present());
     }
 }
