@@ -31,7 +31,7 @@ struct SimBackend {
 }
 
 impl Backend for SimBackend {
-    fn command(&self, cmd: Command) -> Result<(), BackendError> {
+    fn command(&self, cmd: Command, _: Duration) -> Result<(), BackendError> {
         Ok(self.inner.lock().unwrap().command(cmd)?)
     }
     fn snapshot(&self) -> Snapshot {
@@ -537,7 +537,7 @@ fn socket_mode_stale_socket_and_shutdown() {
 struct Stub(BackendError);
 
 impl Backend for Stub {
-    fn command(&self, _: Command) -> Result<(), BackendError> {
+    fn command(&self, _: Command, _: Duration) -> Result<(), BackendError> {
         Err(self.0)
     }
     fn snapshot(&self) -> Snapshot {
@@ -678,6 +678,8 @@ mod hostile;
 struct Recorder {
     estops: Mutex<Vec<Instant>>,
     commands: Mutex<Vec<Command>>,
+    /// The wait each command was given.
+    timeouts: Mutex<Vec<Duration>>,
     snapshot: Snapshot,
     /// While set, `estop()` does not return (a slow disk under the latch file).
     estop_hold: AtomicBool,
@@ -688,6 +690,7 @@ impl Recorder {
         Arc::new(Self {
             estops: Mutex::new(Vec::new()),
             commands: Mutex::new(Vec::new()),
+            timeouts: Mutex::new(Vec::new()),
             snapshot: proxgrip::daemon::Core::new(&Config::default()).snapshot(),
             estop_hold: AtomicBool::new(false),
         })
@@ -698,8 +701,9 @@ impl Recorder {
 }
 
 impl Backend for Recorder {
-    fn command(&self, cmd: Command) -> Result<(), BackendError> {
+    fn command(&self, cmd: Command, timeout: Duration) -> Result<(), BackendError> {
         self.commands.lock().unwrap().push(cmd);
+        self.timeouts.lock().unwrap().push(timeout);
         Ok(())
     }
     fn estop(&self) -> Result<Persistence, BackendError> {
@@ -1388,4 +1392,149 @@ fn api_config_keys_are_checked_with_their_position() {
             "{body}: {err}"
         );
     }
+}
+
+// ---- a command the client gave up on (issue 21, also-check b) ----
+
+/// A bus with nothing on it whose reads block while `stalled` is set: the
+/// real-time loop stops inside its tick, as on a stalled host.
+struct Stalling {
+    stalled: Arc<AtomicBool>,
+}
+
+impl proxgrip::can::CanTransport for Stalling {
+    fn recv(&mut self) -> Result<proxgrip::can::Rx, proxgrip::can::TransportError> {
+        while self.stalled.load(Ordering::Acquire) {
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        Ok(proxgrip::can::Rx::Empty)
+    }
+    fn try_send(&mut self, _: &proxgrip::can::Frame) -> Result<(), proxgrip::can::TransportError> {
+        Ok(())
+    }
+    fn bus_state(&self) -> proxgrip::can::BusState {
+        proxgrip::can::BusState::ErrorActive
+    }
+    fn stats(&self) -> proxgrip::can::TransportStats {
+        proxgrip::can::TransportStats::default()
+    }
+}
+
+/// Also-check (b) of issue 21: the runtime's backend gave every command
+/// 500 ms, whatever the client's own timeout. A client with 200 ms gave up
+/// ("no reply") while the loop was stalled; the loop resumed at 350 ms and
+/// executed the command anyway. Now the request carries the client's
+/// timeout: the loop refuses it once that passed, and the client hears so.
+#[test]
+fn a_command_the_client_gave_up_on_never_runs() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = Config::default();
+    cfg.rt.require_realtime = false;
+    cfg.rt.lock_memory = false;
+    cfg.api.socket = dir.path().join("run/proxgripd.sock");
+    let stalled = Arc::new(AtomicBool::new(false));
+    let daemon = proxgrip::daemon::runtime::Daemon::start(
+        &cfg,
+        Stalling {
+            stalled: stalled.clone(),
+        },
+        proxgrip::daemon::runtime::StartOptions::default(),
+    )
+    .unwrap();
+    let ctl = daemon.control();
+    let ticks = |ctl: &proxgrip::daemon::runtime::ControlHandle| {
+        ctl.snapshot().map_or(0, |s| s.core.counters.ticks)
+    };
+    let end = Instant::now() + TIMEOUT;
+    while ticks(&ctl) < 20 {
+        assert!(Instant::now() < end, "the loop does not run");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let before = ctl.snapshot().unwrap().core.gains.d_pd;
+    let mut server = ApiServer::bind(&cfg.api, ctl.clone()).unwrap();
+    server.serve().unwrap();
+
+    stalled.store(true, Ordering::Release);
+    std::thread::sleep(Duration::from_millis(20));
+    let t0 = Instant::now();
+    let mut c = ApiClient::connect(server.path(), Duration::from_millis(200)).unwrap();
+    let r = c.request(&Request::SetGains {
+        f_d: None,
+        d_pd: Some(777.0),
+    });
+    // The daemon gave up first and says so (not the client's silent timeout).
+    assert!(
+        matches!(
+            &r,
+            Err(ClientError::Refused {
+                kind: ErrorKind::Timeout | ErrorKind::Expired,
+                ..
+            })
+        ),
+        "{r:?}"
+    );
+    assert!(
+        t0.elapsed() < Duration::from_millis(340),
+        "{:?}",
+        t0.elapsed()
+    );
+    std::thread::sleep(Duration::from_millis(350).saturating_sub(t0.elapsed()));
+    stalled.store(false, Ordering::Release);
+
+    let resumed = ticks(&ctl);
+    let end = Instant::now() + TIMEOUT;
+    while ticks(&ctl) < resumed + 30 {
+        assert!(Instant::now() < end, "the loop did not resume");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let s = ctl.snapshot().unwrap().core;
+    assert_eq!(
+        s.gains.d_pd, before,
+        "executed after its client gave up ({r:?})"
+    );
+    assert_eq!(s.counters.commands_expired, 1, "{r:?}");
+    server.shutdown();
+    daemon.shutdown().unwrap();
+}
+
+/// The wait the backend gets: the client's `timeout_ms` (less the time since
+/// the line was read), capped at `COMMAND_TIMEOUT`, which is also the wait
+/// without one; `ApiClient` sends its own timeout less `REPLY_MARGIN`.
+#[test]
+fn a_command_carries_the_clients_timeout_to_the_backend() {
+    use proxgrip::daemon::api::{client::command_timeout_ms, COMMAND_TIMEOUT};
+    let (_dir, rec, s) = recorder_server(|_| {}, ApiTimeouts::default());
+    let mut raw = Raw::new(s.path());
+    assert!(raw.ask(r#"{"cmd":"stop","timeout_ms":50}"#).ok);
+    assert!(raw.ask(r#"{"cmd":"stop"}"#).ok);
+    assert!(raw.ask(r#"{"cmd":"stop","timeout_ms":60000}"#).ok);
+    assert!(raw.ask(r#"{"cmd":"stop","timeout_ms":null}"#).ok);
+    let r = raw.ask(r#"{"id":4,"cmd":"stop","timeout_ms":-1}"#);
+    assert_eq!(r.id, Some(4));
+    assert!(r
+        .error
+        .is_some_and(|e| e.kind == ErrorKind::BadRequest && e.message.contains("timeout_ms")),);
+    let t = rec.timeouts.lock().unwrap().clone();
+    assert_eq!(t.len(), 4, "{t:?}");
+    assert!(t[0] <= Duration::from_millis(50), "{t:?}");
+    assert!(
+        t[1] <= COMMAND_TIMEOUT && t[1] > COMMAND_TIMEOUT / 2,
+        "{t:?}"
+    );
+    assert!(
+        t[2] <= COMMAND_TIMEOUT && t[2] > COMMAND_TIMEOUT / 2,
+        "{t:?}"
+    );
+    assert!(
+        t[3] <= COMMAND_TIMEOUT && t[3] > COMMAND_TIMEOUT / 2,
+        "{t:?}"
+    );
+
+    assert_eq!(command_timeout_ms(Duration::from_millis(200)), 100);
+    assert_eq!(command_timeout_ms(Duration::from_secs(5)), 4900);
+    assert_eq!(command_timeout_ms(Duration::from_millis(50)), 25);
+    let mut c = ApiClient::connect(s.path(), Duration::from_millis(300)).unwrap();
+    c.request(&Request::Release {}).unwrap();
+    let t = *rec.timeouts.lock().unwrap().last().unwrap();
+    assert!(t <= Duration::from_millis(200), "{t:?}");
 }

@@ -430,7 +430,7 @@ fn closed_pipe(bin: &str, args: &[&str]) -> Output {
 struct Stub;
 
 impl Backend for Stub {
-    fn command(&self, _: DCommand) -> Result<(), BackendError> {
+    fn command(&self, _: DCommand, _: std::time::Duration) -> Result<(), BackendError> {
         Ok(())
     }
     fn snapshot(&self) -> Snapshot {

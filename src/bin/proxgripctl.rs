@@ -38,7 +38,9 @@ struct Cli {
     /// Daemon configuration: socket path, and CAN IDs for `decode`.
     #[arg(long, global = true, value_name = "FILE")]
     config: Option<PathBuf>,
-    /// Reply timeout [s].
+    /// Reply timeout [s]. A command carries it (less 0.1 s, at most half):
+    /// the daemon refuses it once that passed, so a command that timed out
+    /// was not executed.
     #[arg(allow_negative_numbers = true, long, global = true, default_value_t = 5.0, value_parser = common::positive)]
     timeout: f64,
     #[command(subcommand)]

@@ -1029,8 +1029,10 @@ impl From<SubmitError> for super::api::BackendError {
 }
 
 impl super::api::Backend for ControlHandle {
-    fn command(&self, cmd: Command) -> Result<(), super::api::BackendError> {
-        Ok(self.submit(cmd, Duration::from_millis(500))?)
+    fn command(&self, cmd: Command, timeout: Duration) -> Result<(), super::api::BackendError> {
+        // The request carries `now + timeout` into the loop, which refuses
+        // it past that (`submit`).
+        Ok(self.submit(cmd, timeout)?)
     }
 
     fn estop(&self) -> Result<Persistence, super::api::BackendError> {

@@ -23,6 +23,19 @@ const ESTOP_RETRY: Duration = Duration::from_millis(20);
 /// The least time left for which [`ApiClient::estop`] starts another round.
 const ESTOP_MIN_ATTEMPT: Duration = Duration::from_millis(50);
 
+/// Time kept back from a command's `timeout_ms` for the way to the daemon
+/// and the verdict's way back (at most half the client's timeout): the
+/// daemon refuses the command `expired` before this client gives up, so it
+/// hears the verdict, and a command it stopped waiting for never runs.
+pub const REPLY_MARGIN: Duration = Duration::from_millis(100);
+
+/// The `timeout_ms` a client waiting `timeout` for the reply sends (whole
+/// milliseconds, rounded down): `timeout` less [`REPLY_MARGIN`].
+pub fn command_timeout_ms(timeout: Duration) -> u64 {
+    let t = timeout.saturating_sub(REPLY_MARGIN.min(timeout / 2));
+    u64::try_from(t.as_millis()).unwrap_or(u64::MAX)
+}
+
 /// Why a request did not produce a result.
 #[derive(Debug, thiserror::Error)]
 pub enum ClientError {
@@ -229,11 +242,15 @@ impl ApiClient {
     }
 
     /// Sends `req` with a fresh `id` and returns the whole reply. A reply
-    /// with a null `id` is accepted (the daemon could not read ours).
+    /// with a null `id` is accepted (the daemon could not read ours). A
+    /// command the loop executes carries this client's timeout
+    /// ([`command_timeout_ms`]): the daemon refuses it once this client
+    /// would have stopped waiting.
     pub fn send(&mut self, req: &Request) -> Result<Reply, ClientError> {
         let id = self.next_id;
         self.next_id += 1;
-        let mut line = req.to_line(Some(id));
+        let timeout_ms = req.has_deadline().then(|| command_timeout_ms(self.timeout));
+        let mut line = req.to_line_with(Some(id), timeout_ms);
         line.push('\n');
         if let Err(e) = self.send_raw(line.as_bytes()) {
             // A refusal on connect (`busy`, `forbidden`) may have closed the

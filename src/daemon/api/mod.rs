@@ -33,19 +33,27 @@ pub use server::{ApiError, ApiServer, ApiStats, ApiTimeouts, LogLimiter};
 pub use view::StatusView;
 
 use crate::daemon::{Command, CommandError, Snapshot};
+use std::time::Duration;
+
+/// The longest a command waits for the loop, whatever the client's
+/// `timeout_ms` (also the wait of a request without one).
+pub const COMMAND_TIMEOUT: Duration = Duration::from_millis(500);
 
 /// What the API server talks to. Implementations must answer promptly: a
 /// command that the loop does not take within its own deadline returns
 /// [`BackendError::Timeout`].
 pub trait Backend: Send + Sync + 'static {
-    /// Hands one command to the loop and waits for the core's verdict.
-    fn command(&self, cmd: Command) -> Result<(), BackendError>;
+    /// Hands one command to the loop and waits for the core's verdict. The
+    /// loop must not execute it once `timeout` has passed (the client has
+    /// given up by then): [`BackendError::Expired`] or
+    /// [`BackendError::Timeout`], never a late execution.
+    fn command(&self, cmd: Command, timeout: Duration) -> Result<(), BackendError>;
     /// Emergency stop on a path nothing can block: no queue, no lock shared
     /// with other clients. Returns once the request is posted; the loop
     /// acts on it at the top of its next tick. The default goes through
     /// [`Backend::command`] (for backends without such a path, e.g. tests).
     fn estop(&self) -> Result<Persistence, BackendError> {
-        self.command(Command::EStop)
+        self.command(Command::EStop, COMMAND_TIMEOUT)
             .map(|()| Persistence::NotConfigured)
     }
     /// The latest snapshot the loop published.

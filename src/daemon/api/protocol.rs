@@ -1,10 +1,11 @@
 //! The wire format: one JSON object per line each way (`docs/api.md`).
 //!
-//! A request line is `{"id": <optional u64>, "cmd": "<name>", ...args}`; the
-//! `id` is an envelope field, taken out of the map while serde reads it, and
-//! the rest must be exactly one [`Request`]. The line is deserialized into the
-//! typed [`Request`] in one pass (no `serde_json::Value` in between). A reply
-//! echoes the `id` and carries either `result` or `error`.
+//! A request line is `{"id": <optional u64>, "timeout_ms": <optional u64>,
+//! "cmd": "<name>", ...args}`; `id` and `timeout_ms` are envelope fields,
+//! taken out of the map while serde reads it, and the rest must be exactly
+//! one [`Request`]. The line is deserialized into the typed [`Request`] in
+//! one pass (no `serde_json::Value` in between). A reply echoes the `id` and
+//! carries either `result` or `error`.
 
 use std::fmt;
 use std::io::{self, BufRead};
@@ -88,11 +89,35 @@ impl Request {
 
     /// The request line (without the newline) with `id` attached.
     pub fn to_line(&self, id: Option<u64>) -> String {
+        self.to_line_with(id, None)
+    }
+
+    /// The request line (without the newline) with `id` and `timeout_ms`
+    /// attached.
+    pub fn to_line_with(&self, id: Option<u64>, timeout_ms: Option<u64>) -> String {
         let mut v = serde_json::to_value(self).expect("a Request always serializes");
-        if let (Some(id), Value::Object(m)) = (id, &mut v) {
-            m.insert("id".into(), id.into());
+        if let Value::Object(m) = &mut v {
+            if let Some(id) = id {
+                m.insert("id".into(), id.into());
+            }
+            if let Some(t) = timeout_ms {
+                m.insert("timeout_ms".into(), t.into());
+            }
         }
         v.to_string()
+    }
+
+    /// Whether the loop executes it, so it honours `timeout_ms`: every
+    /// command that changes state but the e-stop (which has no deadline).
+    pub fn has_deadline(&self) -> bool {
+        matches!(
+            self,
+            Request::Grasp { .. }
+                | Request::Release {}
+                | Request::Stop {}
+                | Request::Clear {}
+                | Request::SetGains { .. }
+        )
     }
 }
 
@@ -246,9 +271,27 @@ pub struct BadRequest {
     pub message: String,
 }
 
+/// A request line read: the envelope fields and the request.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Parsed {
+    /// `id`, echoed in the reply.
+    pub id: Option<u64>,
+    /// `timeout_ms`: how long the client waits for the reply to a command
+    /// the loop executes ([`Request::has_deadline`]); the loop refuses it
+    /// (`expired`) once that has passed since the line was read.
+    pub timeout_ms: Option<u64>,
+    /// The request.
+    pub request: Request,
+}
+
 /// Parses one request line (UTF-8 checked, trailing whitespace allowed)
 /// straight into a [`Request`]; the `id` is kept even when the rest is bad.
 pub fn parse_request(line: &[u8]) -> Result<(Option<u64>, Request), BadRequest> {
+    parse_request_line(line).map(|p| (p.id, p.request))
+}
+
+/// [`parse_request`] with every envelope field ([`Parsed`]).
+pub fn parse_request_line(line: &[u8]) -> Result<Parsed, BadRequest> {
     let text = std::str::from_utf8(line).map_err(|e| BadRequest {
         id: None,
         message: format!("request is not valid UTF-8 (at byte {})", e.valid_up_to()),
@@ -261,7 +304,11 @@ pub fn parse_request(line: &[u8]) -> Result<(Option<u64>, Request), BadRequest> 
     })
     .and_then(|r| de.end().map(|()| r));
     match parsed {
-        Ok(req) => Ok((id.value, req)),
+        Ok(request) => Ok(Parsed {
+            id: id.value,
+            timeout_ms: id.timeout_ms,
+            request,
+        }),
         Err(e) => Err(BadRequest {
             // The error may have come before `id` was reached: read it alone.
             id: if id.seen { id.value } else { id_only(text) },
@@ -285,14 +332,18 @@ fn id_only(text: &str) -> Option<u64> {
     serde_json::from_str::<IdOnly>(text).ok()?.id
 }
 
+/// The envelope fields found so far.
 #[derive(Default)]
 struct IdSlot {
     seen: bool,
     value: Option<u64>,
+    timeout_seen: bool,
+    timeout_ms: Option<u64>,
 }
 
 /// A deserializer that hands the request object to [`Request`]'s derived
-/// (internally tagged) impl with the `id` key taken out into an [`IdSlot`].
+/// (internally tagged) impl with the `id` and `timeout_ms` keys taken out
+/// into an [`IdSlot`].
 struct Envelope<'s, D> {
     inner: D,
     id: &'s mut IdSlot,
@@ -332,7 +383,7 @@ impl<'de, V: Visitor<'de>> Visitor<'de> for EnvelopeVisitor<'_, V> {
     }
 }
 
-/// The request's map minus its `id` entry.
+/// The request's map minus its `id` and `timeout_ms` entries.
 struct WithoutId<'s, A> {
     map: A,
     id: &'s mut IdSlot,
@@ -349,14 +400,23 @@ impl<'de, A: MapAccess<'de>> MapAccess<'de> for WithoutId<'_, A> {
             let Some(key) = self.map.next_key::<String>()? else {
                 return Ok(None);
             };
-            if key != "id" {
-                return seed.deserialize(key.into_deserializer()).map(Some);
+            match key.as_str() {
+                "id" => {
+                    if self.id.seen {
+                        return Err(de::Error::duplicate_field("id"));
+                    }
+                    self.id.seen = true;
+                    self.id.value = self.map.next_value_seed(IdSeed)?;
+                }
+                "timeout_ms" => {
+                    if self.id.timeout_seen {
+                        return Err(de::Error::duplicate_field("timeout_ms"));
+                    }
+                    self.id.timeout_seen = true;
+                    self.id.timeout_ms = self.map.next_value_seed(TimeoutSeed)?;
+                }
+                _ => return seed.deserialize(key.into_deserializer()).map(Some),
             }
-            if self.id.seen {
-                return Err(de::Error::duplicate_field("id"));
-            }
-            self.id.seen = true;
-            self.id.value = self.map.next_value_seed(IdSeed)?;
         }
     }
 
@@ -375,24 +435,37 @@ impl<'de> DeserializeSeed<'de> for IdSeed {
     }
 }
 
-fn de_id<'de, D: Deserializer<'de>>(d: D) -> Result<Option<u64>, D::Error> {
-    struct V;
-    impl<'de> Visitor<'de> for V {
-        type Value = Option<u64>;
-        fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
-            f.write_str("`id` as an unsigned integer or null")
-        }
-        fn visit_unit<E>(self) -> Result<Option<u64>, E> {
-            Ok(None)
-        }
-        fn visit_none<E>(self) -> Result<Option<u64>, E> {
-            Ok(None)
-        }
-        fn visit_u64<E>(self, v: u64) -> Result<Option<u64>, E> {
-            Ok(Some(v))
-        }
+/// `timeout_ms`: an unsigned integer or null, named in the error.
+struct TimeoutSeed;
+
+impl<'de> DeserializeSeed<'de> for TimeoutSeed {
+    type Value = Option<u64>;
+    fn deserialize<D: Deserializer<'de>>(self, d: D) -> Result<Option<u64>, D::Error> {
+        d.deserialize_any(NamedU64("`timeout_ms` as an unsigned integer [ms] or null"))
     }
-    d.deserialize_any(V)
+}
+
+fn de_id<'de, D: Deserializer<'de>>(d: D) -> Result<Option<u64>, D::Error> {
+    d.deserialize_any(NamedU64("`id` as an unsigned integer or null"))
+}
+
+/// An optional unsigned integer whose type error says what it is.
+struct NamedU64(&'static str);
+
+impl<'de> Visitor<'de> for NamedU64 {
+    type Value = Option<u64>;
+    fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
+        f.write_str(self.0)
+    }
+    fn visit_unit<E>(self) -> Result<Option<u64>, E> {
+        Ok(None)
+    }
+    fn visit_none<E>(self) -> Result<Option<u64>, E> {
+        Ok(None)
+    }
+    fn visit_u64<E>(self, v: u64) -> Result<Option<u64>, E> {
+        Ok(Some(v))
+    }
 }
 
 /// An optional number argument whose type error names it.
@@ -577,6 +650,31 @@ mod tests {
                 }
             )
         );
+    }
+
+    #[test]
+    fn timeout_ms_is_an_envelope_field() {
+        let p = parse_request_line(br#"{"timeout_ms":250,"cmd":"stop","id":2}"#).unwrap();
+        assert_eq!(
+            p,
+            Parsed {
+                id: Some(2),
+                timeout_ms: Some(250),
+                request: Request::Stop {}
+            }
+        );
+        assert_eq!(
+            parse_request_line(br#"{"cmd":"ping"}"#).unwrap().timeout_ms,
+            None
+        );
+        assert!(kind_of(r#"{"cmd":"stop","timeout_ms":1.5}"#).contains("`timeout_ms`"));
+        assert!(kind_of(r#"{"cmd":"stop","timeout_ms":1,"timeout_ms":2}"#)
+            .contains("duplicate field `timeout_ms`"));
+        let line = Request::Clear {}.to_line_with(Some(3), Some(40));
+        let p = parse_request_line(line.as_bytes()).unwrap();
+        assert_eq!((p.id, p.timeout_ms), (Some(3), Some(40)));
+        assert!(Request::Clear {}.has_deadline());
+        assert!(!Request::Estop {}.has_deadline() && !Request::Status {}.has_deadline());
     }
 
     #[test]

@@ -34,7 +34,7 @@ use tracing::{debug, info, warn};
 
 use super::peer::{self, Peer, PeerPolicy, UnknownName};
 use super::protocol::{self, read_line_bounded_with, ErrorKind, LineRead, Reply, Request};
-use super::{Backend, BackendError, Persistence, StatusView};
+use super::{Backend, BackendError, Persistence, StatusView, COMMAND_TIMEOUT};
 use crate::config::ApiConfig;
 use crate::daemon::Command;
 
@@ -890,8 +890,9 @@ impl Shared {
                     if line.iter().all(u8::is_ascii_whitespace) {
                         continue;
                     }
-                    idle_until = Instant::now() + self.timeouts.idle;
-                    let reply = self.handle(id, peer, &line);
+                    let received = Instant::now();
+                    idle_until = received + self.timeouts.idle;
+                    let reply = self.handle(id, peer, &line, received);
                     writer.write_all(reply.to_line().as_bytes())?;
                 }
             }
@@ -995,9 +996,10 @@ impl Shared {
         }
     }
 
-    fn handle(&self, conn: u64, peer: &Peer, line: &[u8]) -> Reply {
-        let (id, req) = match protocol::parse_request(line) {
-            Ok(r) => r,
+    /// Serves one request line, read completely at `received`.
+    fn handle(&self, conn: u64, peer: &Peer, line: &[u8], received: Instant) -> Reply {
+        let (id, timeout_ms, req) = match protocol::parse_request_line(line) {
+            Ok(p) => (p.id, p.timeout_ms, p.request),
             Err(b) => return self.bad_request(conn, peer, &b),
         };
         let (uid, pid) = (peer.uid, peer.pid);
@@ -1034,7 +1036,14 @@ impl Shared {
             Request::Clear {} => Command::ClearFault,
             Request::SetGains { f_d, d_pd } => Command::SetGains { f_d, d_pd },
         };
-        let r = self.backend.command(cmd);
+        // The client's wait from when its line was read: once it has passed,
+        // the client has given up and the loop must refuse the command.
+        let wait = timeout_ms.map_or(COMMAND_TIMEOUT, |t| {
+            Duration::from_millis(t).min(COMMAND_TIMEOUT)
+        });
+        let r = self
+            .backend
+            .command(cmd, wait.saturating_sub(received.elapsed()));
         self.verdict(
             conn,
             peer,
