@@ -1078,6 +1078,18 @@ pub struct StartOptions {
     pub mcap: Option<PathBuf>,
 }
 
+/// Starts the housekeeping thread.
+fn spawn_housekeeping(hk: Housekeeping) -> std::io::Result<JoinHandle<HousekeepingReport>> {
+    #[cfg(test)]
+    if tests::FAIL_HOUSEKEEPING_SPAWN.with(std::cell::Cell::get) {
+        return Err(std::io::Error::other("spawn failure injected by a test"));
+    }
+    std::thread::Builder::new()
+        .name("proxgrip-hk".into())
+        .stack_size(SERVICE_STACK)
+        .spawn(move || hk.run())
+}
+
 /// Header of the telemetry CSV.
 pub const TELEMETRY_HEADER: &str =
     "t_s,state,fault,x1,x2,v1,v2,xi1,xi2,l1,l2,u1,u2,k_i,d_i,f_s,f_p1,f_p2,f_pd,gate,held,causes";
@@ -1674,11 +1686,7 @@ impl Daemon {
             drive_events_rx: outer.drive_events_rx,
             drive_events_dropped: outer.drive_events_dropped,
         };
-        let housekeeping = std::thread::Builder::new()
-            .name("proxgrip-hk".into())
-            .stack_size(SERVICE_STACK)
-            .spawn(move || hk.run())
-            .map_err(RuntimeError::Spawn)?;
+        let housekeeping = spawn_housekeeping(hk).map_err(RuntimeError::Spawn)?;
         let applied = loop_handle.applied();
         tracing::info!(
             ?applied,
@@ -1767,6 +1775,12 @@ impl Drop for Daemon {
 mod tests {
     use super::*;
     use crate::can::ringbus::{self, RingEndpoint};
+
+    std::thread_local! {
+        /// Makes [`spawn_housekeeping`] fail on this thread.
+        pub(super) static FAIL_HOUSEKEEPING_SPAWN: std::cell::Cell<bool> =
+            const { std::cell::Cell::new(false) };
+    }
 
     /// A loop body (for its e-stop line) and a latch keeper on `dir`.
     fn rig(dir: &std::path::Path) -> (RtTask<RingEndpoint>, Arc<LatchFile>, LatchKeeper) {
