@@ -69,9 +69,15 @@ pub enum RuntimeError {
         /// OS error.
         source: std::io::Error,
     },
-    /// A thread could not be spawned.
-    #[error("cannot spawn thread: {0}")]
-    Spawn(std::io::Error),
+    /// A thread could not be spawned. If the loop already ran, it was
+    /// stopped as in an orderly exit (zero torque, drives disabled) first.
+    #[error("cannot spawn thread {thread}: {source}")]
+    Spawn {
+        /// The thread's name.
+        thread: &'static str,
+        /// OS error.
+        source: std::io::Error,
+    },
     /// The MCAP recording or the live view could not start.
     #[error("telemetry: {0}")]
     Sink(#[from] TelemetryError),
@@ -1686,7 +1692,29 @@ impl Daemon {
             drive_events_rx: outer.drive_events_rx,
             drive_events_dropped: outer.drive_events_dropped,
         };
-        let housekeeping = spawn_housekeeping(hk).map_err(RuntimeError::Spawn)?;
+        let housekeeping = match spawn_housekeeping(hk) {
+            Ok(h) => h,
+            Err(source) => {
+                // The loop runs already: stop it as an orderly exit does
+                // (safe-stop periods), never leave it running detached.
+                stop.store(true, Ordering::Relaxed);
+                if let Err(e) = loop_handle.join() {
+                    tracing::error!(error = %e, "real-time loop after the failed start");
+                }
+                // No housekeeping to persist an e-stop the loop took meanwhile.
+                if let Some(l) = control
+                    .latch
+                    .as_ref()
+                    .filter(|_| estop.mark() != EStopMark(0))
+                {
+                    let _ = l.ensure("taken while the daemon failed to start");
+                }
+                return Err(RuntimeError::Spawn {
+                    thread: "proxgrip-hk",
+                    source,
+                });
+            }
+        };
         let applied = loop_handle.applied();
         tracing::info!(
             ?applied,
@@ -1833,5 +1861,53 @@ mod tests {
         // A clear with nothing taken since: removed.
         keeper.sync(|| Some(false));
         assert!(!file.present());
+    }
+
+    /// Also-check (c) of issue 21: housekeeping failed to spawn after the
+    /// loop had started, and `start` dropped the loop's handle: the loop ran
+    /// on, detached, commanding the drives, with nobody to stop it. Now the
+    /// loop stops as in an orderly exit (the safe-stop periods) and the
+    /// error names the thread.
+    #[test]
+    fn a_failed_housekeeping_spawn_stops_the_loop_safely() {
+        use crate::can::codec::MotorCommand;
+        use crate::can::{Codec, Message};
+        let mut cfg = Config::default();
+        cfg.rt.require_realtime = false;
+        cfg.rt.lock_memory = false;
+        let (d, mut g) = ringbus::link(4096);
+        FAIL_HOUSEKEEPING_SPAWN.with(|f| f.set(true));
+        let r = Daemon::start(&cfg, d, StartOptions::default());
+        FAIL_HOUSEKEEPING_SPAWN.with(|f| f.set(false));
+        let e = r.err().expect("started without housekeeping");
+        let codec = Codec::from_config(&cfg.can);
+        let mut cmds = Vec::new();
+        let mut drain = |cmds: &mut Vec<MotorCommand>| {
+            let mut n = 0;
+            while let Ok(Some(f)) = g.try_recv() {
+                n += 1;
+                if let Ok(Message::MotorCommand(_, c)) = codec.decode(&f).map(|d| d.message) {
+                    cmds.push(c);
+                }
+            }
+            n
+        };
+        drain(&mut cmds);
+        std::thread::sleep(Duration::from_millis(50));
+        assert_eq!(drain(&mut cmds), 0, "the loop still runs");
+        let last = &cmds[cmds.len().saturating_sub(2 * SAFE_STOP_TICKS as usize)..];
+        assert_eq!(last.len(), 2 * SAFE_STOP_TICKS as usize, "{cmds:?}");
+        assert!(last.iter().all(MotorCommand::is_disabled_zero), "{last:?}");
+        assert!(
+            matches!(
+                &e,
+                RuntimeError::Spawn {
+                    thread: "proxgrip-hk",
+                    ..
+                }
+            ),
+            "{e}"
+        );
+        assert!(e.to_string().contains("proxgrip-hk"), "{e}");
     }
 }
