@@ -14,6 +14,7 @@
 //!   loop advances).
 //! - API client threads submit commands through [`ControlHandle`].
 
+use super::api::{LatchStatus, Persistence};
 use super::core::{state_name, Command, CommandError, Core, Record, Snapshot};
 use super::cycle::{Cycle, CycleCounters, CycleMode};
 use super::fault::{FaultCode, FaultSet};
@@ -68,9 +69,15 @@ pub enum RuntimeError {
         /// OS error.
         source: std::io::Error,
     },
-    /// A thread could not be spawned.
-    #[error("cannot spawn thread: {0}")]
-    Spawn(std::io::Error),
+    /// A thread could not be spawned. If the loop already ran, it was
+    /// stopped as in an orderly exit (zero torque, drives disabled) first.
+    #[error("cannot spawn thread {thread}: {source}")]
+    Spawn {
+        /// The thread's name.
+        thread: &'static str,
+        /// OS error.
+        source: std::io::Error,
+    },
     /// The MCAP recording or the live view could not start.
     #[error("telemetry: {0}")]
     Sink(#[from] TelemetryError),
@@ -78,6 +85,44 @@ pub enum RuntimeError {
     /// was started.
     #[error("invalid configuration: {0}")]
     Config(#[from] ConfigError),
+    /// The e-stop latch file cannot be created, so no e-stop would survive
+    /// a restart; nothing was started (`safety.require_latch_file`).
+    #[error("{0}; an e-stop would not survive a restart (set safety.require_latch_file = false to start anyway)")]
+    Latch(#[source] LatchError),
+}
+
+/// Why the e-stop latch file could not be written or prepared.
+#[derive(Debug, thiserror::Error)]
+pub enum LatchError {
+    /// Its directory is missing and could not be created.
+    #[error("cannot create the directory {dir} of the e-stop latch file {path}: {source}")]
+    CreateDir {
+        /// The latch file.
+        path: PathBuf,
+        /// Its directory.
+        dir: PathBuf,
+        /// OS error.
+        source: std::io::Error,
+    },
+    /// The file could not be written and synced.
+    #[error("cannot write the e-stop latch file {path}: {source}")]
+    Write {
+        /// The latch file.
+        path: PathBuf,
+        /// OS error.
+        source: std::io::Error,
+    },
+    /// At start, a probe file beside it could not be written and synced
+    /// (read-only or full file system).
+    #[error("cannot write a file beside the e-stop latch file {path} ({probe}): {source}")]
+    Probe {
+        /// The latch file.
+        path: PathBuf,
+        /// The probe written (removed again).
+        probe: PathBuf,
+        /// OS error.
+        source: std::io::Error,
+    },
 }
 
 /// Why a submitted command got no verdict.
@@ -130,9 +175,17 @@ pub struct EStopLine {
     requested: AtomicU64,
     /// Requests the loop has acted on (the highest `requested` value seen).
     taken: AtomicU64,
+    /// E-stops the loop has taken, posted or signalled (each counted after
+    /// the record that shows it was published): housekeeping's "nothing
+    /// happened meanwhile" ([`EStopMark`]).
+    takes: AtomicU64,
     /// Set by the signal handler (async-signal-safe: one atomic store).
     signal: Arc<AtomicBool>,
 }
+
+/// The e-stops the loop had taken at some instant ([`EStopLine::mark`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct EStopMark(u64);
 
 impl EStopLine {
     /// Posts an e-stop; returns its sequence number.
@@ -163,6 +216,23 @@ impl EStopLine {
     pub fn pending(&self) -> bool {
         self.signal.load(Ordering::Acquire)
             || self.requested.load(Ordering::Acquire) != self.taken.load(Ordering::Acquire)
+    }
+
+    /// The e-stops taken so far. Every record published before them is
+    /// visible to whoever reads this (the loop counts a take after its record).
+    pub fn mark(&self) -> EStopMark {
+        EStopMark(self.takes.load(Ordering::Acquire))
+    }
+
+    /// Whether the loop took no e-stop since `mark` and none is pending.
+    pub fn quiet_since(&self, mark: EStopMark) -> bool {
+        !self.pending() && self.mark() == mark
+    }
+
+    /// The loop acted on post `seq` (or a signal), its record published.
+    fn ack(&self, seq: u64) {
+        self.taken.store(seq, Ordering::Release);
+        self.takes.fetch_add(1, Ordering::AcqRel);
     }
 }
 
@@ -411,7 +481,7 @@ impl<T: CanTransport> RtTask<T> {
 
     fn ack_estop(&self, taken: Option<u64>) {
         if let Some(seq) = taken {
-            self.estop.taken.store(seq, Ordering::Release);
+            self.estop.ack(seq);
         }
     }
 
@@ -777,7 +847,8 @@ impl ControlHandle {
     /// client was told timed out is never executed later.
     pub fn submit(&self, cmd: Command, timeout: Duration) -> Result<(), SubmitError> {
         if cmd == Command::EStop {
-            return self.estop(timeout);
+            // The loop's verdict only; persistence: `estop`, `latch_status`.
+            return self.estop(timeout).map(|_| ());
         }
         if self.stopping.load(Ordering::Relaxed) {
             return Err(SubmitError::ShuttingDown);
@@ -840,10 +911,11 @@ impl ControlHandle {
     /// Emergency stop: posted on the [`EStopLine`] (no queue, no lock), then
     /// waits up to `timeout` for the loop to confirm it acted. A timeout
     /// leaves the request posted: the loop acts on it when it next runs.
-    pub fn estop(&self, timeout: Duration) -> Result<(), SubmitError> {
+    /// Returns whether the latch file has it.
+    pub fn estop(&self, timeout: Duration) -> Result<Persistence, SubmitError> {
         // Persisted before the answer: an acknowledged e-stop survives a hung
         // loop (watchdog restart) or a crash right after.
-        let seq = self.post_estop();
+        let (seq, persisted) = self.post_estop();
         let t0 = Instant::now();
         while !self.estop.taken(seq) {
             if t0.elapsed() > timeout {
@@ -851,17 +923,28 @@ impl ControlHandle {
             }
             std::thread::sleep(Duration::from_micros(50));
         }
-        Ok(())
+        Ok(persisted)
     }
 
-    /// Posts an e-stop and persists it; returns without waiting for the
-    /// loop (which takes it at the top of its next tick's output).
-    pub fn post_estop(&self) -> u64 {
+    /// Posts an e-stop, then persists it; returns its sequence number and
+    /// whether the latch file has it, without waiting for the loop (which
+    /// takes it at its next tick). The post comes first: a slow or failing
+    /// disk never delays the e-stop itself.
+    pub fn post_estop(&self) -> (u64, Persistence) {
         let seq = self.estop.post();
-        if let Some(l) = &self.latch {
-            l.ensure("requested through the API");
-        }
-        seq
+        let persisted = match &self.latch {
+            None => Persistence::NotConfigured,
+            Some(l) => match l.ensure("requested through the API") {
+                Ok(()) => Persistence::Persisted,
+                Err(e) => Persistence::Failed(e.to_string()),
+            },
+        };
+        (seq, persisted)
+    }
+
+    /// The e-stop latch file, if one is configured.
+    pub fn latch_status(&self) -> Option<LatchStatus> {
+        self.latch.as_ref().map(|l| l.status())
     }
 
     /// The e-stop line (for a signal handler: [`EStopLine::signal_flag`]).
@@ -952,18 +1035,23 @@ impl From<SubmitError> for super::api::BackendError {
 }
 
 impl super::api::Backend for ControlHandle {
-    fn command(&self, cmd: Command) -> Result<(), super::api::BackendError> {
-        Ok(self.submit(cmd, Duration::from_millis(500))?)
+    fn command(&self, cmd: Command, timeout: Duration) -> Result<(), super::api::BackendError> {
+        // The request carries `now + timeout` into the loop, which refuses
+        // it past that (`submit`).
+        Ok(self.submit(cmd, timeout)?)
     }
 
-    fn estop(&self) -> Result<(), super::api::BackendError> {
+    fn estop(&self) -> Result<Persistence, super::api::BackendError> {
         // Runs on the e-stop socket's only thread: answers once the e-stop is
         // posted on the lock-free line and persisted; the loop acts on it at
         // its next tick (seen on the bus, not waited for here, so a stalled
         // loop cannot delay the answer or the next client).
         // Not refused while shutting down: the stop is zero torque anyway.
-        self.post_estop();
-        Ok(())
+        Ok(self.post_estop().1)
+    }
+
+    fn latch_status(&self) -> Option<LatchStatus> {
+        ControlHandle::latch_status(self)
     }
 
     fn snapshot(&self) -> Snapshot {
@@ -994,6 +1082,18 @@ pub struct StartOptions {
     pub estop_signal: Option<Arc<AtomicBool>>,
     /// Record MCAP here; overrides `telemetry.mcap`.
     pub mcap: Option<PathBuf>,
+}
+
+/// Starts the housekeeping thread.
+fn spawn_housekeeping(hk: Housekeeping) -> std::io::Result<JoinHandle<HousekeepingReport>> {
+    #[cfg(test)]
+    if tests::FAIL_HOUSEKEEPING_SPAWN.with(std::cell::Cell::get) {
+        return Err(std::io::Error::other("spawn failure injected by a test"));
+    }
+    std::thread::Builder::new()
+        .name("proxgrip-hk".into())
+        .stack_size(SERVICE_STACK)
+        .spawn(move || hk.run())
 }
 
 /// Header of the telemetry CSV.
@@ -1034,8 +1134,7 @@ struct Housekeeping {
     latest: Arc<ControlHandle>,
     /// Set after the loop has ended: a final drain, then the thread ends.
     stop: Arc<AtomicBool>,
-    latch: Option<Arc<LatchFile>>,
-    estop: Arc<EStopLine>,
+    latch: Option<LatchKeeper>,
     drive_events_rx: Consumer<(usize, DriveEvent)>,
     drive_events_dropped: Arc<AtomicU64>,
 }
@@ -1045,18 +1144,27 @@ struct Housekeeping {
 /// dies right after), and kept in step with the loop by housekeeping: created
 /// when a record shows an e-stop (SIGUSR1, or a post whose write failed) or a
 /// post is pending; removed only when the loop shows none and no post is
-/// pending. A failed write is retried every second, logged once per second.
+/// pending. A failed write is retried every second, logged once per second,
+/// counted and kept for `status` ([`LatchStatus`]).
 #[derive(Debug)]
 pub struct LatchFile {
     path: PathBuf,
+    /// Held across "is it there / write it" and "may it go / remove it", so
+    /// the API's write and housekeeping's removal never interleave.
+    io: Mutex<()>,
     last_error_log: Mutex<Option<Instant>>,
+    write_failures: AtomicU64,
+    last_error: Mutex<Option<String>>,
 }
 
 impl LatchFile {
     fn new(path: PathBuf) -> Self {
         Self {
             path,
+            io: Mutex::new(()),
             last_error_log: Mutex::new(None),
+            write_failures: AtomicU64::new(0),
+            last_error: Mutex::new(None),
         }
     }
 
@@ -1070,46 +1178,113 @@ impl LatchFile {
         self.path.exists()
     }
 
+    /// At start: creates the directory if missing (0750, like the API
+    /// socket's) and proves it takes a synced file (a probe beside the latch
+    /// file, written and removed), so a read-only, full or impossible
+    /// location is found before an e-stop depends on it.
+    fn prepare(&self) -> Result<(), LatchError> {
+        let dir = match self.path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            Some(d) => d.to_path_buf(),
+            None => PathBuf::from("."),
+        };
+        if !dir.is_dir() {
+            use std::os::unix::fs::DirBuilderExt;
+            std::fs::DirBuilder::new()
+                .recursive(true)
+                .mode(0o750)
+                .create(&dir)
+                .map_err(|source| LatchError::CreateDir {
+                    path: self.path.clone(),
+                    dir: dir.clone(),
+                    source,
+                })?;
+        }
+        let name = self
+            .path
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let probe = dir.join(format!(".{name}.probe.{}", std::process::id()));
+        let written = write_latch(&probe, "start-up probe");
+        let _ = std::fs::remove_file(&probe);
+        written.map_err(|source| LatchError::Probe {
+            path: self.path.clone(),
+            probe,
+            source,
+        })
+    }
+
     /// Creates the file (fsync'ed, with its directory) unless it exists.
-    fn ensure(&self, why: &str) -> bool {
+    fn ensure(&self, why: &str) -> Result<(), LatchError> {
+        let _io = self.io.lock().unwrap_or_else(|p| p.into_inner());
         if self.present() {
-            return true;
+            return Ok(());
         }
         match write_latch(&self.path, why) {
             Ok(()) => {
                 tracing::info!(file = %self.path.display(), why, "e-stop latch file written");
-                true
+                Ok(())
             }
-            Err(e) => {
-                self.log_error(&e, "cannot write the e-stop latch file: a restart would not remember this e-stop (retrying)");
-                false
+            Err(source) => {
+                let e = LatchError::Write {
+                    path: self.path.clone(),
+                    source,
+                };
+                self.write_failures.fetch_add(1, Ordering::Relaxed);
+                self.note_error(&e, "a restart would not remember this e-stop (retrying)");
+                Err(e)
             }
         }
     }
 
-    /// Removes the file if it exists.
-    fn remove(&self) {
+    /// Removes the file if it exists and `still` holds (checked under the
+    /// lock [`Self::ensure`] takes).
+    fn remove_if(&self, still: impl FnOnce() -> bool) {
+        let _io = self.io.lock().unwrap_or_else(|p| p.into_inner());
+        if !self.present() || !still() {
+            return;
+        }
         match std::fs::remove_file(&self.path) {
             Ok(()) => {
                 tracing::info!(file = %self.path.display(), "e-stop latch file removed (cleared)")
             }
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
-            Err(e) => self.log_error(
-                &e,
-                "cannot remove the e-stop latch file: a restart would start latched",
+            Err(source) => self.note_error(
+                &format!(
+                    "cannot remove the e-stop latch file {}: {source}",
+                    self.path.display()
+                ),
+                "a restart would start latched",
             ),
         }
     }
 
-    fn log_error(&self, e: &std::io::Error, msg: &'static str) {
+    /// What `status` shows.
+    fn status(&self) -> LatchStatus {
+        LatchStatus {
+            file: self.path.clone(),
+            present: self.present(),
+            write_failures: self.write_failures.load(Ordering::Relaxed),
+            last_error: self
+                .last_error
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .clone(),
+        }
+    }
+
+    /// Keeps the error for `status`; logs it at most once a second.
+    fn note_error(&self, e: &dyn std::fmt::Display, consequence: &'static str) {
+        let text = e.to_string();
         let mut last = self
             .last_error_log
             .lock()
             .unwrap_or_else(|p| p.into_inner());
         if last.is_none_or(|t| t.elapsed() >= Duration::from_secs(1)) {
             *last = Some(Instant::now());
-            tracing::error!(file = %self.path.display(), error = %e, "{msg}");
+            tracing::error!(file = %self.path.display(), error = %text, "{consequence}");
         }
+        *self.last_error.lock().unwrap_or_else(|p| p.into_inner()) = Some(text);
     }
 }
 
@@ -1124,12 +1299,105 @@ fn write_latch(path: &std::path::Path, why: &str) -> std::io::Result<()> {
     Ok(())
 }
 
+/// Housekeeping's half of the latch file: kept in step with the e-stop the
+/// loop's records show and the posts still pending on the line.
+struct LatchKeeper {
+    file: Arc<LatchFile>,
+    line: Arc<EStopLine>,
+    /// Whether the newest record drained so far shows an e-stop (`None`
+    /// before the first record).
+    latched: Option<bool>,
+    /// The last write attempt (retried once a second while it fails).
+    last_try: Option<Instant>,
+}
+
+impl LatchKeeper {
+    fn new(file: Arc<LatchFile>, line: Arc<EStopLine>) -> Self {
+        Self {
+            file,
+            line,
+            latched: None,
+            last_try: None,
+        }
+    }
+
+    /// Runs `drain` (the telemetry drain: the newest record's e-stop bit,
+    /// `None` without records), then creates or removes the file.
+    ///
+    /// The line is marked before the drain: an e-stop the loop takes after
+    /// the drain (its record not drained) changes the mark, so it keeps the
+    /// file until a later drain shows it. The removal re-checks under the
+    /// file's lock, which the API's write takes too: a post after that check
+    /// writes the file again after the removal.
+    fn sync(&mut self, drain: impl FnOnce() -> Option<bool>) {
+        let mark = self.line.mark();
+        if let Some(l) = drain() {
+            self.latched = Some(l);
+        }
+        let Some(loop_latched) = self.latched else {
+            return;
+        };
+        let pending = self.line.pending();
+        if loop_latched || !self.line.quiet_since(mark) {
+            if !self.file.present()
+                && self
+                    .last_try
+                    .is_none_or(|t| t.elapsed() >= Duration::from_secs(1))
+            {
+                self.last_try = Some(Instant::now());
+                let why = if pending {
+                    "requested"
+                } else {
+                    "latched by the loop"
+                };
+                // Failures are counted and logged inside.
+                let _ = self.file.ensure(why);
+            }
+        } else {
+            let line = &self.line;
+            self.file.remove_if(|| line.quiet_since(mark));
+        }
+    }
+}
+
 impl Housekeeping {
+    /// Drains the telemetry ring into the log, CSV, sink and capture;
+    /// returns whether the newest record shows an e-stop (`None`: no record).
+    fn drain_telemetry(
+        &mut self,
+        rep: &mut HousekeepingReport,
+        last: &mut (u8, u8, u32),
+    ) -> Option<bool> {
+        let mut newest_causes = None;
+        while let Ok(r) = self.telem_rx.pop() {
+            newest_causes = Some(r.causes);
+            if (r.state, r.fault, r.causes) != *last {
+                log_change(*last, &r);
+                *last = (r.state, r.fault, r.causes);
+                if self.notify {
+                    let text = status_text(&r);
+                    let _ = sd_notify::notify(false, &[sd_notify::NotifyState::Status(&text)]);
+                }
+            }
+            if let Some(w) = &mut self.csv {
+                if write_record(w, &r).is_ok() {
+                    rep.written += 1;
+                }
+            }
+            if let Some(t) = &mut self.sink {
+                t.record(&r);
+            }
+            if self.capture {
+                rep.captured.push(r);
+            }
+        }
+        newest_causes.map(|c| FaultSet::from_bits(c).contains(FaultCode::EStop))
+    }
+
     fn run(mut self) -> HousekeepingReport {
         let mut rep = HousekeepingReport::default();
         let mut last = (u8::MAX, u8::MAX, u32::MAX);
-        let mut latched = None;
-        let mut last_latch_try = None::<Instant>;
+        let mut keeper = self.latch.take();
         let mut ready_sent = false;
         let mut last_bus = None;
         let mut beat = (self.heartbeat.ticks(), Instant::now());
@@ -1162,49 +1430,10 @@ impl Housekeeping {
                 );
                 drive_events_lost = lost;
             }
-            let mut newest_causes = None;
-            while let Ok(r) = self.telem_rx.pop() {
-                newest_causes = Some(r.causes);
-                if (r.state, r.fault, r.causes) != last {
-                    log_change(last, &r);
-                    last = (r.state, r.fault, r.causes);
-                    if self.notify {
-                        let text = status_text(&r);
-                        let _ = sd_notify::notify(false, &[sd_notify::NotifyState::Status(&text)]);
-                    }
-                }
-                if let Some(w) = &mut self.csv {
-                    if write_record(w, &r).is_ok() {
-                        rep.written += 1;
-                    }
-                }
-                if let Some(t) = &mut self.sink {
-                    t.record(&r);
-                }
-                if self.capture {
-                    rep.captured.push(r);
-                }
-            }
-            if let Some(c) = newest_causes {
-                latched = Some(FaultSet::from_bits(c).contains(FaultCode::EStop));
-            }
-            if let (Some(l), Some(loop_latched)) = (&self.latch, latched) {
-                let pending = self.estop.pending();
-                if loop_latched || pending {
-                    // Retried at most once a second while it fails.
-                    if !l.present()
-                        && last_latch_try.is_none_or(|t| t.elapsed() >= Duration::from_secs(1))
-                    {
-                        last_latch_try = Some(Instant::now());
-                        let why = if pending {
-                            "requested"
-                        } else {
-                            "latched by the loop"
-                        };
-                        l.ensure(why);
-                    }
-                } else if l.present() {
-                    l.remove();
+            match &mut keeper {
+                Some(k) => k.sync(|| self.drain_telemetry(&mut rep, &mut last)),
+                None => {
+                    self.drain_telemetry(&mut rep, &mut last);
                 }
             }
             while let Some(Ok(f)) = self.can_rx.as_mut().map(|c| c.pop()) {
@@ -1376,6 +1605,19 @@ impl Daemon {
         T: CanTransport + Send + 'static,
     {
         cfg.validate()?;
+        // Before anything is opened or started: a latch file that cannot be
+        // created refuses the start with nothing to undo.
+        let latch = opts.latch_file.clone().map(|p| Arc::new(LatchFile::new(p)));
+        if let Some(l) = &latch {
+            if let Err(e) = l.prepare() {
+                if cfg.safety.require_latch_file {
+                    return Err(RuntimeError::Latch(e));
+                }
+                tracing::error!(error = %e, file = %l.path().display(),
+                    "E-STOPS WILL NOT BE PERSISTED: the latch file cannot be created (safety.require_latch_file = false); \
+                     a restart after an e-stop would come up unlatched");
+            }
+        }
         let csv_path = opts
             .telemetry_csv
             .clone()
@@ -1408,7 +1650,6 @@ impl Daemon {
         if let Some(flag) = &opts.estop_signal {
             task.estop = Arc::new(EStopLine::with_signal(flag.clone()));
         }
-        let latch = opts.latch_file.clone().map(|p| Arc::new(LatchFile::new(p)));
         if let Some(l) = latch.as_ref().filter(|l| l.present()) {
             tracing::warn!(file = %l.path().display(),
                 "an e-stop was latched before this start: starting latched at zero torque until `clear`");
@@ -1447,16 +1688,33 @@ impl Daemon {
             heartbeat: loop_handle.heartbeat(),
             latest: control.clone(),
             stop: hk_stop.clone(),
-            latch,
-            estop,
+            latch: latch.map(|f| LatchKeeper::new(f, estop.clone())),
             drive_events_rx: outer.drive_events_rx,
             drive_events_dropped: outer.drive_events_dropped,
         };
-        let housekeeping = std::thread::Builder::new()
-            .name("proxgrip-hk".into())
-            .stack_size(SERVICE_STACK)
-            .spawn(move || hk.run())
-            .map_err(RuntimeError::Spawn)?;
+        let housekeeping = match spawn_housekeeping(hk) {
+            Ok(h) => h,
+            Err(source) => {
+                // The loop runs already: stop it as an orderly exit does
+                // (safe-stop periods), never leave it running detached.
+                stop.store(true, Ordering::Relaxed);
+                if let Err(e) = loop_handle.join() {
+                    tracing::error!(error = %e, "real-time loop after the failed start");
+                }
+                // No housekeeping to persist an e-stop the loop took meanwhile.
+                if let Some(l) = control
+                    .latch
+                    .as_ref()
+                    .filter(|_| estop.mark() != EStopMark(0))
+                {
+                    let _ = l.ensure("taken while the daemon failed to start");
+                }
+                return Err(RuntimeError::Spawn {
+                    thread: "proxgrip-hk",
+                    source,
+                });
+            }
+        };
         let applied = loop_handle.applied();
         tracing::info!(
             ?applied,
@@ -1538,5 +1796,118 @@ impl Drop for Daemon {
         if self.loop_handle.is_some() {
             let _ = self.stop_threads();
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::can::ringbus::{self, RingEndpoint};
+
+    std::thread_local! {
+        /// Makes [`spawn_housekeeping`] fail on this thread.
+        pub(super) static FAIL_HOUSEKEEPING_SPAWN: std::cell::Cell<bool> =
+            const { std::cell::Cell::new(false) };
+    }
+
+    /// A loop body (for its e-stop line) and a latch keeper on `dir`.
+    fn rig(dir: &std::path::Path) -> (RtTask<RingEndpoint>, Arc<LatchFile>, LatchKeeper) {
+        let (d, _g) = ringbus::link(16);
+        let (task, _ends) = test_task(&Config::default(), d);
+        let file = Arc::new(LatchFile::new(dir.join("estop.latch")));
+        let keeper = LatchKeeper::new(file.clone(), task.estop_line());
+        (task, file, keeper)
+    }
+
+    /// What the loop does with an e-stop in one tick: take it, publish the
+    /// record (into a ring housekeeping has already drained), acknowledge.
+    fn loop_takes(task: &mut RtTask<RingEndpoint>) {
+        let taken = task.take_estop(1_000_000);
+        assert!(taken.is_some());
+        task.ack_estop(taken);
+    }
+
+    /// Also-check (a) of issue 21: housekeeping drained records without an
+    /// e-stop (a `clear`), then an API e-stop was posted, written and taken
+    /// by the loop before housekeeping looked at the line: it saw nothing
+    /// pending and removed the file the API had just answered "persisted"
+    /// for (until the next pass, 5 ms later, wrote it again).
+    #[test]
+    fn an_estop_taken_during_the_drain_keeps_the_latch_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let (mut task, file, mut keeper) = rig(dir.path());
+        let line = task.estop_line();
+        keeper.sync(|| Some(false));
+        keeper.sync(|| {
+            line.post();
+            file.ensure("requested through the API").unwrap();
+            loop_takes(&mut task);
+            Some(false)
+        });
+        assert!(
+            file.present(),
+            "removed a file an acknowledged e-stop needs"
+        );
+
+        // The same for SIGUSR1 (no post: only the signal flag), with the
+        // file still there from an e-stop whose clear is in the drain.
+        keeper.sync(|| {
+            line.signal_flag().store(true, Ordering::Release);
+            loop_takes(&mut task);
+            Some(false)
+        });
+        assert!(file.present(), "removed the file under a SIGUSR1 e-stop");
+
+        // A clear with nothing taken since: removed.
+        keeper.sync(|| Some(false));
+        assert!(!file.present());
+    }
+
+    /// Also-check (c) of issue 21: housekeeping failed to spawn after the
+    /// loop had started, and `start` dropped the loop's handle: the loop ran
+    /// on, detached, commanding the drives, with nobody to stop it. Now the
+    /// loop stops as in an orderly exit (the safe-stop periods) and the
+    /// error names the thread.
+    #[test]
+    fn a_failed_housekeeping_spawn_stops_the_loop_safely() {
+        use crate::can::codec::MotorCommand;
+        use crate::can::{Codec, Message};
+        let mut cfg = Config::default();
+        cfg.rt.require_realtime = false;
+        cfg.rt.lock_memory = false;
+        let (d, mut g) = ringbus::link(4096);
+        FAIL_HOUSEKEEPING_SPAWN.with(|f| f.set(true));
+        let r = Daemon::start(&cfg, d, StartOptions::default());
+        FAIL_HOUSEKEEPING_SPAWN.with(|f| f.set(false));
+        let e = r.err().expect("started without housekeeping");
+        let codec = Codec::from_config(&cfg.can);
+        let mut cmds = Vec::new();
+        let mut drain = |cmds: &mut Vec<MotorCommand>| {
+            let mut n = 0;
+            while let Ok(Some(f)) = g.try_recv() {
+                n += 1;
+                if let Ok(Message::MotorCommand(_, c)) = codec.decode(&f).map(|d| d.message) {
+                    cmds.push(c);
+                }
+            }
+            n
+        };
+        drain(&mut cmds);
+        std::thread::sleep(Duration::from_millis(50));
+        assert_eq!(drain(&mut cmds), 0, "the loop still runs");
+        let last = &cmds[cmds.len().saturating_sub(2 * SAFE_STOP_TICKS as usize)..];
+        assert_eq!(last.len(), 2 * SAFE_STOP_TICKS as usize, "{cmds:?}");
+        assert!(last.iter().all(MotorCommand::is_disabled_zero), "{last:?}");
+        assert!(
+            matches!(
+                &e,
+                RuntimeError::Spawn {
+                    thread: "proxgrip-hk",
+                    ..
+                }
+            ),
+            "{e}"
+        );
+        assert!(e.to_string().contains("proxgrip-hk"), "{e}");
     }
 }
