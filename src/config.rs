@@ -6,6 +6,8 @@
 //! and `file:line:column`. Defaults equal the paper's values, so an empty file
 //! is the paper's simulation setup.
 
+use crate::control::stability::{self, Instability, Short};
+use crate::control::vdyn::VParams;
 use serde::{Deserialize, Serialize};
 use std::fmt;
 use std::path::{Path, PathBuf};
@@ -47,6 +49,36 @@ pub enum ConfigError {
         /// Human-readable allowed range.
         allowed: &'static str,
     },
+    /// A controller object whose discrete step grows at `control.period`
+    /// (`crate::control::stability`; docs/config.md, "Stability").
+    #[error("{origin}{}: `{key}` = {value}{}: {why}",
+        position(*.line, *.column),
+        if *.line == 0 && .origin != OVERRIDE { " (not in the file: the default)" } else { "" })]
+    Unstable {
+        /// File name or `<string>`.
+        origin: String,
+        /// Line of the named value (1-based; 0 if it came from a default or an override).
+        line: usize,
+        /// Column (1-based; 0 if unknown).
+        column: usize,
+        /// The object's parameter furthest from its default in the
+        /// destabilising direction, or `control.period` if none is.
+        key: String,
+        /// Its value as written.
+        value: String,
+        /// The object and why it is unstable (boxed: the error stays small).
+        why: Box<UnstableObject>,
+    },
+}
+
+/// A controller object that is unstable at `control.period`.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{object} is unstable: {detail}")]
+pub struct UnstableObject {
+    /// The object and all its parameters.
+    pub object: String,
+    /// The eigenvalue, the period, the growth and the longest period that passes.
+    pub detail: Instability,
 }
 
 /// [`ConfigError::Invalid::origin`] of [`Config::validate`].
@@ -733,6 +765,64 @@ struct Violation {
     key: String,
     value: String,
     allowed: &'static str,
+    /// An unstable object instead of a range: its description and why.
+    unstable: Option<(String, Instability)>,
+}
+
+impl Violation {
+    fn into_error(self, origin: String, line: usize, column: usize) -> ConfigError {
+        match self.unstable {
+            None => ConfigError::Invalid {
+                origin,
+                line,
+                column,
+                key: self.key,
+                value: self.value,
+                allowed: self.allowed,
+            },
+            Some((object, detail)) => ConfigError::Unstable {
+                origin,
+                line,
+                column,
+                key: self.key,
+                value: self.value,
+                why: Box::new(UnstableObject { object, detail }),
+            },
+        }
+    }
+}
+
+/// How a parameter moves an object towards instability, for naming the
+/// key of an unstable object.
+#[derive(Clone, Copy)]
+enum Worse {
+    /// A larger value (D, K, F_d).
+    Larger,
+    /// A smaller value (M, W).
+    Smaller,
+    /// Either way (ζ: the sampled impedance loop needs K_i·h < 2·D_i and D_i·h < 2m).
+    Either,
+}
+
+/// One parameter of an object: key, value, default, direction.
+type Param = (&'static str, f64, f64, Worse);
+
+/// The key to name for an unstable object: the parameter furthest from its
+/// default (the paper's value) in the direction that destabilises, or
+/// `control.period` if every one is at or on the safe side of its default.
+fn culprit(params: &[Param], period: f64) -> (&'static str, f64) {
+    let mut best = ("control.period", period, 1.0 + 1e-9);
+    for &(key, v, default, worse) in params.iter().filter(|q| !q.0.is_empty()) {
+        let ratio = match worse {
+            Worse::Larger => v / default,
+            Worse::Smaller => default / v,
+            Worse::Either => (v / default).max(default / v),
+        };
+        if ratio > best.2 {
+            best = (key, v, ratio);
+        }
+    }
+    (best.0, best.1)
 }
 
 struct Checker {
@@ -757,6 +847,41 @@ impl Checker {
             key: key.to_string(),
             value: v.to_string(),
             allowed,
+            unstable: None,
+        });
+    }
+    /// A virtual object (RK4 step) unstable at `period`: names the key
+    /// [`culprit`] picks and every parameter. Objects with a parameter
+    /// already refused by its range are skipped.
+    fn rk4(&mut self, name: &str, params: [Param; 3], period: f64) {
+        let [m, d, k] = params;
+        if !(Rule::Positive.check(m.1)
+            && Rule::NonNegative.check(d.1)
+            && Rule::NonNegative.check(k.1))
+        {
+            return;
+        }
+        let p = VParams {
+            m: m.1,
+            d: d.1,
+            k: k.1,
+        };
+        if let Err(why) = stability::rk4(&p, period) {
+            let listed: Vec<String> = params
+                .iter()
+                .filter(|q| !q.0.is_empty())
+                .map(|q| format!("{} = {}", q.0.rsplit('.').next().unwrap_or(q.0), q.1))
+                .collect();
+            let object = format!("{name} ({}) under its RK4 step", listed.join(", "));
+            self.unstable(culprit(&params, period), object, why);
+        }
+    }
+    fn unstable(&mut self, (key, value): (&str, f64), object: String, why: Instability) {
+        self.errors.push(Violation {
+            key: key.to_string(),
+            value: value.to_string(),
+            allowed: "",
+            unstable: Some((object, why)),
         });
     }
 }
@@ -781,14 +906,7 @@ impl Config {
             None => Ok(cfg),
             Some(v) => {
                 let (line, column) = locate(text, &v.key).unwrap_or((0, 0));
-                Err(ConfigError::Invalid {
-                    origin: origin.to_string(),
-                    line,
-                    column,
-                    key: v.key,
-                    value: v.value,
-                    allowed: v.allowed,
-                })
+                Err(v.into_error(origin.to_string(), line, column))
             }
         }
     }
@@ -797,14 +915,7 @@ impl Config {
     pub fn validate(&self) -> Result<(), ConfigError> {
         match self.violations().into_iter().next() {
             None => Ok(()),
-            Some(v) => Err(ConfigError::Invalid {
-                origin: OVERRIDE.into(),
-                line: 0,
-                column: 0,
-                key: v.key,
-                value: v.value,
-                allowed: v.allowed,
-            }),
+            Some(v) => Err(v.into_error(OVERRIDE.into(), 0, 0)),
         }
     }
 
@@ -1056,6 +1167,9 @@ impl Config {
                 "at most safety.d_pd_max",
             );
         }
+        if Rule::Positive.check(k.period) {
+            self.stability(&mut c);
+        }
         let a = &self.api;
         if a.socket.as_os_str().is_empty() {
             c.fail("api.socket", "\"\"", "a socket path");
@@ -1189,6 +1303,7 @@ impl Config {
                 key: e.key.to_string(),
                 value: e.value,
                 allowed: e.allowed,
+                unstable: None,
             });
         }
         if k.period.is_finite() && self.rt.period_ns != (k.period * 1e9).round() as u64 {
@@ -1203,6 +1318,7 @@ impl Config {
                 key: format!("cycle.{}", e.key),
                 value: e.value,
                 allowed: e.allowed,
+                unstable: None,
             });
         }
         let drive_ctx = crate::drive::DriveContext {
@@ -1224,6 +1340,7 @@ impl Config {
                 key: format!("drive.{}", e.key),
                 value: e.value,
                 allowed: e.allowed,
+                unstable: None,
             });
         }
         if let Err(e) = self.can.validate() {
@@ -1231,9 +1348,126 @@ impl Config {
                 key: format!("can.{}", e.key),
                 value: e.value,
                 allowed: e.allowed,
+                unstable: None,
             });
         }
         c.errors
+    }
+}
+
+impl Config {
+    /// Refuses every controller object whose step grows at
+    /// `control.period` (with [`stability::PERIOD_MARGIN`]): virtual
+    /// dynamics 2, 1 and A (RK4) and the impedance law (sampled, force held)
+    /// at the largest K_i a grasp can start with ([`k_i_max`]: K_i only
+    /// falls from K_i,init, eq. 10 and the bounds). D_pd scales the force on
+    /// virtual object A, not its M, D or K, so it is in no eigenvalue.
+    fn stability(&self, c: &mut Checker) {
+        use Worse::*;
+        let h = self.control.period;
+        let k = &self.control;
+        let dc = ControlConfig::default();
+        let (s, i, d) = (&k.simultaneous_contact, &k.impact_reduction, &k.deformation);
+        let (s0, i0, d0) = (
+            &dc.simultaneous_contact,
+            &dc.impact_reduction,
+            &dc.deformation,
+        );
+        c.rk4(
+            "virtual dynamics 2",
+            [
+                (
+                    "control.simultaneous_contact.m_a2",
+                    s.m_a2,
+                    s0.m_a2,
+                    Smaller,
+                ),
+                ("control.simultaneous_contact.d_a2", s.d_a2, s0.d_a2, Larger),
+                ("control.simultaneous_contact.k_a2", s.k_a2, s0.k_a2, Larger),
+            ],
+            h,
+        );
+        c.rk4(
+            "virtual dynamics 1",
+            [
+                ("control.impact_reduction.m_a1", i.m_a1, i0.m_a1, Smaller),
+                ("control.impact_reduction.d_a1", i.d_a1, i0.d_a1, Larger),
+                ("control.impact_reduction.k_a1", i.k_a1, i0.k_a1, Larger),
+            ],
+            h,
+        );
+        c.rk4(
+            "virtual dynamics A",
+            [
+                ("control.deformation.m_aa", d.m_aa, d0.m_aa, Smaller),
+                ("control.deformation.d_aa", d.d_aa, d0.d_aa, Larger),
+                // K = 0: no key.
+                ("", 0.0, 0.0, Larger),
+            ],
+            h,
+        );
+        let (g, f, g0, f0) = (
+            &self.gripper,
+            &self.safety,
+            GripperConfig::default(),
+            SafetyConfig::default(),
+        );
+        let inputs_ok = [
+            g.finger_mass,
+            d.zeta,
+            f.f_d_max,
+            f.min_object_width,
+            d.k_i_floor,
+        ]
+        .iter()
+        .all(|&v| Rule::Positive.check(v));
+        if !inputs_ok {
+            return;
+        }
+        let k_i = k_i_max(self);
+        if let Err(why) = stability::impedance(g.finger_mass, d.zeta, k_i, h) {
+            let floor_decides = d.k_i_floor > 2.0 * f.f_d_max / f.min_object_width;
+            let mut params = vec![
+                ("safety.f_d_max", f.f_d_max, f0.f_d_max, Larger),
+                (
+                    "safety.min_object_width",
+                    f.min_object_width,
+                    f0.min_object_width,
+                    Smaller,
+                ),
+                (
+                    "gripper.finger_mass",
+                    g.finger_mass,
+                    g0.finger_mass,
+                    Smaller,
+                ),
+                ("control.deformation.zeta", d.zeta, d0.zeta, Either),
+            ];
+            let source = if floor_decides {
+                params.push((
+                    "control.deformation.k_i_floor",
+                    d.k_i_floor,
+                    d0.k_i_floor,
+                    Larger,
+                ));
+                "control.deformation.k_i_floor".to_string()
+            } else {
+                format!(
+                    "2·safety.f_d_max/safety.min_object_width = 2·{}/{}",
+                    f.f_d_max, f.min_object_width
+                )
+            };
+            let object = format!(
+                "the impedance law (eq. 5) at the largest K_i = {} N/m ({source}), D_i = 2ζ√(m K_i) = {} N·s/m, \
+                 gripper.finger_mass = {} kg, zeta = {}, with the force held between samples \
+                 (stable iff D_i·h < 2m and K_i·h < 2·D_i)",
+                Short(k_i),
+                Short(2.0 * d.zeta * (g.finger_mass * k_i).sqrt()),
+                g.finger_mass,
+                d.zeta,
+            );
+            c.unstable(culprit(&params, h), object, why);
+        }
     }
 }
 
@@ -1533,6 +1767,140 @@ mod tests {
     fn wrong_type_is_a_parse_error() {
         let e = Config::from_toml_str("[sim]\nsubsteps = \"ten\"\n", "t").unwrap_err();
         assert!(matches!(e, ConfigError::Parse { .. }), "{e}");
+    }
+
+    /// Issue 21, item 3: only positivity was checked, so parameter sets
+    /// whose step grows at `control.period` were accepted. Swept across
+    /// each bound: refused, naming the key, exactly where the step is
+    /// unstable at twice the period (1 ms here), accepted below. The bounds
+    /// are the closed forms of the two maps, independent of the code under
+    /// test: RK4 on the real axis |λ|·h ≤ 2.7853 (the real root of
+    /// x³ + 4x² + 12x + 24) and on the imaginary axis |λ|·h ≤ 2√2; the
+    /// sampled impedance loop D_i·h < 2m and K_i·h < 2·D_i.
+    #[test]
+    fn unstable_steps_are_refused_across_the_bound() {
+        const RK4_REAL: f64 = 2.785_293_563_405_282;
+        let h2 = 2.0 * 0.001; // the period with its margin
+        let check = |text: String, stable: bool, key: &str| {
+            let r = Config::from_toml_str(&text, "t");
+            match (stable, r) {
+                (true, Ok(_)) => {}
+                (false, Err(e)) => assert!(
+                    key.split(" or ")
+                        .any(|k| e.to_string().contains(&format!("`{k}`"))),
+                    "{text}: {e}"
+                ),
+                (true, Err(e)) => panic!("{text}: stable but refused: {e}"),
+                (false, Ok(_)) => panic!("{text}: unstable but accepted"),
+            }
+        };
+        // Values within 0.1 % of a bound are left out (rounding decides there).
+        let clear = |x: f64, bound: f64| (x / bound - 1.0).abs() > 1e-3;
+        // Virtual dynamics A: eigenvalues 0 and −D_aA/M_aA.
+        for i in 1..=60 {
+            let d_aa = 50.0 * f64::from(i);
+            if clear(d_aa * h2, RK4_REAL) {
+                let text = format!("[control.deformation]\nd_aa = {d_aa}\n");
+                check(text, d_aa * h2 <= RK4_REAL, "control.deformation.d_aa");
+            }
+        }
+        // Virtual dynamics 1, overdamped (M ≤ 1): λ = (−D − √(D² − 4MK))/(2M).
+        for i in 0..=80 {
+            let m = 1e-4 * 10f64.powf(f64::from(i) / 20.0);
+            let lambda = (10.0 + (100.0 - 100.0 * m).sqrt()) / (2.0 * m);
+            if clear(lambda * h2, RK4_REAL) {
+                let text = format!("[control.impact_reduction]\nm_a1 = {m}\n");
+                check(
+                    text,
+                    lambda * h2 <= RK4_REAL,
+                    "control.impact_reduction.m_a1",
+                );
+            }
+        }
+        // Virtual dynamics 2 undamped: λ = ±i√(K/M).
+        for i in 0..=40 {
+            let k = 1e5 * 10f64.powf(f64::from(i) / 20.0);
+            let y = k.sqrt() * h2;
+            if clear(y, 8f64.sqrt()) {
+                let text = format!("[control.simultaneous_contact]\nd_a2 = 0.0\nk_a2 = {k}\n");
+                check(text, y <= 8f64.sqrt(), "control.simultaneous_contact.k_a2");
+            }
+        }
+        // The impedance law at the largest K_i = 2·f_d_max/min_object_width
+        // (20 N), m = 0.5 kg, D_i = 2ζ√(m K_i): ζ = 1 meets D_i·h < 2m first,
+        // ζ = 0.1 meets K_i·h < 2·D_i first.
+        for zeta in [1.0, 0.1] {
+            for i in 0..=40 {
+                let w = 1e-4 * 10f64.powf(f64::from(i) / 20.0);
+                let k = 40.0 / w;
+                let d = 2.0 * zeta * (0.5 * k).sqrt();
+                let (a, b) = (d * h2 / (2.0 * 0.5), k * h2 / (2.0 * d));
+                if clear(a, 1.0) && clear(b, 1.0) {
+                    let text = format!(
+                        "[control.deformation]\nzeta = {zeta}\n[safety]\nmin_object_width = {w}\n"
+                    );
+                    // The key furthest from its default is named: with
+                    // ζ = 0.1 that is ζ while W is near its default.
+                    let key = if zeta == 1.0 {
+                        "safety.min_object_width"
+                    } else {
+                        "safety.min_object_width or control.deformation.zeta"
+                    };
+                    check(text, a < 1.0 && b < 1.0, key);
+                }
+            }
+        }
+    }
+
+    /// The two unstable examples of issue 21 as typed errors: key and
+    /// position, the eigenvalue and the period; a default made unstable
+    /// by another key (the period) names the period.
+    #[test]
+    fn unstable_objects_are_typed_errors_with_eigenvalue_and_period() {
+        for (text, key, line, lambda) in [
+            (
+                "[control.impact_reduction]\nm_a1 = 0.0005\n",
+                "control.impact_reduction.m_a1",
+                2,
+                -19_997.499_687_3,
+            ),
+            (
+                "[control.deformation]\nd_aa = 3000.0\n",
+                "control.deformation.d_aa",
+                2,
+                -3000.0,
+            ),
+            (
+                "[control]\nperiod = 0.01\n[rt]\nperiod_ns = 10000000\n",
+                "control.period",
+                2,
+                -126.491_106_4,
+            ),
+        ] {
+            match Config::from_toml_str(text, "u.toml") {
+                Err(ConfigError::Unstable {
+                    key: k,
+                    line: l,
+                    why,
+                    ..
+                }) => {
+                    let detail = why.detail;
+                    assert_eq!((k.as_str(), l), (key, line), "{text}");
+                    let period = if key == "control.period" { 0.01 } else { 0.001 };
+                    assert_eq!(detail.period, period);
+                    assert!(
+                        (detail.eigenvalue.re / lambda - 1.0).abs() < 1e-6,
+                        "{text}: {detail:?}"
+                    );
+                    assert!(detail.growth > 1.0 && detail.max_period < period);
+                }
+                other => panic!("{text}: expected Unstable, got {other:?}"),
+            }
+        }
+        // Overrides (Config::validate) are checked too.
+        let mut c = Config::default();
+        c.control.deformation.d_aa = 5000.0;
+        assert!(matches!(c.validate(), Err(ConfigError::Unstable { .. })));
     }
 
     #[test]

@@ -184,3 +184,87 @@ fn a_broken_copy_exits_2_naming_key_and_line() {
         assert!(Config::from_file(&path).is_err());
     }
 }
+
+/// Issue 21, item 3: parameter sets whose explicit step is unstable at
+/// `control.period` were accepted. `m_a1 = 0.0005` put both fingers at
+/// ±force_limit from tick 1 (u_raw 1.4e23 at tick 6, then travel_limit);
+/// `d_aa = 3000` (the paper: 10) made K_i non-finite 3.6 s into the grasp
+/// and dropped the object (5000: after 1.7 s). Both binaries refuse them,
+/// naming the key and its line, the eigenvalue and the period.
+#[test]
+fn check_config_refuses_unstable_virtual_dynamics_with_key_eigenvalue_and_period() {
+    let text = std::fs::read_to_string(config_dir().join("gripper-can0.toml")).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    // (line prefix, replacement, key, the eigenvalue as printed)
+    let cases = [
+        (
+            "m_a1 = ",
+            "m_a1 = 0.0005",
+            "control.impact_reduction.m_a1",
+            "-19997.5",
+        ),
+        (
+            "d_aa = ",
+            "d_aa = 3000.0",
+            "control.deformation.d_aa",
+            "-3000",
+        ),
+        (
+            "d_aa = ",
+            "d_aa = 5000.0",
+            "control.deformation.d_aa",
+            "-5000",
+        ),
+    ];
+    for (prefix, with, key, eigenvalue) in cases {
+        let (broken, line) = break_line(&text, prefix, with);
+        let path = dir.path().join("unstable.toml");
+        std::fs::write(&path, broken).unwrap();
+        let ctl = Command::new(env!("CARGO_BIN_EXE_proxgripctl"))
+            .arg("check-config")
+            .arg(&path)
+            .output()
+            .expect("run proxgripctl check-config");
+        for out in [check_config(&path), ctl] {
+            let err = String::from_utf8_lossy(&out.stderr);
+            assert_eq!(out.status.code(), Some(2), "{with}: {err}");
+            for want in [
+                key.to_string(),
+                format!("unstable.toml:{line}:"),
+                format!("eigenvalue {eigenvalue} 1/s"),
+                "control.period = 0.001 s".to_string(),
+            ] {
+                assert!(err.contains(&want), "{with}: {want:?} not in: {err}");
+            }
+        }
+    }
+}
+
+/// The stability check refuses no legitimate parameter set: the paper's
+/// Case 1 (D_pd 0..900) and Case 2 (K 50..1000 N/m × D_pd 0/300/600/900)
+/// on every shipped configuration as the base, as `proxgrip-sim offline
+/// --case` runs them.
+#[test]
+fn the_paper_cases_pass_validation_on_every_shipped_base() {
+    use proxgrip::sim::cases::{case1_d_pd, case2_stiffness, CASE2_D_PD};
+    for p in shipped() {
+        let base = Config::from_file(&p).unwrap();
+        for d_pd in case1_d_pd() {
+            let mut c = base.clone();
+            c.control.deformation.d_pd = d_pd;
+            c.safety.d_pd_max = c.safety.d_pd_max.max(d_pd);
+            c.validate()
+                .unwrap_or_else(|e| panic!("{}: case 1, D_pd {d_pd}: {e}", p.display()));
+        }
+        for d_pd in CASE2_D_PD {
+            for k in case2_stiffness() {
+                let mut c = base.clone();
+                c.control.deformation.d_pd = d_pd;
+                c.safety.d_pd_max = c.safety.d_pd_max.max(d_pd);
+                c.object.stiffness = k;
+                c.validate()
+                    .unwrap_or_else(|e| panic!("{}: case 2, K {k}, D_pd {d_pd}: {e}", p.display()));
+            }
+        }
+    }
+}
