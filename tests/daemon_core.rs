@@ -110,6 +110,44 @@ fn commands_are_validated() {
     assert_eq!(l.core.counters().commands_rejected, 6);
 }
 
+/// Issue 21, item 3 at run time: an F_d whose K_i,init (2·F_d/W, W ≥
+/// `safety.min_object_width`) makes the sampled impedance law unstable at
+/// `control.period` is refused by `set_gains` and `grasp`, with the
+/// eigenvalue. A validated configuration never gets there (its load check
+/// covers `safety.f_d_max`); this Core is built from one that would be
+/// refused (min_object_width 0.2 mm: K_i up to 200 000 N/m at 20 N).
+#[test]
+fn an_f_d_that_makes_the_impedance_unstable_is_refused() {
+    let mut cfg = Config::default();
+    cfg.safety.min_object_width = 0.0002;
+    assert!(cfg.validate().is_err());
+    let mut l = ready(&cfg);
+    for cmd in [
+        Command::SetGains {
+            f_d: Some(20.0),
+            d_pd: None,
+        },
+        Command::Grasp {
+            f_d: Some(20.0),
+            d_pd: None,
+        },
+    ] {
+        let e = l.command(cmd).unwrap_err();
+        let msg = e.to_string();
+        assert!(
+            msg.contains("f_d = 20") && msg.contains("eigenvalue") && msg.contains("0.001 s"),
+            "{msg}"
+        );
+        assert_eq!(l.core.state(), DaemonState::Idle);
+    }
+    // 2·1/0.0002 = 10 000 N/m is stable (ω·2h = 0.28).
+    l.command(Command::SetGains {
+        f_d: Some(1.0),
+        d_pd: None,
+    })
+    .unwrap();
+}
+
 #[test]
 fn live_d_pd_change_takes_effect_in_running_grasp() {
     let mut cfg = Config::default();

@@ -100,6 +100,9 @@ pub enum StartError {
 /// Fixed parameters of the controller, derived from [`Config`].
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Params {
+    /// `control.period` [s]: the step length the parameters were checked
+    /// stable at ([`super::stability`]); the steps use the sample times.
+    pub period: f64,
     /// m_j [kg] (eq. 11).
     pub m: f64,
     /// Virtual dynamics 2 (eq. 2).
@@ -142,6 +145,7 @@ impl Params {
         let k = &c.control;
         let (s, i, d) = (&k.simultaneous_contact, &k.impact_reduction, &k.deformation);
         Self {
+            period: k.period,
             m: c.gripper.finger_mass,
             vd2: VParams {
                 m: s.m_a2,

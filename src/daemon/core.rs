@@ -30,6 +30,7 @@ use super::fault::{Fault, FaultCode, FaultSet};
 use crate::can::codec::{DaemonState, DaemonStatus, GraspPhase, SensorSample};
 use crate::can::{BusState, Codec, DecodeError, DecodeStats, E2eMonitor, Frame, Message};
 use crate::config::{Config, SafeState, SafetyConfig, StartPolicy};
+use crate::control::stability::{self, Instability};
 use crate::control::{
     GraspGains, Internals, Mvdc, Params, Phase, Sample, StartError, StuckMonitor,
 };
@@ -103,6 +104,19 @@ pub enum CommandError {
         finger: u8,
         /// Why (the drive's state text).
         reason: &'static str,
+    },
+    /// The F_d would make the impedance law unstable at `control.period`
+    /// at the K_i,init it allows (2·F_d / `safety.min_object_width`).
+    #[error("{name} = {value} refused: the impedance law at K_i,init up to {k_i} N/m would be unstable: {detail}")]
+    Unstable {
+        /// Parameter.
+        name: &'static str,
+        /// Requested.
+        value: f64,
+        /// The largest K_i,init it allows [N/m].
+        k_i: f64,
+        /// The eigenvalue, the period and the growth.
+        detail: Instability,
     },
     /// The measured object width is below `safety.min_object_width`.
     #[error("cannot start grasp: measured object width W = {width} m is below safety.min_object_width = {min} m")]
@@ -913,7 +927,22 @@ impl Core {
         d_pd: Option<f64>,
     ) -> Result<GraspGains, CommandError> {
         let f_d = match f_d {
-            Some(v) => Self::check_gain("f_d", v, 0.0, self.safety.f_d_max, true)?,
+            Some(v) => {
+                let v = Self::check_gain("f_d", v, 0.0, self.safety.f_d_max, true)?;
+                // The load check covers f_d_max; this guards a Core built from
+                // an unchecked Config. D_pd is in no eigenvalue: not checked.
+                let p = self.ctrl.params();
+                let k_i = (2.0 * v / self.safety.min_object_width).max(p.k_i_floor);
+                stability::impedance(p.m, p.zeta, k_i, p.period).map_err(|detail| {
+                    CommandError::Unstable {
+                        name: "f_d",
+                        value: v,
+                        k_i,
+                        detail,
+                    }
+                })?;
+                v
+            }
             None => self.gains.f_d,
         };
         let d_pd = match d_pd {

@@ -162,7 +162,9 @@ impl From<&CommandError> for ErrorKind {
         match e {
             CommandError::NotReady | CommandError::DriveNotReady { .. } => ErrorKind::NotReady,
             CommandError::WrongState { .. } => ErrorKind::WrongState,
-            CommandError::OutOfRange { .. } => ErrorKind::OutOfRange,
+            CommandError::OutOfRange { .. } | CommandError::Unstable { .. } => {
+                ErrorKind::OutOfRange
+            }
             CommandError::Start(_) | CommandError::NarrowObject { .. } => ErrorKind::StartFailed,
             CommandError::FaultPersists(_) => ErrorKind::FaultPersists,
         }
