@@ -504,7 +504,9 @@ pub struct SafetyConfig {
     /// latched until `clear` (none: beside the API socket, `estop.latch`).
     pub latch_file: Option<PathBuf>,
     /// A drive commanded enabled that does not report `Enabled` for this long
-    /// is a drive fault [ms] (covers the re-enable handshake).
+    /// is a drive fault [ms] (covers the re-enable handshake); CiA 402 and
+    /// MIT: also the grace after a `clear` before drive faults count again.
+    /// At least `can.command_watchdog_ms`, at most 1000.
     pub drive_enable_timeout_ms: f64,
     /// Narrowest object width W (eq. 12) a grasp may start on [m]: K_i,init =
     /// 2·F_d/W, so a tiny or misread W would command a slam to the force limit.
@@ -1133,6 +1135,16 @@ impl Config {
             f.drive_enable_timeout_ms,
             Positive,
         );
+        // Also the post-clear grace in which drive faults and feedback age go
+        // unchecked: bounded like the other timeouts (can.*_ms: 1..=1000).
+        if f.drive_enable_timeout_ms.is_finite() && f.drive_enable_timeout_ms > 1000.0 {
+            c.fail(
+                "safety.drive_enable_timeout_ms",
+                f.drive_enable_timeout_ms,
+                "at most 1000 ms (also the grace after a clear in which drive faults and \
+                 feedback timeouts are not checked)",
+            );
+        }
         if f.drive_enable_timeout_ms.is_finite()
             && self.can.command_watchdog_ms.is_finite()
             && f.drive_enable_timeout_ms < self.can.command_watchdog_ms

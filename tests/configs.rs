@@ -268,3 +268,53 @@ fn the_paper_cases_pass_validation_on_every_shipped_base() {
         }
     }
 }
+
+/// Issue 21, also-check items: three timeouts had no upper bound.
+/// `drive.cia402.rpdo_timeout_ms` (up to 65 535) is how long a CiA 402
+/// drive keeps its torque after the master dies (kill -9);
+/// `drive.mit.actuator_can_timeout_ms` the same for a MIT actuator;
+/// `safety.drive_enable_timeout_ms` also how long drive faults and feedback
+/// age go unchecked after a `clear`. Each is refused above 1000 ms, naming
+/// the key, its line and the range; 1000 is accepted.
+#[test]
+fn drive_and_enable_timeouts_have_an_upper_bound() {
+    let cases = [
+        (
+            "sim-cia402.toml",
+            "rpdo_timeout_ms = ",
+            "rpdo_timeout_ms = ",
+            "drive.cia402.rpdo_timeout_ms",
+        ),
+        (
+            "sim-mit.toml",
+            "# actuator_can_timeout_ms = ",
+            "actuator_can_timeout_ms = ",
+            "drive.mit.actuator_can_timeout_ms",
+        ),
+        (
+            "gripper-can0.toml",
+            "drive_enable_timeout_ms = ",
+            "drive_enable_timeout_ms = ",
+            "safety.drive_enable_timeout_ms",
+        ),
+    ];
+    for (file, prefix, with, key) in cases {
+        let text = std::fs::read_to_string(config_dir().join(file)).unwrap();
+        let (ok, _) = break_line(&text, prefix, &format!("{with}1000"));
+        Config::from_toml_str(&ok, file).unwrap_or_else(|e| panic!("{file}: 1000: {e}"));
+        for v in ["1001", "65000"] {
+            let (broken, line) = break_line(&text, prefix, &format!("{with}{v}"));
+            let e = match Config::from_toml_str(&broken, file) {
+                Ok(_) => panic!("{file}: {key} = {v} accepted"),
+                Err(e) => e.to_string(),
+            };
+            for want in [
+                format!("{file}:{line}:"),
+                format!("`{key}` = {v}"),
+                "1000 ms".into(),
+            ] {
+                assert!(e.contains(&want), "{key} = {v}: {want:?} not in: {e}");
+            }
+        }
+    }
+}

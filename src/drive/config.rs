@@ -181,6 +181,12 @@ fn from_cia402(e: Cia402ConfigError, c: &Cia402Config) -> DriveConfigError {
             rpdo,
             "longer than one cycle (cycle_us)",
         ),
+        Cia402ConfigError::RpdoTimeoutMax(rpdo) => err(
+            key("rpdo_timeout_ms"),
+            rpdo,
+            "at most 1000 ms: the drive keeps its last torque that long after \
+             proxgripd dies (the bound of can.command_watchdog_ms)",
+        ),
     }
 }
 
@@ -275,6 +281,12 @@ fn from_mit(e: MitConfigError, m: &MitConfig) -> DriveConfigError {
             "an 11-bit ID; actuator IDs 1..=255, distinct, not the reply_id",
         ),
         MitConfigError::Timeout => err(key("feedback_timeout_ms"), 0, "> 0"),
+        MitConfigError::ActuatorTimeout(v) => err(
+            key("actuator_can_timeout_ms"),
+            v,
+            "0 (not declared) to 1000 ms: the actuator keeps its last command \
+             that long after proxgripd dies (the bound of can.command_watchdog_ms)",
+        ),
     }
 }
 

@@ -143,7 +143,8 @@ pub struct MitConfig {
     /// is killed. proxgrip cannot set or read it over the MIT protocol; it
     /// is declared here from the firmware's configuration. Required (> 0)
     /// with `impedance_on_drive`: otherwise the last spring (K_p, p_des)
-    /// stays on the actuator forever after a kill -9.
+    /// stays on the actuator forever after a kill -9. At most
+    /// [`ACTUATOR_CAN_TIMEOUT_MAX_MS`].
     #[serde(default)]
     pub actuator_can_timeout_ms: u32,
 }
@@ -179,7 +180,18 @@ pub enum MitConfigError {
     /// Zero timeout.
     #[error("drive.mit.feedback_timeout_ms = 0: must be > 0")]
     Timeout,
+    /// The declared actuator CAN timeout is above [`ACTUATOR_CAN_TIMEOUT_MAX_MS`].
+    #[error(
+        "drive.mit.actuator_can_timeout_ms = {0}: must be at most {ACTUATOR_CAN_TIMEOUT_MAX_MS} ms"
+    )]
+    ActuatorTimeout(u32),
 }
+
+/// Longest `actuator_can_timeout_ms` [ms]: how long an actuator keeps its
+/// last command (torque, or the spring with `impedance_on_drive`) after
+/// proxgripd dies. The bound of the proxgrip drives' own watchdog,
+/// `can.command_watchdog_ms`.
+pub const ACTUATOR_CAN_TIMEOUT_MAX_MS: u32 = 1000;
 
 impl MitConfig {
     /// The ranges in effect, validated.
@@ -231,6 +243,11 @@ impl MitConfig {
         }
         if self.feedback_timeout_ms == 0 {
             return Err(MitConfigError::Timeout);
+        }
+        if self.actuator_can_timeout_ms > ACTUATOR_CAN_TIMEOUT_MAX_MS {
+            return Err(MitConfigError::ActuatorTimeout(
+                self.actuator_can_timeout_ms,
+            ));
         }
         Ok(())
     }
@@ -1193,6 +1210,25 @@ mod tests {
             ..base
         };
         assert_eq!(mixed.ranges(), Err(MitConfigError::Model));
+        for (ms, ok) in [
+            (0, true),
+            (ACTUATOR_CAN_TIMEOUT_MAX_MS, true),
+            (1001, false),
+        ] {
+            let c = MitConfig {
+                actuator_can_timeout_ms: ms,
+                ..base
+            };
+            assert_eq!(
+                c.validate(),
+                if ok {
+                    Ok(())
+                } else {
+                    Err(MitConfigError::ActuatorTimeout(ms))
+                },
+                "{ms}"
+            );
+        }
         let custom = MitConfig {
             model: None,
             p_max: Some(12.5),

@@ -58,6 +58,7 @@ pub struct Cia402Config {
     pub feedback_timeout_ms: u32,
     /// The drive's own RPDO timeout 0x1400:05 (and the consumer time of the
     /// fallback 0x1016:01) [ms]: it stops the torque if the master dies.
+    /// Longer than one cycle, at most [`RPDO_TIMEOUT_MAX_MS`].
     pub rpdo_timeout_ms: u16,
     /// Timeout of one power-state transition [ms].
     pub transition_timeout_ms: u32,
@@ -79,6 +80,11 @@ pub struct Cia402Config {
     #[serde(default)]
     pub allow_without_drive_torque_limit: bool,
 }
+
+/// Longest `rpdo_timeout_ms` [ms]: how long a drive keeps its last torque
+/// after the master dies (kill -9). The bound of the proxgrip drives' own
+/// watchdog, `can.command_watchdog_ms`; a u16 would allow 65 s.
+pub const RPDO_TIMEOUT_MAX_MS: u16 = 1000;
 
 /// Why a `[drive.cia402]` section was refused.
 #[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
@@ -113,6 +119,9 @@ pub enum Cia402ConfigError {
     /// Torque limit above i16.
     #[error("drive.cia402.max_torque_permille = {0}: must be 1..=32767")]
     MaxTorque(u16),
+    /// The drive's RPDO timeout is longer than [`RPDO_TIMEOUT_MAX_MS`].
+    #[error("drive.cia402.rpdo_timeout_ms = {0} ms: must be at most {RPDO_TIMEOUT_MAX_MS} ms")]
+    RpdoTimeoutMax(u16),
     /// The drive's RPDO timeout is not longer than a cycle.
     #[error("drive.cia402.rpdo_timeout_ms = {rpdo} ms: must exceed the cycle ({cycle_us} µs)")]
     RpdoTimeout {
@@ -171,6 +180,9 @@ impl Cia402Config {
         }
         if self.max_torque_permille == 0 || self.max_torque_permille > i16::MAX as u16 {
             return Err(Cia402ConfigError::MaxTorque(self.max_torque_permille));
+        }
+        if self.rpdo_timeout_ms > RPDO_TIMEOUT_MAX_MS {
+            return Err(Cia402ConfigError::RpdoTimeoutMax(self.rpdo_timeout_ms));
         }
         if u64::from(self.rpdo_timeout_ms) * 1000 <= u64::from(self.cycle_us) {
             return Err(Cia402ConfigError::RpdoTimeout {
@@ -754,6 +766,12 @@ mod tests {
     fn config_is_strict_and_validated() {
         let c: Cia402Config = toml::from_str(TOML).unwrap();
         c.validate().unwrap();
+        Cia402Config {
+            rpdo_timeout_ms: RPDO_TIMEOUT_MAX_MS,
+            ..c
+        }
+        .validate()
+        .unwrap();
         assert!(toml::from_str::<Cia402Config>(&format!("{TOML}sync_us = 3\n")).is_err());
         for (c2, key) in [
             (
@@ -809,6 +827,13 @@ mod tests {
                 Cia402Config {
                     rpdo_timeout_ms: 1,
                     cycle_us: 2000,
+                    ..c
+                },
+                "rpdo_timeout_ms",
+            ),
+            (
+                Cia402Config {
+                    rpdo_timeout_ms: RPDO_TIMEOUT_MAX_MS + 1,
                     ..c
                 },
                 "rpdo_timeout_ms",
