@@ -962,7 +962,8 @@ impl Config {
             c.fail(
                 "control.force_limit",
                 k.force_limit,
-                "at most 65.534 N (the range of MotorCommand.ForceSetpoint)",
+                // CMD_FORCE.max(): raw ±32 500 × 2 mN (the test checks they agree).
+                "at most 65 N (the range of MotorCommand.ForceSetpoint: raw ±32500 × 2 mN)",
             );
         }
         c.num("control.xi_floor", k.xi_floor, Positive);
@@ -1913,6 +1914,30 @@ mod tests {
         let mut c = Config::default();
         c.control.deformation.d_aa = 5000.0;
         assert!(matches!(c.validate(), Err(ConfigError::Unstable { .. })));
+    }
+
+    /// The force_limit error said "at most 65.534 N" (i16's range × 2 mN)
+    /// while the check, like the codec, stops at ForceSetpoint's DBC range,
+    /// raw ±32 500 = 65 N: text, check and codec agree now.
+    #[test]
+    fn force_limit_text_and_check_agree_with_the_codec() {
+        use crate::can::spec::CMD_FORCE;
+        let max = CMD_FORCE.max();
+        let at = Config::from_toml_str(&format!("[control]\nforce_limit = {max}\n"), "t");
+        assert!(at.is_ok(), "{at:?}");
+        assert!(CMD_FORCE.to_raw(max).is_some() && CMD_FORCE.to_raw(-max).is_some());
+        let above = max + 0.2;
+        assert!(CMD_FORCE.to_raw(above).is_none());
+        match Config::from_toml_str(&format!("[control]\nforce_limit = {above}\n"), "t") {
+            Err(ConfigError::Invalid { key, allowed, .. }) => {
+                assert_eq!(key, "control.force_limit");
+                assert!(
+                    allowed.starts_with(&format!("at most {max} N ")),
+                    "{allowed}"
+                );
+            }
+            other => panic!("{other:?}"),
+        }
     }
 
     #[test]
