@@ -1492,6 +1492,32 @@ impl Config {
             );
             c.unstable(culprit(&params, h), object, why);
         }
+        // The hold law (idle, releasing) is the same sampled PD loop on the
+        // finger mass: hold_kd = 0 with hold_kp > 0 grows slowly into a
+        // limit cycle at hold_force_limit; a large hold_kd overshoots.
+        if [f.hold_kp, f.hold_kd]
+            .iter()
+            .all(|&v| Rule::NonNegative.check(v))
+        {
+            if let Err(why) = stability::sampled_pd(g.finger_mass, f.hold_kd, f.hold_kp, h) {
+                let params = [
+                    ("safety.hold_kd", f.hold_kd, f0.hold_kd, Either),
+                    ("safety.hold_kp", f.hold_kp, f0.hold_kp, Larger),
+                    (
+                        "gripper.finger_mass",
+                        g.finger_mass,
+                        g0.finger_mass,
+                        Smaller,
+                    ),
+                ];
+                let object = format!(
+                    "the hold law (hold_kp = {}, hold_kd = {}, gripper.finger_mass = {} kg) with the \
+                     force held between samples (stable iff hold_kd·h < 2m and hold_kp·h < 2·hold_kd)",
+                    f.hold_kp, f.hold_kd, g.finger_mass
+                );
+                c.unstable(culprit(&params, h), object, why);
+            }
+        }
     }
 }
 
@@ -1872,6 +1898,20 @@ mod tests {
                     };
                     check(text, a < 1.0 && b < 1.0, key);
                 }
+            }
+        }
+        // The hold law, m = 0.5 kg: hold_kd·h < 2m and hold_kp·h < 2·hold_kd
+        // (hold_kd = 0 with hold_kp > 0 grows slowly; was accepted).
+        for (kp, kd) in [(200.0, 0.0), (200.0, 20.0), (200.0, 490.0), (200.0, 510.0)]
+            .into_iter()
+            .chain((0..=30).map(|i| (200.0, 20.0 * f64::from(i))))
+            .chain((0..=30).map(|i| (1000.0 * f64::from(i), 20.0)))
+        {
+            let (a, b) = (kd * h2 / (2.0 * 0.5), kp * h2 / (2.0 * kd.max(1e-300)));
+            if (clear(a, 1.0) && clear(b, 1.0)) || kp == 0.0 {
+                let text = format!("[safety]\nhold_kp = {kp}\nhold_kd = {kd}\n");
+                let stable = a < 1.0 && (b < 1.0 || kp == 0.0);
+                check(text, stable, "safety.hold_kd or safety.hold_kp");
             }
         }
     }

@@ -249,7 +249,13 @@ fn impedance_stable_at(m: f64, d: f64, k: f64, h: f64) -> bool {
 /// The map depends on ω·h and ζ only (ω = √(K_i/m)) and its stable set in
 /// ω·h is an interval from 0, so the largest K_i decides for every smaller one.
 pub fn impedance(m: f64, zeta: f64, k_i: f64, period: f64) -> Result<(), Instability> {
-    let d = 2.0 * zeta * (m * k_i).sqrt();
+    sampled_pd(m, 2.0 * zeta * (m * k_i).sqrt(), k_i, period)
+}
+
+/// Any PD law u = −d·ẋ − k·x on the finger mass `m`, sampled at `period`
+/// with the force held (checked at [`PERIOD_MARGIN`] × `period`): the
+/// impedance law, and the daemon's hold law (`safety.hold_kp`/`hold_kd`).
+pub fn sampled_pd(m: f64, d: f64, k_i: f64, period: f64) -> Result<(), Instability> {
     let h = PERIOD_MARGIN * period;
     if impedance_stable_at(m, d, k_i, h) {
         return Ok(());
