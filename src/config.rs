@@ -1147,14 +1147,16 @@ impl Config {
             f.drive_enable_timeout_ms,
             Positive,
         );
-        // Also the post-clear grace in which drive faults and feedback age go
-        // unchecked: bounded like the other timeouts (can.*_ms: 1..=1000).
-        if f.drive_enable_timeout_ms.is_finite() && f.drive_enable_timeout_ms > 1000.0 {
+        // Also the post-clear grace in which the drives' own latched faults
+        // are not looked at again (the feedback age always is). It must
+        // reach can.command_watchdog_ms (<= 1000) with room for a slow
+        // drive's enable: 5 s.
+        if f.drive_enable_timeout_ms.is_finite() && f.drive_enable_timeout_ms > 5000.0 {
             c.fail(
                 "safety.drive_enable_timeout_ms",
                 f.drive_enable_timeout_ms,
-                "at most 1000 ms (also the grace after a clear in which drive faults and \
-                 feedback timeouts are not checked)",
+                "at most 5000 ms (also the grace after a clear in which the drives' own \
+                 latched faults are not looked at again)",
             );
         }
         if f.drive_enable_timeout_ms.is_finite()

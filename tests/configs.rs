@@ -273,9 +273,11 @@ fn the_paper_cases_pass_validation_on_every_shipped_base() {
 /// `drive.cia402.rpdo_timeout_ms` (up to 65 535) is how long a CiA 402
 /// drive keeps its torque after the master dies (kill -9);
 /// `drive.mit.actuator_can_timeout_ms` the same for a MIT actuator;
-/// `safety.drive_enable_timeout_ms` also how long drive faults and feedback
-/// age go unchecked after a `clear`. Each is refused above 1000 ms, naming
-/// the key, its line and the range; 1000 is accepted.
+/// `safety.drive_enable_timeout_ms` also how long the drives' own latched
+/// faults are not looked at again after a `clear`. The first two are
+/// refused above 1000 ms, the last above 5000 ms (it must reach
+/// `can.command_watchdog_ms`, up to 1000, with room: the HIL guest runs
+/// 2000), naming the key, its line and the range; the bound is accepted.
 #[test]
 fn drive_and_enable_timeouts_have_an_upper_bound() {
     let cases = [
@@ -284,25 +286,28 @@ fn drive_and_enable_timeouts_have_an_upper_bound() {
             "rpdo_timeout_ms = ",
             "rpdo_timeout_ms = ",
             "drive.cia402.rpdo_timeout_ms",
+            1000,
         ),
         (
             "sim-mit.toml",
             "# actuator_can_timeout_ms = ",
             "actuator_can_timeout_ms = ",
             "drive.mit.actuator_can_timeout_ms",
+            1000,
         ),
         (
             "gripper-can0.toml",
             "drive_enable_timeout_ms = ",
             "drive_enable_timeout_ms = ",
             "safety.drive_enable_timeout_ms",
+            5000,
         ),
     ];
-    for (file, prefix, with, key) in cases {
+    for (file, prefix, with, key, max) in cases {
         let text = std::fs::read_to_string(config_dir().join(file)).unwrap();
-        let (ok, _) = break_line(&text, prefix, &format!("{with}1000"));
-        Config::from_toml_str(&ok, file).unwrap_or_else(|e| panic!("{file}: 1000: {e}"));
-        for v in ["1001", "65000"] {
+        let (ok, _) = break_line(&text, prefix, &format!("{with}{max}"));
+        Config::from_toml_str(&ok, file).unwrap_or_else(|e| panic!("{file}: {max}: {e}"));
+        for v in [format!("{}", max + 1), "65000".to_string()] {
             let (broken, line) = break_line(&text, prefix, &format!("{with}{v}"));
             let e = match Config::from_toml_str(&broken, file) {
                 Ok(_) => panic!("{file}: {key} = {v} accepted"),
@@ -311,7 +316,7 @@ fn drive_and_enable_timeouts_have_an_upper_bound() {
             for want in [
                 format!("{file}:{line}:"),
                 format!("`{key}` = {v}"),
-                "1000 ms".into(),
+                format!("{max} ms"),
             ] {
                 assert!(e.contains(&want), "{key} = {v}: {want:?} not in: {e}");
             }

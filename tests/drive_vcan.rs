@@ -84,6 +84,12 @@ fn cia402_extra_is_valid_at_native_and_guest_bounds() {
             .try_into()
             .expect("[drive.cia402]");
         c.validate().unwrap_or_else(|e| panic!("{b:?}: {e}"));
+        // The whole scenario configuration too, with and without the drives
+        // (a bound on a safety key once refused every guest scenario).
+        for extra in [String::new(), cia402_extra_at(&b)] {
+            let text = config_text(&b, true, "vcan0", Path::new("/run/api.sock"), &extra);
+            Config::from_toml_str(&text, "hil").unwrap_or_else(|e| panic!("{b:?}: {e}"));
+        }
     }
 }
 

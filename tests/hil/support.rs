@@ -148,6 +148,28 @@ pub fn env(test: &'static str) -> Option<Env> {
     })
 }
 
+/// The HIL scenarios' configuration text: defaults with the bounds `b`,
+/// memory locked where `lock`, interface `iface`, the API socket `api`,
+/// `extra` TOML appended ([`Env::config`]; also checked without a bus).
+pub fn config_text(b: &Bounds, lock: bool, iface: &str, api: &Path, extra: &str) -> String {
+    // The drives' Enabled bit lags by the guest's stalls too.
+    let enable = format!("drive_enable_timeout_ms = {:.1}\n", 2.0 * b.watchdog_ms);
+    let extra_with_safety = if extra.contains("[safety]\n") {
+        extra.replacen("[safety]\n", &format!("[safety]\n{enable}"), 1)
+    } else {
+        format!("[safety]\n{enable}\n{extra}")
+    };
+    format!(
+        "[can]\ninterface = \"{iface}\"\nsensor_timeout_ms = {t:.1}\nfeedback_timeout_ms = {t:.1}\n\
+         command_watchdog_ms = {w:.1}\n\n[rt]\nrequire_realtime = false\nlock_memory = {lock}\n\n\
+         [api]\nsocket = \"{api}\"\n\n{extra}\n",
+        t = b.stream_timeout_ms,
+        w = b.watchdog_ms,
+        extra = extra_with_safety,
+        api = api.display(),
+    )
+}
+
 impl Env {
     /// A path in the test directory.
     pub fn path(&self, name: &str) -> PathBuf {
@@ -163,24 +185,12 @@ impl Env {
     /// the API socket in the test directory, `extra` TOML appended. Written
     /// to `config.toml`; returns (path, parsed config).
     pub fn config(&self, extra: &str) -> (PathBuf, Config) {
-        let b = &self.bounds;
-        let lock = matches!(self.at, Where::Native);
-        // The drives' Enabled bit lags by the guest's stalls too.
-        let enable = format!("drive_enable_timeout_ms = {:.1}\n", 2.0 * b.watchdog_ms);
-        let extra_with_safety = if extra.contains("[safety]\n") {
-            extra.replacen("[safety]\n", &format!("[safety]\n{enable}"), 1)
-        } else {
-            format!("[safety]\n{enable}\n{extra}")
-        };
-        let text = format!(
-            "[can]\ninterface = \"{iface}\"\nsensor_timeout_ms = {t:.1}\nfeedback_timeout_ms = {t:.1}\n\
-             command_watchdog_ms = {w:.1}\n\n[rt]\nrequire_realtime = false\nlock_memory = {lock}\n\n\
-             [api]\nsocket = \"{api}\"\n\n{extra}\n",
-            iface = self.iface,
-            t = b.stream_timeout_ms,
-            w = b.watchdog_ms,
-            extra = extra_with_safety,
-            api = self.path("api.sock").display(),
+        let text = config_text(
+            &self.bounds,
+            matches!(self.at, Where::Native),
+            &self.iface,
+            &self.path("api.sock"),
+            extra,
         );
         let p = self.path("config.toml");
         std::fs::write(&p, &text).expect("write config");
