@@ -391,7 +391,7 @@ fn a_fixed_mapping_entry_of_the_wrong_length_is_refused_naming_pdo_object_and_le
             assert_eq!(rig.sim.torque(), 0.0);
         }
     }
-    // The review's case, in full.
+    // A 16-bit target torque mapped as 8 bits: the sign would flip.
     let mut rig = Rig::new(SimPitfalls {
         fixed_mapping: Some(FixedMapping::MappedAs {
             index: 0x6071,

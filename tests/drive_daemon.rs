@@ -28,20 +28,7 @@ fn grasp() -> Command {
 
 /// Steps until the core is ready and both drives are enabled (holding).
 fn ready(cfg: &Config) -> (InLoop, u64) {
-    let mut l = InLoop::new(cfg);
-    let n = l.run_until(2000, |l, _| {
-        l.core.ready()
-            && l.core
-                .snapshot()
-                .drives
-                .iter()
-                .all(|d| d.state == Some(DriveState::Enabled))
-    });
-    assert!(
-        n < 2000,
-        "drives never enabled: {:?}",
-        l.core.snapshot().drives
-    );
+    let (mut l, n) = drives_cfg::until_enabled(cfg, 2000);
     l.run_until(20, |_, _| false);
     (l, n)
 }
@@ -812,13 +799,15 @@ fn drop_one_tpdo(l: &mut InLoop, cfg: &Config, tpdo1: bool, max: u64) -> (u64, f
 /// age, so the fault comes within the timeout, naming the drive.
 #[test]
 fn a_drive_that_stops_one_tpdo_is_a_feedback_timeout_within_the_timeout() {
-    let cfg = cia_cfg();
-    // Core and backend timeout: can.feedback_timeout_ms, drive.cia402.feedback_timeout_ms.
-    let timeout_ms = (cfg
-        .can
-        .feedback_timeout_ms
-        .max(f64::from(cfg.drive.cia402.unwrap().feedback_timeout_ms)))
-    .ceil() as u64;
+    // The backend's own timeout longer than the core's: the core's age
+    // check on the older TPDO's stamp must see it first.
+    let mut cfg = cia_cfg();
+    let mut k = cfg.drive.cia402.unwrap();
+    k.feedback_timeout_ms = 30;
+    cfg.drive.cia402 = Some(k);
+    cfg.validate().expect("valid");
+    let core_ms = cfg.can.feedback_timeout_ms.ceil() as u64;
+    let timeout_ms = 30;
     for tpdo1 in [true, false] {
         for phase in ["releasing", "holding"] {
             let (mut l, _) = ready(&cfg);
@@ -830,9 +819,10 @@ fn a_drive_that_stops_one_tpdo_is_a_feedback_timeout_within_the_timeout() {
             }
             let (n, outside) = drop_one_tpdo(&mut l, &cfg, tpdo1, 500);
             let what = format!("TPDO{} dropped while {phase}", if tpdo1 { 1 } else { 2 });
+            // The SYNC cycle's input deadline may put the tick 1 ms later.
             assert!(
-                n <= timeout_ms + 3,
-                "{what}: no fault within {n} ms (state {:?})",
+                n <= core_ms + 2,
+                "{what}: no fault within {n} ms (state {:?}), core timeout {core_ms} ms",
                 l.core.state()
             );
             let f = l.core.fault().unwrap();
@@ -859,17 +849,7 @@ fn a_drive_that_stops_one_tpdo_is_a_feedback_timeout_within_the_timeout() {
 }
 
 fn mit_ready(cfg: &Config) -> InLoop {
-    let mut l = InLoop::new(cfg);
-    let n = l.run_until(500, |l, _| {
-        l.core.ready()
-            && l.core
-                .snapshot()
-                .drives
-                .iter()
-                .all(|d| d.state == Some(DriveState::Enabled))
-    });
-    assert!(n < 500);
-    l
+    drives_cfg::until_enabled(cfg, 500).0
 }
 
 /// Issue 21, item 2: a clear is refused while a feedback timeout persists
@@ -1036,6 +1016,49 @@ fn node_ids_are_right_then_left_finger_0_talks_to_the_first() {
             (f.raw_id(), &f.data8()[..2]),
             (0, &[0x82, id][..]),
             "finger {j}"
+        );
+    }
+}
+
+/// Item 2 where the backend's own feedback timeout is the shorter one: a
+/// clear sent after the backend latched but before the core's age check
+/// would fire is refused too, as long as the input stays silent (CiA 402:
+/// TPDO1; MIT: the actuator).
+#[test]
+fn a_clear_is_refused_while_silent_also_when_the_backend_timeout_is_shorter() {
+    let mut cia = cia_cfg();
+    cia.can.feedback_timeout_ms = 15.0;
+    let mut k = cia.drive.cia402.unwrap();
+    k.feedback_timeout_ms = 3;
+    cia.drive.cia402 = Some(k);
+    let mut mit = drives_cfg::mit_cfg();
+    mit.can.feedback_timeout_ms = 15.0;
+    let mut m = mit.drive.mit.unwrap();
+    m.feedback_timeout_ms = 3;
+    mit.drive.mit = Some(m);
+    for (what, cfg) in [("cia402", cia), ("mit", mit)] {
+        cfg.validate().expect("valid");
+        let mut l = if what == "mit" {
+            mit_ready(&cfg)
+        } else {
+            ready(&cfg).0
+        };
+        l.command(grasp()).unwrap();
+        l.run_until(1500, |_, _| false);
+        if what == "mit" {
+            l.gripper.mit_mut().unwrap().actuators[0].faults.no_reply = true;
+        } else {
+            let mut f = l.gripper.faults();
+            f.drive_tpdo1_silent = [true, false];
+            l.gripper.set_faults(f);
+        }
+        let n = l.run_until(50, |l, _| l.core.state() == DaemonState::Fault);
+        assert!(n < 10, "{what}: the backend's 3 ms timeout: after {n} ms");
+        l.step();
+        assert_eq!(
+            l.command(Command::ClearFault),
+            Err(CommandError::FaultPersists(FaultCode::FeedbackTimeout)),
+            "{what}: clear accepted while the input is still silent"
         );
     }
 }

@@ -9,7 +9,6 @@ use proptest::prelude::*;
 use proxgrip::can::codec::DaemonState;
 use proxgrip::config::Config;
 use proxgrip::daemon::Command;
-use proxgrip::drive::DriveState;
 use proxgrip::sim::inloop::InLoop;
 
 #[path = "support/drives.rs"]
@@ -41,17 +40,7 @@ fn cfg(p: Protocol) -> Config {
 }
 
 fn ready(cfg: &Config) -> InLoop {
-    let mut l = InLoop::new(cfg);
-    let n = l.run_until(3000, |l, _| {
-        l.core.ready()
-            && l.core
-                .snapshot()
-                .drives
-                .iter()
-                .all(|d| d.state == Some(DriveState::Enabled))
-    });
-    assert!(l.core.ready() && n < 3000, "never ready");
-    l
+    drives_cfg::until_enabled(cfg, 3000).0
 }
 
 fn apply(l: &mut InLoop, p: Protocol, d: Drop) {

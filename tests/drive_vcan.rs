@@ -138,13 +138,39 @@ fn wait_drive_fault(
     after_ns: u64,
     what: &str,
 ) -> (serde_json::Value, Duration) {
+    wait_fault_of(env, bus, api, j, after_ns, what, &["drive_fault"], None)
+}
+
+/// [`wait_drive_fault`] where the daemon's first fault may be any of
+/// `codes`, and, with `cause`, until the drive's latched cause is that.
+#[allow(clippy::too_many_arguments)]
+fn wait_fault_of(
+    env: &Env,
+    bus: &Bus,
+    api: &CtlCli,
+    j: usize,
+    after_ns: u64,
+    what: &str,
+    codes: &[&str],
+    cause: Option<&str>,
+) -> (serde_json::Value, Duration) {
     let (t_fault, ..) = bus
         .wait_status(after_ns, env.patient(Duration::from_secs(5)), |s, _| {
             s == proxgrip::can::codec::DaemonState::Fault
         })
         .unwrap_or_else(|| panic!("{what}: no fault: {:?}", bus.status()));
-    let (d, v) = drive_json(api, j);
-    assert_eq!(v["fault"]["code"], "drive_fault", "{what}: {v}");
+    let (d, v) = match cause {
+        None => drive_json(api, j),
+        Some(c) => wait_for(env.patient(Duration::from_secs(2)), || {
+            let (d, v) = drive_json(api, j);
+            (d["cause"] == c).then_some((d, v))
+        })
+        .unwrap_or_else(|| panic!("{what}: drive cause not {c}: {:?}", drive_json(api, j))),
+    };
+    assert!(
+        codes.iter().any(|c| v["fault"]["code"] == *c),
+        "{what}: fault not one of {codes:?}: {v}"
+    );
     assert_eq!(v["fault"]["finger"], j, "{what}: {v}");
     (d, Duration::from_nanos(t_fault.saturating_sub(after_ns)))
 }
@@ -415,7 +441,17 @@ fn hil_cia402_one_tpdo_lost_is_a_feedback_timeout() {
         },
         None,
     );
-    let (drive, detected) = wait_drive_fault_or_timeout(&env, &bus, &api, 0, t, "TPDO1 lost");
+    // The core's own feedback_timeout or the drive's fault may come first.
+    let (drive, detected) = wait_fault_of(
+        &env,
+        &bus,
+        &api,
+        0,
+        t,
+        "TPDO1 lost",
+        &["feedback_timeout", "drive_fault"],
+        Some("feedback_timeout"),
+    );
     let node = cfg.drive.cia402.expect("[drive.cia402]").node_ids[0];
     assert_eq!(
         drive["code"],
@@ -454,36 +490,6 @@ fn hil_cia402_one_tpdo_lost_is_a_feedback_timeout() {
         &format!("TPDO1 loss seen {detected:?} after the injection (bound {bound:?}); finger at {x:.4} m; ready {back:?} after clear"),
     );
     assert!(d.alive(), "{}", d.tail());
-}
-
-/// [`wait_drive_fault`] where the first fault may be the core's own
-/// `feedback_timeout` (its timeout may be the shorter one) or the drive's:
-/// either names finger j, and the drive's cause is `feedback_timeout`.
-fn wait_drive_fault_or_timeout(
-    env: &Env,
-    bus: &Bus,
-    api: &CtlCli,
-    j: usize,
-    after_ns: u64,
-    what: &str,
-) -> (serde_json::Value, Duration) {
-    let (t_fault, ..) = bus
-        .wait_status(after_ns, env.patient(Duration::from_secs(5)), |s, _| {
-            s == proxgrip::can::codec::DaemonState::Fault
-        })
-        .unwrap_or_else(|| panic!("{what}: no fault: {:?}", bus.status()));
-    let latched = wait_for(env.patient(Duration::from_secs(2)), || {
-        let (d, v) = drive_json(api, j);
-        (d["cause"] == "feedback_timeout").then_some((d, v))
-    });
-    let (d, v) = latched
-        .unwrap_or_else(|| panic!("{what}: drive fault not latched: {:?}", drive_json(api, j)));
-    assert!(
-        v["fault"]["code"] == "feedback_timeout" || v["fault"]["code"] == "drive_fault",
-        "{what}: {v}"
-    );
-    assert_eq!(v["fault"]["finger"], j, "{what}: {v}");
-    (d, Duration::from_nanos(t_fault.saturating_sub(after_ns)))
 }
 
 #[test]

@@ -509,6 +509,8 @@ pub struct Core {
     drives: DriveSet,
     /// Backend states as of the last frame or tick.
     drive_state: [Option<DriveState>; 2],
+    /// The backends' own feedback timeouts ran out ([`crate::drive::DriveFeedback::stale`]).
+    drive_stale: [bool; 2],
     /// Drive fault details latched with `drive_fault`, until clear.
     drive_latched: [Option<DriveFault>; 2],
     /// A fault-reset pulse for the backends at the next tick (`clear`).
@@ -567,6 +569,7 @@ impl Core {
             drive_enable_timeout_ns: ms(cfg.safety.drive_enable_timeout_ms),
             drives: DriveSet::from_config(cfg),
             drive_state: [None; 2],
+            drive_stale: [false; 2],
             drive_latched: [None; 2],
             drive_reset: false,
             drive_reset_since: None,
@@ -741,6 +744,7 @@ impl Core {
         self.drives.supervise(j, now_ns, &sup);
         let fb = self.drives.feedback(j);
         self.drive_state[j] = Some(fb.state);
+        self.drive_stale[j] = fb.stale;
         self.feedback[j] = (fb.stamp_ns != 0).then_some(FeedbackIn {
             position: fb.position,
             velocity: fb.velocity,
@@ -1153,7 +1157,9 @@ impl Core {
         if self.bus == BusState::BusOff {
             d.add(FaultCode::BusOff, None);
         }
-        if self.e2e_window.present(now_ns) {
+        if self.e2e_window.present(now_ns)
+            || (judge == Judge::Tick && self.e2e_window.tripped_since(self.last.t_ns))
+        {
             d.add(FaultCode::E2eErrors, None);
         }
         if self.ready_since_ns.is_none() {
@@ -1190,10 +1196,12 @@ impl Core {
                 .drive_reset_since
                 .is_some_and(|t| now_ns.saturating_sub(t) <= self.drive_enable_timeout_ns);
         let feedback = self.feedback[j];
-        if let Some(f) = feedback {
-            if now_ns.saturating_sub(f.rx_ns) > self.feedback_timeout_ns {
-                d.add(FaultCode::FeedbackTimeout, Some(j));
-            }
+        // At a clear the backend's own timeout counts too, where shorter.
+        let stale = judge == Judge::Clear && self.drive_stale[j];
+        let old =
+            feedback.is_some_and(|f| now_ns.saturating_sub(f.rx_ns) > self.feedback_timeout_ns);
+        if stale || old {
+            d.add(FaultCode::FeedbackTimeout, Some(j));
         }
         if let (Some(DriveState::Fault(f)), false) = (self.drive_state[j], grace) {
             let code = match f.cause {
@@ -1632,17 +1640,11 @@ mod tests {
         assert_eq!(l.core.fault(), None);
     }
 
-    /// Counter gaps in the start-up backlog (before the first tick) are
-    /// lost frames, not E2E errors; after the first tick they are.
-    #[test]
-    fn counter_gaps_before_the_first_tick_are_no_e2e_errors() {
-        use crate::can::codec::SensorSample;
-        use crate::can::{Codec, Finger, Message};
-        let cfg = Config::default();
-        let codec = Codec::from_config(&cfg.can);
-        let sample = Message::SensorSample(
-            Finger::ALL[0],
-            SensorSample {
+    /// A plausible sensor sample of finger 0.
+    fn sample_msg() -> crate::can::Message {
+        crate::can::Message::SensorSample(
+            crate::can::Finger::ALL[0],
+            crate::can::codec::SensorSample {
                 rli: 0.01,
                 tof: 0.05,
                 tof_below_min: false,
@@ -1651,7 +1653,26 @@ mod tests {
                 sensor_fault: false,
                 sample_time_us: 0,
             },
-        );
+        )
+    }
+
+    /// [`sample_msg`] with a wrong CRC byte: a bad frame on our IDs.
+    fn bad_frame(codec: &crate::can::Codec) -> Frame {
+        let f = codec.encode(&sample_msg(), 0).unwrap();
+        let mut d = [0u8; 8];
+        d[..f.data().len()].copy_from_slice(f.data());
+        d[0] ^= 0xFF; // CRC byte
+        Frame::new_standard(f.raw_id() as u16, &d[..f.data().len()]).unwrap()
+    }
+
+    /// Counter gaps in the start-up backlog (before the first tick) are
+    /// lost frames, not E2E errors; after the first tick they are.
+    #[test]
+    fn counter_gaps_before_the_first_tick_are_no_e2e_errors() {
+        use crate::can::Codec;
+        let cfg = Config::default();
+        let codec = Codec::from_config(&cfg.can);
+        let sample = sample_msg();
         let mut core = Core::new(&cfg);
         // Six jumps (0, 5, 10, ...): more than the threshold of 5.
         let mut n = 0u8;
@@ -1679,30 +1700,10 @@ mod tests {
     /// frames within 100 ms latch `e2e_errors`.
     #[test]
     fn a_burst_of_e2e_errors_across_a_window_boundary_latches() {
-        use crate::can::codec::SensorSample;
-        use crate::can::{Codec, Finger, Message};
         let cfg = Config::default();
-        let codec = Codec::from_config(&cfg.can);
+        let codec = crate::can::Codec::from_config(&cfg.can);
         let mut l = ready(&cfg);
-        let bad = || {
-            let sample = Message::SensorSample(
-                Finger::ALL[0],
-                SensorSample {
-                    rli: 0.01,
-                    tof: 0.05,
-                    tof_below_min: false,
-                    tof_out_of_range: false,
-                    rli_saturated: false,
-                    sensor_fault: false,
-                    sample_time_us: 0,
-                },
-            );
-            let f = codec.encode(&sample, 0).unwrap();
-            let mut d = [0u8; 8];
-            d[..f.data().len()].copy_from_slice(f.data());
-            d[0] ^= 0xFF; // CRC byte
-            Frame::new_standard(f.raw_id() as u16, &d[..f.data().len()]).unwrap()
-        };
+        let bad = || bad_frame(&codec);
         let window_ns = (cfg.safety.e2e_window_ms * 1e6) as u64;
         let t0 = l.now_ns();
         l.core.handle_frame(t0, &bad());
@@ -1732,6 +1733,23 @@ mod tests {
         );
         l.run_until(105, |_, _| false);
         l.command(Command::ClearFault).unwrap();
+    }
+
+    /// A window shorter than the gap between a bad frame and the next tick
+    /// (0.5 ms here, the frame 0.4 ms into a 1 ms period): the threshold
+    /// reached between two ticks still latches at the next one.
+    #[test]
+    fn an_e2e_window_shorter_than_the_period_still_latches() {
+        let mut cfg = Config::default();
+        cfg.safety.e2e_error_threshold = 1;
+        cfg.safety.e2e_window_ms = 0.5;
+        cfg.validate().unwrap();
+        let codec = crate::can::Codec::from_config(&cfg.can);
+        let mut l = ready(&cfg);
+        l.core
+            .handle_frame(l.now_ns() + 400_000, &bad_frame(&codec));
+        l.step();
+        assert_eq!(l.core.fault().map(|f| f.code), Some(FaultCode::E2eErrors));
     }
 
     /// The enable-timer generation: an e-stop and its clear taken before

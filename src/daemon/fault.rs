@@ -221,8 +221,16 @@ impl E2eWindow {
             .is_some_and(|t| now_ns.saturating_sub(t) <= self.window_ns)
     }
 
+    /// The threshold was reached at or after `t_ns` (the previous tick):
+    /// a trip between two ticks latches also when the window is shorter
+    /// than the gap.
+    pub fn tripped_since(&self, t_ns: u64) -> bool {
+        self.tripped_ns.is_some_and(|t| t >= t_ns)
+    }
+
     /// Bad frames within the window before `now_ns` (of the newest
     /// `threshold`: the ring holds no more).
+    #[cfg(test)]
     pub fn recent(&self, now_ns: u64) -> usize {
         self.times[..self.len]
             .iter()

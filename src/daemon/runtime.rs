@@ -179,6 +179,9 @@ pub struct EStopLine {
     /// the record that shows it was published): housekeeping's "nothing
     /// happened meanwhile" ([`EStopMark`]).
     takes: AtomicU64,
+    /// The loop took a signalled e-stop and has not acknowledged it yet:
+    /// still pending for housekeeping (the signal flag is already cleared).
+    acting: AtomicBool,
     /// Set by the signal handler (async-signal-safe: one atomic store).
     signal: Arc<AtomicBool>,
 }
@@ -215,6 +218,7 @@ impl EStopLine {
     /// Whether a post or a signal waits for the loop.
     pub fn pending(&self) -> bool {
         self.signal.load(Ordering::Acquire)
+            || self.acting.load(Ordering::Acquire)
             || self.requested.load(Ordering::Acquire) != self.taken.load(Ordering::Acquire)
     }
 
@@ -233,6 +237,7 @@ impl EStopLine {
     fn ack(&self, seq: u64) {
         self.taken.store(seq, Ordering::Release);
         self.takes.fetch_add(1, Ordering::AcqRel);
+        self.acting.store(false, Ordering::Release);
     }
 }
 
@@ -470,7 +475,11 @@ impl<T: CanTransport> RtTask<T> {
     /// (so housekeeping never sees "taken" without the record that shows it).
     fn take_estop(&mut self, now_ns: u64) -> Option<u64> {
         let posted = self.estop.requested.load(Ordering::Acquire);
-        let signalled = self.estop.signal.swap(false, Ordering::AcqRel);
+        // Pending stays visible from the signal flag to the acknowledgement.
+        let signalled = self.estop.signal.load(Ordering::Acquire) && {
+            self.estop.acting.store(true, Ordering::Release);
+            self.estop.signal.swap(false, Ordering::AcqRel)
+        };
         if posted != self.estop_seen || signalled {
             let _ = self.core.handle_command(now_ns, Command::EStop);
             self.estop_seen = posted;
@@ -1861,6 +1870,34 @@ mod tests {
         // A clear with nothing taken since: removed.
         keeper.sync(|| Some(false));
         assert!(!file.present());
+    }
+
+    /// A SIGUSR1 e-stop taken by the loop (flag cleared) but not yet
+    /// acknowledged while housekeeping checks the line: still pending, so
+    /// the file an earlier e-stop left stays.
+    #[test]
+    fn sigusr1_between_take_and_ack_keeps_the_latch_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let (mut task, file, mut keeper) = rig(dir.path());
+        let line = task.estop_line();
+        line.post();
+        file.ensure("api").unwrap();
+        loop_takes(&mut task);
+        keeper.sync(|| Some(true));
+        let mut taken = None;
+        keeper.sync(|| {
+            // Drains a clear's record; SIGUSR1 taken meanwhile, not acknowledged.
+            line.signal_flag().store(true, Ordering::Release);
+            taken = task.take_estop(2_000_000);
+            Some(false)
+        });
+        let present = file.present();
+        task.ack_estop(taken);
+        assert!(taken.is_some());
+        assert!(
+            present,
+            "latch file removed under a just-taken SIGUSR1 e-stop"
+        );
     }
 
     /// Also-check (c) of issue 21: housekeeping failed to spawn after the

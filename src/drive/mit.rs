@@ -1136,6 +1136,7 @@ impl DriveBackend for MitDrive {
             velocity,
             force,
             stamp_ns: self.last_reply_ns.unwrap_or(0),
+            stale: self.silent,
             state,
         }
     }

@@ -297,6 +297,10 @@ pub struct DriveFeedback {
     pub force: Option<f64>,
     /// Receive time [ns] of the newest feedback frame; 0 if none yet.
     pub stamp_ns: u64,
+    /// The backend's own feedback timeout ran out as of its last poll (no
+    /// answer from the drive, or one input of it missing): a `clear` is
+    /// refused while it holds, whichever timeout is shorter.
+    pub stale: bool,
     /// State.
     pub state: DriveState,
 }

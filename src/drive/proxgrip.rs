@@ -257,6 +257,8 @@ impl DriveBackend for ProxgripDrive {
             velocity,
             force: None,
             stamp_ns,
+            // No timeout of its own: the core's feedback age is the check.
+            stale: false,
             state: self.state(),
         }
     }

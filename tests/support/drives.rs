@@ -76,3 +76,27 @@ max_temperature_c = 80
 pub fn mit_cfg() -> Config {
     Config::from_toml_str(MIT, "mit test config").expect("valid")
 }
+
+/// A daemon and simulated gripper stepped until the core is ready and both
+/// drives report `Enabled`; panics after `max` steps. Returns the pair and
+/// the steps it took.
+pub fn until_enabled(cfg: &Config, max: u64) -> (proxgrip::sim::inloop::InLoop, u64) {
+    use proxgrip::drive::DriveState;
+    let mut l = proxgrip::sim::inloop::InLoop::new(cfg);
+    for n in 1..=max {
+        l.step();
+        let enabled = l
+            .core
+            .snapshot()
+            .drives
+            .iter()
+            .all(|d| d.state == Some(DriveState::Enabled));
+        if l.core.ready() && enabled {
+            return (l, n);
+        }
+    }
+    panic!(
+        "drives never enabled within {max} steps: {:?}",
+        l.core.snapshot().drives
+    );
+}

@@ -246,6 +246,8 @@ pub struct Cia402Drive {
     /// Receive time of TPDO1 and TPDO2 (each maps other objects): the
     /// feedback is as old as the older of the mapped ones.
     tpdo_ns: [Option<u64>; 2],
+    /// A mapped TPDO older than `feedback_timeout_ms` as of the last poll.
+    stale: bool,
     operational_since: u64,
     fault: Option<DriveFault>,
     stuck: bool,
@@ -291,6 +293,7 @@ impl Cia402Drive {
             velocity: 0,
             torque_pm: None,
             tpdo_ns: [None; 2],
+            stale: false,
             operational_since: 0,
             fault: None,
             stuck: false,
@@ -354,6 +357,7 @@ impl Cia402Drive {
         self.hb.reset(0);
         self.statusword = None;
         self.tpdo_ns = [None; 2];
+        self.stale = false;
         self.torque_pm = None;
         self.stuck = false;
         self.armed = false;
@@ -577,7 +581,8 @@ impl DriveBackend for Cia402Drive {
         // position) behind a fresh-looking stamp. The code names the COB-ID.
         let fb_timeout = u64::from(self.cfg.feedback_timeout_ms) * 1_000_000;
         let (oldest, k) = self.oldest_tpdo();
-        if now_ns.saturating_sub(oldest.unwrap_or(self.operational_since)) > fb_timeout {
+        self.stale = now_ns.saturating_sub(oldest.unwrap_or(self.operational_since)) > fb_timeout;
+        if self.stale {
             self.latch(DriveFault {
                 cause: FaultCause::FeedbackTimeout,
                 code: u32::from([0x180u16, 0x280][k] + u16::from(self.node)),
@@ -759,6 +764,7 @@ impl DriveBackend for Cia402Drive {
                 .filter(|_| rated > 0.0)
                 .map(|pm| self.trans.torque_to_force(permille_to_torque(pm, rated))),
             stamp_ns: self.oldest_tpdo().0.unwrap_or(0),
+            stale: self.stale,
             state,
         }
     }
