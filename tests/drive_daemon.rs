@@ -198,13 +198,7 @@ fn estop_quick_stops_the_drives_and_clear_resumes() {
     }
     assert_eq!(l.gripper.applied(), [0.0, 0.0]);
     l.command(Command::ClearFault).unwrap();
-    let n = l.run_until(300, |l, _| {
-        l.core
-            .snapshot()
-            .drives
-            .iter()
-            .all(|d| d.state == Some(DriveState::Enabled))
-    });
+    let n = l.run_until(300, |l, _| drives_cfg::all_enabled(l));
     assert!(n < 300);
     assert_eq!(l.core.state(), DaemonState::Idle);
 }
@@ -590,13 +584,7 @@ fn sto_low_mid_hold_latches_drive_fault_and_only_clear_re_enables() {
     }
     assert_eq!(l.core.state(), DaemonState::Fault);
     l.command(Command::ClearFault).unwrap();
-    let n = l.run_until(300, |l, _| {
-        l.core
-            .snapshot()
-            .drives
-            .iter()
-            .all(|d| d.state == Some(DriveState::Enabled))
-    });
+    let n = l.run_until(300, |l, _| drives_cfg::all_enabled(l));
     assert!(n < 300, "{:?}", l.core.snapshot().drives);
     assert_eq!(l.core.state(), DaemonState::Idle);
     assert!(l.core.fault().is_none());
@@ -884,13 +872,7 @@ fn a_clear_is_refused_while_an_actuator_stays_silent() {
     l.gripper.mit_mut().unwrap().actuators[0].faults.no_reply = false;
     l.run_until(5, |_, _| false);
     l.command(Command::ClearFault).unwrap();
-    let n = l.run_until(300, |l, _| {
-        l.core
-            .snapshot()
-            .drives
-            .iter()
-            .all(|d| d.state == Some(DriveState::Enabled))
-    });
+    let n = l.run_until(300, |l, _| drives_cfg::all_enabled(l));
     assert!(n < 300, "{:?}", l.core.snapshot().drives);
     // Silent again right after a clear: not Ready, and the timeout again.
     l.gripper.mit_mut().unwrap().actuators[0].faults.no_reply = true;

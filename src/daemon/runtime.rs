@@ -1932,6 +1932,9 @@ mod tests {
         drain(&mut cmds);
         std::thread::sleep(Duration::from_millis(50));
         assert_eq!(drain(&mut cmds), 0, "the loop still runs");
+        // The core was not ready yet (nothing answers on the ring), so every
+        // command was zero; what this shows is that the safe-stop periods
+        // went out and then nothing: the loop ended.
         let last = &cmds[cmds.len().saturating_sub(2 * SAFE_STOP_TICKS as usize)..];
         assert_eq!(last.len(), 2 * SAFE_STOP_TICKS as usize, "{cmds:?}");
         assert!(last.iter().all(MotorCommand::is_disabled_zero), "{last:?}");

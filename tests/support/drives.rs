@@ -81,17 +81,10 @@ pub fn mit_cfg() -> Config {
 /// drives report `Enabled`; panics after `max` steps. Returns the pair and
 /// the steps it took.
 pub fn until_enabled(cfg: &Config, max: u64) -> (proxgrip::sim::inloop::InLoop, u64) {
-    use proxgrip::drive::DriveState;
     let mut l = proxgrip::sim::inloop::InLoop::new(cfg);
     for n in 1..=max {
         l.step();
-        let enabled = l
-            .core
-            .snapshot()
-            .drives
-            .iter()
-            .all(|d| d.state == Some(DriveState::Enabled));
-        if l.core.ready() && enabled {
+        if l.core.ready() && all_enabled(&l) {
             return (l, n);
         }
     }
@@ -99,4 +92,13 @@ pub fn until_enabled(cfg: &Config, max: u64) -> (proxgrip::sim::inloop::InLoop, 
         "drives never enabled within {max} steps: {:?}",
         l.core.snapshot().drives
     );
+}
+
+/// Both drives report `Enabled`.
+pub fn all_enabled(l: &proxgrip::sim::inloop::InLoop) -> bool {
+    l.core
+        .snapshot()
+        .drives
+        .iter()
+        .all(|d| d.state == Some(proxgrip::drive::DriveState::Enabled))
 }
