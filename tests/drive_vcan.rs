@@ -415,11 +415,14 @@ fn hil_cia402_heartbeat_loss_faults_clear_reconfigures() {
 }
 
 /// Issue 21, item 1 on vcan0: a drive that stops TPDO1 (statusword,
-/// position) while TPDO2 keeps coming, dropped as the grasp is released.
-/// Before, the frozen position turned the hold law into a 0.54 m/s command
-/// and the finger left its travel with no fault; now `feedback_timeout` of
-/// that drive, naming the TPDO's COB-ID, within the detection bound, zero
-/// torque, the finger inside its travel; `clear` once the TPDO is back.
+/// position) while TPDO2 keeps coming, dropped while holding (the cycle
+/// counted thousands of missed inputs without acting): `feedback_timeout`
+/// of that drive, naming the TPDO's COB-ID, within the detection bound,
+/// zero torque, the finger inside its travel; `clear` once the TPDO is
+/// back. (Dropped on release, the frozen x turns the hold law into a fast
+/// opening: with the guest's 300 ms timeouts the finger leaves its travel
+/// before any timeout can fire, so that case runs in virtual time with the
+/// production timeouts: `tests/drive_daemon.rs`.)
 #[test]
 #[ignore = "needs vcan0 (kernel CAN): tests/hil/run, see the module docs"]
 fn hil_cia402_one_tpdo_lost_is_a_feedback_timeout() {
@@ -431,9 +434,6 @@ fn hil_cia402_one_tpdo_lost_is_a_feedback_timeout() {
     let mut api = CtlCli::new(&cfg.api.socket);
     wait_ready(&env, &api, 0, Duration::from_secs(10), "start-up");
     cia_grasp(&env, &bus, &mut api, &mut sim, &d, "grasp");
-    // Released first: the injection takes a control-socket round trip, and
-    // the fault may come before a release sent after it.
-    api.command(Cmd::Release).expect("release");
     let t = sim.inject(
         &SimFaults {
             drive_tpdo1_silent: [true, false],
