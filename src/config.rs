@@ -1548,7 +1548,11 @@ fn locate(text: &str, key: &str) -> Option<(usize, usize)> {
 /// The largest K_i a grasp can start with (eq. 12 at `safety.f_d_max` and
 /// `safety.min_object_width`, never below `k_i_floor`) [N/m].
 fn k_i_max(c: &Config) -> f64 {
-    (2.0 * c.safety.f_d_max / c.safety.min_object_width).max(c.control.deformation.k_i_floor)
+    crate::control::mvdc::k_i_start(
+        c.safety.f_d_max,
+        c.safety.min_object_width,
+        c.control.deformation.k_i_floor,
+    )
 }
 
 #[cfg(test)]

@@ -494,6 +494,14 @@ impl Running {
     }
 }
 
+/// The K_i a grasp with desired force `f_d` starts at on an object of
+/// width `width`: K_i,init = 2·F_d/W (eq. 12), at least `k_i_floor`. K_i
+/// only falls from there, so it is also the most the grasp reaches (the
+/// stability checks bound it with this).
+pub fn k_i_start(f_d: f64, width: f64, k_i_floor: f64) -> f64 {
+    (2.0 * f_d / width).max(k_i_floor)
+}
+
 impl Mvdc {
     /// A stopped controller.
     pub fn new(p: Params) -> Self {
@@ -537,6 +545,7 @@ impl Mvdc {
             return Err(StartError::BadWidth { width });
         }
         let k_i_init = 2.0 * gains.f_d / width; // eq. 12
+        let k_i_start = k_i_start(gains.f_d, width, self.p.k_i_floor);
         let x_d = 0.5 * (s.x[0] + s.x[1]); // eq. 3
         let mut plaus = SampleGate::new();
         plaus.reset(s);
@@ -555,11 +564,11 @@ impl Mvdc {
                 },
             ],
             k: VState {
-                pos: k_i_init.max(self.p.k_i_floor),
+                pos: k_i_start,
                 vel: 0.0,
             },
             k_i_init,
-            k_i_ceiling: k_i_init.max(self.p.k_i_floor),
+            k_i_ceiling: k_i_start,
             width,
             last_t: s.t,
             last_t_xi: s.t_xi,

@@ -30,6 +30,7 @@ use super::fault::{E2eWindow, Fault, FaultCode, FaultSet};
 use crate::can::codec::{DaemonState, DaemonStatus, GraspPhase, SensorSample};
 use crate::can::{BusState, Codec, DecodeError, DecodeStats, E2eMonitor, Frame, Message};
 use crate::config::{Config, SafeState, SafetyConfig, StartPolicy};
+use crate::control::mvdc::k_i_start;
 use crate::control::stability::{self, Instability};
 use crate::control::{
     GraspGains, Internals, Mvdc, Params, Phase, Sample, StartError, StuckMonitor,
@@ -942,7 +943,7 @@ impl Core {
                 // The load check covers f_d_max; this guards a Core built from
                 // an unchecked Config. D_pd is in no eigenvalue: not checked.
                 let p = self.ctrl.params();
-                let k_i = (2.0 * v / self.safety.min_object_width).max(p.k_i_floor);
+                let k_i = k_i_start(v, self.safety.min_object_width, p.k_i_floor);
                 stability::impedance(p.m, p.zeta, k_i, p.period).map_err(|detail| {
                     CommandError::Unstable {
                         name: "f_d",

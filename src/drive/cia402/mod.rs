@@ -723,6 +723,7 @@ impl DriveBackend for Cia402Drive {
     }
 
     fn feedback(&self) -> DriveFeedback {
+        let (oldest, _) = self.oldest_tpdo();
         let state = match (&self.phase, self.fault) {
             (_, Some(f)) => DriveState::Fault(f),
             (Phase::Failed { .. }, None) => {
@@ -740,9 +741,7 @@ impl DriveBackend for Cia402Drive {
                 match self.statusword.map(PowerState::from_statusword) {
                     None => DriveState::NotReady(NotReady::NoResponse),
                     // Until every mapped TPDO arrived the feedback is incomplete.
-                    Some(_) if self.oldest_tpdo().0.is_none() => {
-                        DriveState::NotReady(NotReady::NoResponse)
-                    }
+                    Some(_) if oldest.is_none() => DriveState::NotReady(NotReady::NoResponse),
                     Some(PowerState::OperationEnabled) => DriveState::Enabled,
                     Some(PowerState::QuickStopActive) => DriveState::QuickStopActive,
                     Some(_) if self.stuck => DriveState::NotReady(NotReady::PowerStage),
@@ -763,7 +762,7 @@ impl DriveBackend for Cia402Drive {
                 .torque_pm
                 .filter(|_| rated > 0.0)
                 .map(|pm| self.trans.torque_to_force(permille_to_torque(pm, rated))),
-            stamp_ns: self.oldest_tpdo().0.unwrap_or(0),
+            stamp_ns: oldest.unwrap_or(0),
             stale: self.stale,
             state,
         }
