@@ -370,6 +370,17 @@ mod tests {
         Frame::new_standard(0x100, &[b]).unwrap()
     }
 
+    /// Delays every frame to endpoint `b` by `ns`.
+    fn delay_b(bus: &MemBus, ns: u64) {
+        bus.set_faults(
+            "b",
+            FaultConfig {
+                delay_ns: ns,
+                ..Default::default()
+            },
+        );
+    }
+
     fn drain(ep: &mut MemEndpoint) -> Vec<(u64, u8)> {
         std::iter::from_fn(|| ep.try_recv().unwrap())
             .map(|f| (f.timestamp_ns(), f.data8()[0]))
@@ -392,13 +403,7 @@ mod tests {
     fn delay_holds_frames_until_due() {
         let bus = MemBus::new();
         let (mut a, mut b) = (bus.endpoint("a"), bus.endpoint("b"));
-        bus.set_faults(
-            "b",
-            FaultConfig {
-                delay_ns: 300,
-                ..Default::default()
-            },
-        );
+        delay_b(&bus, 300);
         a.try_send(&frame(1)).unwrap();
         bus.advance(100);
         a.try_send(&frame(2)).unwrap();
@@ -497,13 +502,7 @@ mod tests {
     fn a_wait_moves_virtual_time_to_the_next_delivery_or_the_deadline() {
         let bus = MemBus::new();
         let (mut a, mut b) = (bus.endpoint("a"), bus.endpoint("b"));
-        bus.set_faults(
-            "b",
-            FaultConfig {
-                delay_ns: 300,
-                ..Default::default()
-            },
-        );
+        delay_b(&bus, 300);
         bus.set_now(1_000);
         a.try_send(&frame(1)).unwrap();
         assert_eq!(

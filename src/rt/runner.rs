@@ -315,13 +315,7 @@ where
             skipped: 0,
         };
         let (control, from_ns) = tick(info);
-        let finish_ns = now_ns();
-        stats.latency.record(0);
-        stats
-            .compute
-            .record(finish_ns.saturating_sub(from_ns.clamp(wake_ns, finish_ns)));
-        stats.ticks += 1;
-        heartbeat.store(stats.ticks, Ordering::Release);
+        account(&mut stats, &info, from_ns, heartbeat);
         if stats.ticks % publish_every == 0 {
             cell.publish(&stats);
         }
@@ -331,6 +325,20 @@ where
     };
     cell.publish(&stats);
     result.map(|()| stats)
+}
+
+/// Records one tick (wake-up latency, compute time from when its inputs were
+/// in — the wake for a plain tick) and beats the heartbeat; returns the
+/// finish time.
+fn account(stats: &mut LoopStats, info: &TickInfo, from_ns: u64, heartbeat: &AtomicU64) -> u64 {
+    let finish_ns = now_ns();
+    stats.latency.record(info.latency_ns());
+    stats
+        .compute
+        .record(finish_ns.saturating_sub(from_ns.clamp(info.wake_ns, finish_ns)));
+    stats.ticks += 1;
+    heartbeat.store(stats.ticks, Ordering::Release);
+    finish_ns
 }
 
 /// The loop body, on the RT thread after setup.
@@ -363,14 +371,7 @@ where
             skipped,
         };
         let (control, from_ns) = tick(info);
-        let finish_ns = now_ns();
-        stats.latency.record(info.latency_ns());
-        // Compute from when the inputs were in (the wake for a plain tick).
-        stats
-            .compute
-            .record(finish_ns.saturating_sub(from_ns.clamp(wake_ns, finish_ns)));
-        stats.ticks += 1;
-        heartbeat.store(stats.ticks, Ordering::Release);
+        let finish_ns = account(&mut stats, &info, from_ns, heartbeat);
         skipped = deadline.advance(finish_ns);
         if skipped > 0 {
             stats.overruns += 1;

@@ -100,13 +100,20 @@ pub struct McapRecorder {
 
 /// Segment file name `STEM-NNNNNN.EXT` of `path`.
 pub fn segment_path(path: &Path, index: u64) -> PathBuf {
+    let (stem, ext) = stem_ext(path);
+    path.with_file_name(format!("{stem}-{index:06}.{ext}"))
+}
+
+/// The stem and extension segment names are built from (defaults
+/// `telemetry`, `mcap`).
+fn stem_ext(path: &Path) -> (std::borrow::Cow<'_, str>, std::borrow::Cow<'_, str>) {
     let stem = path
         .file_stem()
         .map_or("telemetry".into(), |s| s.to_string_lossy());
     let ext = path
         .extension()
         .map_or("mcap".into(), |s| s.to_string_lossy());
-    path.with_file_name(format!("{stem}-{index:06}.{ext}"))
+    (stem, ext)
 }
 
 /// Existing segments of `path`: `(index, file, size)`, oldest first.
@@ -115,12 +122,7 @@ pub fn segments(path: &Path) -> Vec<(u64, PathBuf, u64)> {
         Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
         _ => PathBuf::from("."),
     };
-    let stem = path
-        .file_stem()
-        .map_or("telemetry".into(), |s| s.to_string_lossy());
-    let ext = path
-        .extension()
-        .map_or("mcap".into(), |s| s.to_string_lossy());
+    let (stem, ext) = stem_ext(path);
     let (pre, post) = (format!("{stem}-"), format!(".{ext}"));
     let mut out: Vec<_> = std::fs::read_dir(&dir)
         .into_iter()
