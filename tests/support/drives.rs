@@ -1,7 +1,6 @@
 //! The paper's setup with the finger drives on CiA 402 (SYNC-driven) or MIT
 //! actuators (free-running): the configurations the drive tests share
-//! (`#[path]`-included).
-#![allow(dead_code)]
+//! (`support::drives`).
 
 use proxgrip::config::Config;
 

@@ -1,6 +1,6 @@
 //! Hostile clients of the control API: slow senders, half-open connections,
 //! request flooders and squatters on the e-stop socket, each reconnecting
-//! as soon as the daemon drops it. For tests (`tests/api.rs`) and for an
+//! as soon as the daemon drops it. For tests (`tests/api/`) and for an
 //! end-to-end e-stop latency benchmark; include it with
 //! `#[path = "support/hostile.rs"] mod hostile;` from `tests/`, or
 //! `#[path = "../tests/support/hostile.rs"] mod hostile;` from `benches/`.

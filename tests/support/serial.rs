@@ -1,8 +1,8 @@
-//! One test at a time within a test binary, for tests that must not run in
+//! One test at a time within a suite (one test binary), for tests that must not run in
 //! parallel: several real-time `proxgripd --sim` (two SCHED_FIFO loops each)
 //! starve each other on 2 cores, and tracing's process-wide callsite and
 //! max-level caches lose a capture subscriber's events to parallel tests.
-//! Include with `#[path = "support/serial.rs"] mod serial;`.
+//! `support::serial::serial()`.
 
 /// Held for the whole test.
 pub fn serial() -> std::sync::MutexGuard<'static, ()> {

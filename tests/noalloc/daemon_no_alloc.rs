@@ -12,12 +12,9 @@ use proxgrip::config::Config;
 use proxgrip::daemon::runtime::test_task;
 use proxgrip::daemon::Command;
 use proxgrip::drive::FaultCause;
-use proxgrip::rt::alloc_count::{self, AllocStats, CountingAllocator};
+use proxgrip::rt::alloc_count::{self, AllocStats};
 use proxgrip::sim::node::SimGripper;
 use std::hint::black_box;
-
-#[global_allocator]
-static ALLOC: CountingAllocator = CountingAllocator;
 
 #[test]
 fn grasp_ticks_allocate_nothing() {
@@ -224,8 +221,7 @@ fn sync_mode_real_wait_allocates_nothing() {
     assert_eq!(counted.allocs, 0);
 }
 
-#[path = "support/drives.rs"]
-mod drives_cfg;
+use crate::support::drives as drives_cfg;
 
 /// With CiA 402 drive backends (`[drive] protocol = "cia402"`, SYNC mode):
 /// counted from the first tick, so the bring-up (NMT, every SDO step of the

@@ -6,6 +6,7 @@
 //! documented reactions (not ready, e-stop, drive fault with its code,
 //! clear, lost feedback).
 
+use crate::support::rig::{Rig, GRASP};
 use proxgrip::can::codec::DaemonState;
 use proxgrip::config::Config;
 use proxgrip::daemon::{Command, CommandError, FaultCode, Record};
@@ -15,21 +16,13 @@ use proxgrip::sim::cia402::INJECTED_FAULT_CODE;
 use proxgrip::sim::inloop::InLoop;
 use proxgrip::sim::node::SimFaults;
 
-#[path = "support/drives.rs"]
-mod drives_cfg;
+use crate::support::drives as drives_cfg;
 use drives_cfg::cia_cfg;
-
-fn grasp() -> Command {
-    Command::Grasp {
-        f_d: None,
-        d_pd: None,
-    }
-}
 
 /// Steps until the core is ready and both drives are enabled (holding).
 fn ready(cfg: &Config) -> (InLoop, u64) {
     let (mut l, n) = drives_cfg::until_enabled(cfg, 2000);
-    l.run_until(20, |_, _| false);
+    l.run(20);
     (l, n)
 }
 
@@ -38,11 +31,11 @@ fn grasp_outcome(cfg: &Config, secs: f64) -> (f64, f64, InLoop) {
         ready(cfg)
     } else {
         let mut l = InLoop::new(cfg);
-        assert!(l.run_until(100, |l, _| l.core.ready()) < 100);
-        l.run_until(20, |_, _| false);
+        assert!(l.until(100, |l, _| l.core.ready()).is_some());
+        l.run(20);
         (l, 0)
     };
-    l.command(grasp()).unwrap();
+    l.command(GRASP).unwrap();
     let mut last = Record::default();
     for _ in 0..(secs * 1000.0) as u64 {
         last = l.step();
@@ -143,7 +136,7 @@ fn sto_low_is_not_ready_not_a_fault_and_enables_once_released() {
         drive_no_enable: [true, false],
         ..SimFaults::default()
     });
-    l.run_until(1500, |_, _| false);
+    l.run(1500);
     let s = l.core.snapshot();
     assert_eq!(s.state, DaemonState::Idle, "{:?}", s.fault);
     assert!(s.fault.is_none());
@@ -161,30 +154,30 @@ fn sto_low_is_not_ready_not_a_fault_and_enables_once_released() {
         .contains("drive not ready: power stage"));
     assert_eq!(v["drives"][1]["state"], "enabled");
     assert_eq!(
-        l.command(grasp()),
+        l.command(GRASP),
         Err(CommandError::DriveNotReady {
             finger: 0,
             reason: NotReady::PowerStage.text()
         })
     );
     l.gripper.set_faults(SimFaults::default());
-    let n = l.run_until(500, |l, _| {
+    let n = l.until(500, |l, _| {
         l.core.snapshot().drives[0].state == Some(DriveState::Enabled)
     });
-    assert!(n < 500, "enabled after STO release");
-    l.command(grasp()).unwrap();
+    assert!(n.is_some(), "enabled after STO release");
+    l.command(GRASP).unwrap();
 }
 
 #[test]
 fn estop_quick_stops_the_drives_and_clear_resumes() {
     let cfg = cia_cfg();
     let (mut l, _) = ready(&cfg);
-    l.command(grasp()).unwrap();
-    l.run_until(300, |_, _| false);
+    l.command(GRASP).unwrap();
+    l.run(300);
     l.command(Command::EStop).unwrap();
     let r = l.step();
     assert_eq!(r.u, [0.0, 0.0], "no force requested after the e-stop");
-    l.run_until(5, |_, _| false);
+    l.run(5);
     for d in &l.gripper.cia402().unwrap().drives {
         assert!(
             matches!(
@@ -198,8 +191,8 @@ fn estop_quick_stops_the_drives_and_clear_resumes() {
     }
     assert_eq!(l.gripper.applied(), [0.0, 0.0]);
     l.command(Command::ClearFault).unwrap();
-    let n = l.run_until(300, |l, _| drives_cfg::all_enabled(l));
-    assert!(n < 300);
+    let n = l.until(300, |l, _| drives_cfg::all_enabled(l));
+    assert!(n.is_some());
     assert_eq!(l.core.state(), DaemonState::Idle);
 }
 
@@ -211,12 +204,12 @@ fn a_drive_fault_latches_drive_fault_with_its_code_and_clear_resets_it() {
         drive_fault: [false, true],
         ..SimFaults::default()
     });
-    let n = l.run_until(50, |l, _| l.core.state() == DaemonState::Fault);
-    assert!(n < 50);
+    let n = l.until(50, |l, _| l.core.state() == DaemonState::Fault);
+    assert!(n.is_some());
     assert_eq!(l.core.fault().unwrap().code, FaultCode::DriveFault);
     assert_eq!(l.core.fault().unwrap().finger, Some(1));
     // The EMCY carries the code; 0x603F confirms it.
-    l.run_until(10, |_, _| false);
+    l.run(10);
     let v = l.core.snapshot().drives[1];
     let f = v.latched.expect("details kept");
     assert_eq!(f.code, u32::from(INJECTED_FAULT_CODE), "{f:?}");
@@ -231,16 +224,16 @@ fn a_drive_fault_latches_drive_fault_with_its_code_and_clear_resets_it() {
     // Cause still there: the clear is accepted, the reset fails, the fault
     // latches again after the grace.
     l.command(Command::ClearFault).unwrap();
-    let n = l.run_until(400, |l, _| l.core.state() == DaemonState::Fault);
-    assert!(n < 400, "re-latched while the drive stays faulted");
+    let n = l.until(400, |l, _| l.core.state() == DaemonState::Fault);
+    assert!(n.is_some(), "re-latched while the drive stays faulted");
     // Cause gone: the clear resets the drive.
     l.gripper.set_faults(SimFaults::default());
     l.step();
     l.command(Command::ClearFault).unwrap();
-    let n = l.run_until(300, |l, _| {
+    let n = l.until(300, |l, _| {
         l.core.snapshot().drives[1].state == Some(DriveState::Enabled)
     });
-    assert!(n < 300, "{:?}", l.core.snapshot().drives[1]);
+    assert!(n.is_some(), "{:?}", l.core.snapshot().drives[1]);
     assert_eq!(l.core.state(), DaemonState::Idle);
     assert!(l.core.fault().is_none());
 }
@@ -253,12 +246,12 @@ fn lost_drive_feedback_faults_and_zero_torque_is_commanded() {
         feedback_silent: [true, false],
         ..SimFaults::default()
     });
-    let n = l.run_until(60, |l, _| l.core.state() == DaemonState::Fault);
-    assert!(n < 60);
+    let n = l.until(60, |l, _| l.core.state() == DaemonState::Fault);
+    assert!(n.is_some());
     assert_eq!(l.core.fault().unwrap().code, FaultCode::FeedbackTimeout);
     assert_eq!(l.core.fault().unwrap().finger, Some(0));
     // The daemon commands zero torque: the drive disables.
-    l.run_until(5, |_, _| false);
+    l.run(5);
     assert_eq!(l.gripper.applied(), [0.0, 0.0]);
 }
 
@@ -266,8 +259,8 @@ fn lost_drive_feedback_faults_and_zero_torque_is_commanded() {
 fn when_the_daemon_falls_silent_mid_grasp_the_drive_zeroes_its_torque_itself() {
     let cfg = cia_cfg();
     let (mut l, _) = ready(&cfg);
-    l.command(grasp()).unwrap();
-    l.run_until(3000, |_, _| false);
+    l.command(GRASP).unwrap();
+    l.run(3000);
     assert!(
         l.gripper.applied().iter().all(|f| f.abs() > 0.5),
         "{:?}",
@@ -296,7 +289,7 @@ fn a_failed_start_up_is_reported_retried_and_never_stops_the_daemon() {
     l.gripper.cia402_mut().unwrap().drives[0]
         .pitfalls
         .sdo_silent = true;
-    l.run_until(300, |_, _| false);
+    l.run(300);
     let s = l.core.snapshot();
     assert!(!s.ready && s.fault.is_none(), "{s:?}");
     assert_eq!(s.state, DaemonState::Idle);
@@ -309,15 +302,15 @@ fn a_failed_start_up_is_reported_retried_and_never_stops_the_daemon() {
             e,
             DriveEvent::Cia402(proxgrip::drive::cia402::Cia402Event::StartupFailed(_))
         )));
-    assert_eq!(l.command(grasp()), Err(CommandError::NotReady));
+    assert_eq!(l.command(GRASP), Err(CommandError::NotReady));
     // The SDO server answers again: the retry (retry_ms = 1000) brings it up.
     l.gripper.cia402_mut().unwrap().drives[0]
         .pitfalls
         .sdo_silent = false;
-    let n = l.run_until(2000, |l, _| {
+    let n = l.until(2000, |l, _| {
         l.core.ready() && l.core.snapshot().drives[0].state == Some(DriveState::Enabled)
     });
-    assert!(n < 2000, "{:?}", l.core.snapshot().drives[0]);
+    assert!(n.is_some(), "{:?}", l.core.snapshot().drives[0]);
     assert!(l.core.fault().is_none());
 }
 
@@ -326,8 +319,8 @@ fn malformed_frames_on_the_drives_ids_are_counted_and_change_nothing() {
     use proxgrip::can::{CanTransport, Frame};
     let cfg = cia_cfg();
     let (mut l, _) = ready(&cfg);
-    l.command(grasp()).unwrap();
-    l.run_until(4000, |_, _| false);
+    l.command(GRASP).unwrap();
+    l.run(4000);
     assert_eq!(l.core.state(), DaemonState::Holding);
     let before = l.core.counters().drive_bad_frames;
     let mut rogue = l.bus.endpoint("rogue");
@@ -378,7 +371,7 @@ fn mit_grasp_ends_within_5_percent_of_the_proxgrip_protocol() {
     let prox = Config::default();
     let (k_p, f_p, _) = grasp_outcome(&prox, 10.0);
     let mut l = InLoop::new(&mit);
-    let n = l.run_until(500, |l, _| {
+    let n = l.until(500, |l, _| {
         l.core.ready()
             && l.core
                 .snapshot()
@@ -386,9 +379,9 @@ fn mit_grasp_ends_within_5_percent_of_the_proxgrip_protocol() {
                 .iter()
                 .all(|d| d.state == Some(DriveState::Enabled))
     });
-    assert!(n < 500, "{:?}", l.core.snapshot().drives);
-    l.run_until(20, |_, _| false);
-    l.command(grasp()).unwrap();
+    assert!(n.is_some(), "{:?}", l.core.snapshot().drives);
+    l.run(20);
+    l.command(GRASP).unwrap();
     let mut last = Record::default();
     for _ in 0..10_000 {
         last = l.step();
@@ -404,7 +397,7 @@ fn mit_grasp_ends_within_5_percent_of_the_proxgrip_protocol() {
     );
     // E-stop: exit motor mode, zero torque.
     l.command(Command::EStop).unwrap();
-    l.run_until(5, |_, _| false);
+    l.run(5);
     for a in &l.gripper.mit().unwrap().actuators {
         assert!(!a.motor_mode());
     }
@@ -415,9 +408,9 @@ fn mit_grasp_ends_within_5_percent_of_the_proxgrip_protocol() {
 fn an_orderly_stop_takes_the_mit_actuators_out_of_motor_mode() {
     let cfg = drives_cfg::mit_cfg();
     let mut l = InLoop::new(&cfg);
-    l.run_until(100, |_, _| false);
-    l.command(grasp()).unwrap();
-    l.run_until(500, |_, _| false);
+    l.run(100);
+    l.command(GRASP).unwrap();
+    l.run(500);
     assert!(l
         .gripper
         .mit()
@@ -443,7 +436,7 @@ fn an_orderly_stop_takes_the_mit_actuators_out_of_motor_mode() {
 fn a_mit_error_byte_latches_drive_fault_with_the_byte_and_clear_recovers() {
     let cfg = drives_cfg::mit_cfg();
     let mut l = InLoop::new(&cfg);
-    let n = l.run_until(500, |l, _| {
+    let n = l.until(500, |l, _| {
         l.core.ready()
             && l.core
                 .snapshot()
@@ -451,16 +444,16 @@ fn a_mit_error_byte_latches_drive_fault_with_the_byte_and_clear_recovers() {
                 .iter()
                 .all(|d| d.state == Some(DriveState::Enabled))
     });
-    assert!(n < 500);
+    assert!(n.is_some());
     l.gripper.mit_mut().unwrap().actuators[1].faults.error_byte = 3;
-    let n = l.run_until(20, |l, _| l.core.state() == DaemonState::Fault);
-    assert!(n < 20);
+    let n = l.until(20, |l, _| l.core.state() == DaemonState::Fault);
+    assert!(n.is_some());
     let f = l.core.fault().unwrap();
     assert_eq!((f.code, f.finger), (FaultCode::DriveFault, Some(1)));
     l.step();
     let d = l.core.snapshot().drives[1].latched.expect("kept");
     assert_eq!((d.cause, d.code), (FaultCause::ErrorByte, 3));
-    l.run_until(5, |_, _| false);
+    l.run(5);
     assert!(
         !l.gripper.mit().unwrap().actuators[1].motor_mode(),
         "exit on a fault"
@@ -468,10 +461,10 @@ fn a_mit_error_byte_latches_drive_fault_with_the_byte_and_clear_recovers() {
     assert_eq!(l.gripper.applied(), [0.0, 0.0]);
     l.gripper.mit_mut().unwrap().actuators[1].faults.error_byte = 0;
     l.command(Command::ClearFault).unwrap();
-    let n = l.run_until(300, |l, _| {
+    let n = l.until(300, |l, _| {
         l.core.snapshot().drives[1].state == Some(DriveState::Enabled)
     });
-    assert!(n < 300, "{:?}", l.core.snapshot().drives[1]);
+    assert!(n.is_some(), "{:?}", l.core.snapshot().drives[1]);
     assert!(l.core.fault().is_none());
 }
 
@@ -481,24 +474,24 @@ fn a_lost_drive_heartbeat_is_a_drive_fault_and_clear_configures_it_again() {
     let (mut l, _) = ready(&cfg);
     l.gripper.cia402_mut().unwrap().heartbeat_silent = [true, false];
     // heartbeat_timeout_ms = 35.
-    let n = l.run_until(100, |l, _| l.core.state() == DaemonState::Fault);
-    assert!((30..100).contains(&n), "after {n} ms");
+    let n = l.until(100, |l, _| l.core.state() == DaemonState::Fault);
+    assert!(matches!(n, Some(30..100)), "after {n:?} ms");
     let f = l.core.fault().unwrap();
     assert_eq!((f.code, f.finger), (FaultCode::DriveFault, Some(0)));
     assert_eq!(
         l.core.snapshot().drives[0].latched.map(|f| f.cause),
         Some(FaultCause::HeartbeatLost)
     );
-    l.run_until(5, |_, _| false);
+    l.run(5);
     assert_eq!(l.gripper.applied(), [0.0, 0.0]);
     // Back on the bus: the clear runs the whole start-up again.
     l.gripper.cia402_mut().unwrap().heartbeat_silent = [false, false];
     let syncs = l.gripper.cia402().unwrap().drives[0].syncs;
     l.command(Command::ClearFault).unwrap();
-    let n = l.run_until(500, |l, _| {
+    let n = l.until(500, |l, _| {
         l.core.snapshot().drives[0].state == Some(DriveState::Enabled)
     });
-    assert!(n < 500, "{:?}", l.core.snapshot().drives[0]);
+    assert!(n.is_some(), "{:?}", l.core.snapshot().drives[0]);
     assert!(l.gripper.cia402().unwrap().drives[0].syncs > syncs);
     assert!(l.core.fault().is_none(), "{:?}", l.core.fault());
     assert!(events(&mut l).iter().any(|(j, e)| *j == 0
@@ -512,7 +505,7 @@ fn a_lost_drive_heartbeat_is_a_drive_fault_and_clear_configures_it_again() {
 fn a_silent_mit_actuator_is_a_feedback_timeout_and_is_told_to_exit() {
     let cfg = drives_cfg::mit_cfg();
     let mut l = InLoop::new(&cfg);
-    let n = l.run_until(500, |l, _| {
+    let n = l.until(500, |l, _| {
         l.core.ready()
             && l.core
                 .snapshot()
@@ -520,17 +513,17 @@ fn a_silent_mit_actuator_is_a_feedback_timeout_and_is_told_to_exit() {
                 .iter()
                 .all(|d| d.state == Some(DriveState::Enabled))
     });
-    assert!(n < 500);
-    l.command(grasp()).unwrap();
-    l.run_until(200, |_, _| false);
+    assert!(n.is_some());
+    l.command(GRASP).unwrap();
+    l.run(200);
     l.gripper.mit_mut().unwrap().actuators[0].faults.no_reply = true;
     // The core's can.feedback_timeout_ms (5 ms here) is shorter than the
     // backend's drive.mit.feedback_timeout_ms (20 ms): the first one trips.
-    let n = l.run_until(60, |l, _| l.core.state() == DaemonState::Fault);
-    assert!((4..=7).contains(&n), "after {n} ms");
+    let n = l.until(60, |l, _| l.core.state() == DaemonState::Fault);
+    assert!(matches!(n, Some(4..=7)), "after {n:?} ms");
     let f = l.core.fault().unwrap();
     assert_eq!((f.code, f.finger), (FaultCode::FeedbackTimeout, Some(0)));
-    l.run_until(5, |_, _| false);
+    l.run(5);
     let m = l.gripper.mit().unwrap();
     assert!(
         m.actuators.iter().all(|a| !a.motor_mode()),
@@ -546,15 +539,19 @@ fn a_silent_mit_actuator_is_a_feedback_timeout_and_is_told_to_exit() {
 fn sto_low_mid_hold_latches_drive_fault_and_only_clear_re_enables() {
     let cfg = cia_cfg();
     let (mut l, _) = ready(&cfg);
-    l.command(grasp()).unwrap();
-    l.run_until(4000, |_, _| false);
+    l.command(GRASP).unwrap();
+    l.run(4000);
     assert_eq!(l.core.state(), DaemonState::Holding, "{:?}", l.core.fault());
     l.gripper.set_faults(SimFaults {
         drive_no_enable: [true, false],
         ..SimFaults::default()
     });
-    let n = l.run_until(300, |l, _| l.core.state() == DaemonState::Fault);
-    assert!(n < 300, "never latched: {:?}", l.core.snapshot().drives[0]);
+    let n = l.until(300, |l, _| l.core.state() == DaemonState::Fault);
+    assert!(
+        n.is_some(),
+        "never latched: {:?}",
+        l.core.snapshot().drives[0]
+    );
     let f = l.core.fault().unwrap();
     assert_eq!((f.code, f.finger), (FaultCode::DriveFault, Some(0)));
     let latched = l.core.snapshot().drives[0].latched.expect("cause kept");
@@ -564,7 +561,7 @@ fn sto_low_mid_hold_latches_drive_fault_and_only_clear_re_enables() {
         "{latched:?}"
     );
     assert_ne!(latched.code, 0, "the statusword is kept as the code");
-    l.run_until(300, |_, _| false);
+    l.run(300);
     let rec = l.step();
     assert_eq!(rec.u, [0.0, 0.0]);
     assert_eq!(
@@ -584,8 +581,8 @@ fn sto_low_mid_hold_latches_drive_fault_and_only_clear_re_enables() {
     }
     assert_eq!(l.core.state(), DaemonState::Fault);
     l.command(Command::ClearFault).unwrap();
-    let n = l.run_until(300, |l, _| drives_cfg::all_enabled(l));
-    assert!(n < 300, "{:?}", l.core.snapshot().drives);
+    let n = l.until(300, |l, _| drives_cfg::all_enabled(l));
+    assert!(n.is_some(), "{:?}", l.core.snapshot().drives);
     assert_eq!(l.core.state(), DaemonState::Idle);
     assert!(l.core.fault().is_none());
 }
@@ -597,9 +594,9 @@ fn sto_low_mid_hold_latches_drive_fault_and_only_clear_re_enables() {
 fn a_restart_with_a_latched_estop_takes_mit_actuators_out_of_motor_mode() {
     let cfg = drives_cfg::mit_cfg();
     let mut l = InLoop::new(&cfg);
-    l.run_until(100, |_, _| false);
-    l.command(grasp()).unwrap();
-    l.run_until(500, |_, _| false);
+    l.run(100);
+    l.command(GRASP).unwrap();
+    l.run(500);
     let in_mode = |l: &InLoop| {
         l.gripper
             .mit()
@@ -613,7 +610,7 @@ fn a_restart_with_a_latched_estop_takes_mit_actuators_out_of_motor_mode() {
     // A new daemon: the e-stop restored from its state file.
     l.core = proxgrip::daemon::Core::new(&cfg);
     l.core.restore_estop(l.now_ns());
-    l.run_until(10, |_, _| false);
+    l.run(10);
     assert_eq!(in_mode(&l), [false, false], "exit motor mode was sent");
     assert_eq!(l.gripper.applied(), [0.0, 0.0]);
     assert_eq!(l.core.state(), DaemonState::Fault);
@@ -629,12 +626,12 @@ fn with_retry_ms_0_clear_retries_a_failed_start_up() {
     l.gripper.cia402_mut().unwrap().drives[0]
         .pitfalls
         .sdo_silent = true;
-    l.run_until(300, |_, _| false);
+    l.run(300);
     l.gripper.cia402_mut().unwrap().drives[0]
         .pitfalls
         .sdo_silent = false;
     // No retry by time.
-    l.run_until(2000, |_, _| false);
+    l.run(2000);
     let s = l.core.snapshot();
     assert!(s.fault.is_none() && !s.ready, "{s:?}");
     assert!(
@@ -644,10 +641,10 @@ fn with_retry_ms_0_clear_retries_a_failed_start_up() {
     );
     // The operator's clear retries it.
     l.command(Command::ClearFault).unwrap();
-    let n = l.run_until(2000, |l, _| {
+    let n = l.until(2000, |l, _| {
         l.core.ready() && l.core.snapshot().drives[0].state == Some(DriveState::Enabled)
     });
-    assert!(n < 2000, "{:?}", l.core.snapshot().drives[0]);
+    assert!(n.is_some(), "{:?}", l.core.snapshot().drives[0]);
     assert!(l.core.fault().is_none());
     // With nothing failed and nothing latched, clear is refused as before.
     assert!(matches!(
@@ -691,8 +688,8 @@ fn mirrored_fingers_with_per_finger_transmissions_grasp_with_the_same_shaft_torq
                 "finger {j}: {theta} rad at the open position"
             );
         }
-        l.command(grasp()).unwrap();
-        l.run_until(4000, |_, _| false);
+        l.command(GRASP).unwrap();
+        l.run(4000);
         assert_eq!(l.core.state(), DaemonState::Holding, "{:?}", l.core.fault());
         let s = shaft(&l);
         assert!(
@@ -724,14 +721,14 @@ fn an_overheating_mit_actuator_latches_drive_fault_with_its_temperature() {
         drive_temperature_c: [0, max],
         ..SimFaults::default()
     });
-    l.run_until(50, |_, _| false);
+    l.run(50);
     assert!(l.core.fault().is_none(), "{:?}", l.core.fault());
     l.gripper.set_faults(SimFaults {
         drive_temperature_c: [0, hot],
         ..SimFaults::default()
     });
-    let n = l.run_until(20, |l, _| l.core.state() == DaemonState::Fault);
-    assert!(n < 20);
+    let n = l.until(20, |l, _| l.core.state() == DaemonState::Fault);
+    assert!(n.is_some());
     let f = l.core.fault().unwrap();
     assert_eq!((f.code, f.finger), (FaultCode::DriveFault, Some(1)));
     l.step();
@@ -740,17 +737,17 @@ fn an_overheating_mit_actuator_latches_drive_fault_with_its_temperature() {
         (d.cause, d.code),
         (FaultCause::OverTemperature, u32::from(hot))
     );
-    l.run_until(5, |_, _| false);
+    l.run(5);
     for a in &l.gripper.mit().unwrap().actuators {
         assert!(!a.motor_mode(), "exit motor mode on a fault");
     }
     assert_eq!(l.gripper.applied(), [0.0, 0.0]);
     l.gripper.set_faults(SimFaults::default());
     l.command(Command::ClearFault).unwrap();
-    let n = l.run_until(300, |l, _| {
+    let n = l.until(300, |l, _| {
         l.core.snapshot().drives[1].state == Some(DriveState::Enabled)
     });
-    assert!(n < 300, "{:?}", l.core.snapshot().drives[1]);
+    assert!(n.is_some(), "{:?}", l.core.snapshot().drives[1]);
     assert!(l.core.fault().is_none());
 }
 
@@ -799,8 +796,8 @@ fn a_drive_that_stops_one_tpdo_is_a_feedback_timeout_within_the_timeout() {
     for tpdo1 in [true, false] {
         for phase in ["releasing", "holding"] {
             let (mut l, _) = ready(&cfg);
-            l.command(grasp()).unwrap();
-            l.run_until(1500, |_, _| false);
+            l.command(GRASP).unwrap();
+            l.run(1500);
             if phase == "releasing" {
                 l.command(Command::Stop).unwrap();
                 l.command(Command::Release).unwrap();
@@ -821,7 +818,7 @@ fn a_drive_that_stops_one_tpdo_is_a_feedback_timeout_within_the_timeout() {
             );
             assert!(outside <= 0.0, "{what}: finger {outside} m off its travel");
             // The backend's own timeout may be the longer one.
-            l.run_until(timeout_ms, |_, _| false);
+            l.run(timeout_ms);
             // The backend names the TPDO that stopped by its COB-ID.
             let cob = if tpdo1 { 0x185 } else { 0x285 };
             assert_eq!(
@@ -850,19 +847,19 @@ fn mit_ready(cfg: &Config) -> InLoop {
 fn a_clear_is_refused_while_an_actuator_stays_silent() {
     let cfg = drives_cfg::mit_cfg();
     let mut l = mit_ready(&cfg);
-    l.command(grasp()).unwrap();
-    l.run_until(200, |_, _| false);
+    l.command(GRASP).unwrap();
+    l.run(200);
     l.gripper.mit_mut().unwrap().actuators[0].faults.no_reply = true;
-    let n = l.run_until(60, |l, _| l.core.state() == DaemonState::Fault);
-    assert!(n < 60);
+    let n = l.until(60, |l, _| l.core.state() == DaemonState::Fault);
+    assert!(n.is_some());
     for attempt in 0..3 {
-        l.run_until(150, |_, _| false);
+        l.run(150);
         assert_eq!(
             l.command(Command::ClearFault),
             Err(CommandError::FaultPersists(FaultCode::FeedbackTimeout)),
             "clear #{attempt}"
         );
-        l.run_until(500, |l, _| {
+        l.until(500, |l, _| {
             assert_eq!(l.core.state(), DaemonState::Fault);
             assert_ne!(l.core.snapshot().drives[0].state, Some(DriveState::Ready));
             false
@@ -870,14 +867,14 @@ fn a_clear_is_refused_while_an_actuator_stays_silent() {
     }
     // Back: the clear goes through and both actuators enable again.
     l.gripper.mit_mut().unwrap().actuators[0].faults.no_reply = false;
-    l.run_until(5, |_, _| false);
+    l.run(5);
     l.command(Command::ClearFault).unwrap();
-    let n = l.run_until(300, |l, _| drives_cfg::all_enabled(l));
-    assert!(n < 300, "{:?}", l.core.snapshot().drives);
+    let n = l.until(300, |l, _| drives_cfg::all_enabled(l));
+    assert!(n.is_some(), "{:?}", l.core.snapshot().drives);
     // Silent again right after a clear: not Ready, and the timeout again.
     l.gripper.mit_mut().unwrap().actuators[0].faults.no_reply = true;
-    let n = l.run_until(60, |l, _| l.core.state() == DaemonState::Fault);
-    assert!(n < 60, "after {n} ms");
+    let n = l.until(60, |l, _| l.core.state() == DaemonState::Fault);
+    assert!(n.is_some(), "after {n:?} ms");
     assert_eq!(l.core.fault().unwrap().code, FaultCode::FeedbackTimeout);
 }
 
@@ -891,13 +888,13 @@ fn a_refused_clear_changes_nothing_cia402() {
     let (mut l, _) = ready(&cfg);
     let mut mon = l.bus.endpoint("monitor");
     l.gripper.cia402_mut().unwrap().heartbeat_silent = [true, false];
-    l.run_until(100, |l, _| l.core.state() == DaemonState::Fault);
+    l.until(100, |l, _| l.core.state() == DaemonState::Fault);
     let mut f = l.gripper.faults();
     f.sensor_silent = [false, true];
     l.gripper.set_faults(f);
-    l.run_until(20, |_, _| false);
+    l.run(20);
     l.gripper.cia402_mut().unwrap().heartbeat_silent = [false, false];
-    l.run_until(20, |_, _| false);
+    l.run(20);
     while let Ok(Some(_)) = embedded_can_recv(&mut mon) {}
     let causes = l.core.causes();
     assert!(causes.contains(FaultCode::DriveFault) && causes.contains(FaultCode::SensorTimeout));
@@ -910,7 +907,7 @@ fn a_refused_clear_changes_nothing_cia402() {
         "drive_fault dropped out: {:?}",
         l.core.causes()
     );
-    l.run_until(50, |_, _| false);
+    l.run(50);
     let mut sent = Vec::new();
     while let Ok(Some(fr)) = embedded_can_recv(&mut mon) {
         sent.push(fr.raw_id());
@@ -932,18 +929,18 @@ fn a_refused_clear_changes_nothing_mit() {
     let cfg = drives_cfg::mit_cfg();
     let mut l = mit_ready(&cfg);
     l.gripper.mit_mut().unwrap().actuators[1].faults.error_byte = 3;
-    l.run_until(20, |l, _| l.core.state() == DaemonState::Fault);
+    l.until(20, |l, _| l.core.state() == DaemonState::Fault);
     let mut f = l.gripper.faults();
     f.sensor_silent = [true, false];
     l.gripper.set_faults(f);
-    l.run_until(20, |_, _| false);
+    l.run(20);
     l.gripper.mit_mut().unwrap().actuators[1].faults.error_byte = 0;
-    l.run_until(5, |_, _| false);
+    l.run(5);
     assert_eq!(
         l.command(Command::ClearFault),
         Err(CommandError::FaultPersists(FaultCode::SensorTimeout))
     );
-    l.run_until(50, |_, _| false);
+    l.run(50);
     assert!(
         matches!(
             l.core.snapshot().drives[1].state,
@@ -1025,8 +1022,8 @@ fn a_clear_is_refused_while_silent_also_when_the_backend_timeout_is_shorter() {
         } else {
             ready(&cfg).0
         };
-        l.command(grasp()).unwrap();
-        l.run_until(1500, |_, _| false);
+        l.command(GRASP).unwrap();
+        l.run(1500);
         if what == "mit" {
             l.gripper.mit_mut().unwrap().actuators[0].faults.no_reply = true;
         } else {
@@ -1034,8 +1031,11 @@ fn a_clear_is_refused_while_silent_also_when_the_backend_timeout_is_shorter() {
             f.drive_tpdo1_silent = [true, false];
             l.gripper.set_faults(f);
         }
-        let n = l.run_until(50, |l, _| l.core.state() == DaemonState::Fault);
-        assert!(n < 10, "{what}: the backend's 3 ms timeout: after {n} ms");
+        let n = l.until(50, |l, _| l.core.state() == DaemonState::Fault);
+        assert!(
+            matches!(n, Some(0..10)),
+            "{what}: the backend's 3 ms timeout: after {n:?} ms"
+        );
         l.step();
         assert_eq!(
             l.command(Command::ClearFault),

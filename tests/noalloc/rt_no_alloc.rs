@@ -1,16 +1,13 @@
 //! Steady-state ticks of the RT machinery allocate nothing.
 //!
-//! Installs [`CountingAllocator`] as the global allocator of this test binary.
+//! Under the suite's [`CountingAllocator`](proxgrip::rt::alloc_count::CountingAllocator).
 //! Counting is per thread, so parallel tests do not disturb each other.
 
-use proxgrip::rt::alloc_count::{self, CountingAllocator};
+use proxgrip::rt::alloc_count;
 use proxgrip::rt::{self, Deadline, Histogram, LoopControl, LoopStats, RtConfig, StatsCell};
 use std::hint::black_box;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
-
-#[global_allocator]
-static ALLOC: CountingAllocator = CountingAllocator;
 
 #[test]
 fn counter_really_counts() {

@@ -302,9 +302,7 @@ const NOT_NUMERIC: &[&str] = &[
     "socket",
 ];
 
-#[path = "support/serial.rs"]
-mod serial;
-use serial::serial;
+use crate::support::serial::serial;
 
 #[test]
 fn every_numeric_flag_takes_a_negative_value() {

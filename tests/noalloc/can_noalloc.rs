@@ -3,11 +3,7 @@
 
 use proxgrip::can::codec::{DriveStatus, MotorFeedback};
 use proxgrip::can::{Codec, DecodeStats, E2eMonitor, Finger, Message};
-use proxgrip::rt::alloc_count::{self, CountingAllocator};
-
-// Per-thread counting: the test harness's own threads cannot disturb it.
-#[global_allocator]
-static GLOBAL: CountingAllocator = CountingAllocator;
+use proxgrip::rt::alloc_count;
 
 #[test]
 fn encode_decode_do_not_allocate() {

@@ -184,9 +184,7 @@ fn err_of(r: &Reply) -> (ErrorKind, &str) {
     (e.kind, &e.message)
 }
 
-#[path = "support/serial.rs"]
-mod serial;
-use serial::serial;
+use crate::support::serial::serial;
 
 #[test]
 fn ping_echoes_id() {
@@ -671,8 +669,7 @@ fn ctl_talks_to_the_daemon() {
 
 // ---- hardened socket (issue 9) ----
 
-#[path = "support/hostile.rs"]
-mod hostile;
+use crate::support::hostile;
 
 /// Records every call; `estop()` is the path the API must use for e-stops.
 struct Recorder {

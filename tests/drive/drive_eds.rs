@@ -18,7 +18,7 @@ fn shipped_eds_is_the_generated_one() {
     let shipped = std::fs::read_to_string(PATH).expect("read EDS");
     assert!(
         shipped == text,
-        "docs/canopen/proxgrip-sim-402.eds differs from sim::eds(); regenerate with PROXGRIP_WRITE_EDS=1 cargo test --test drive_eds"
+        "docs/canopen/proxgrip-sim-402.eds differs from sim::eds(); regenerate with PROXGRIP_WRITE_EDS=1 cargo test --test drive drive_eds"
     );
 }
 

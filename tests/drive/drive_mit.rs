@@ -531,9 +531,9 @@ fn the_travel_range_must_fit_p_max_through_the_transmission() {
 // in-memory bus, in virtual time.
 // ---------------------------------------------------------------------------
 
-#[path = "support/drives.rs"]
-mod drives_cfg;
+use crate::support::drives as drives_cfg;
 
+use crate::support::rig::Rig as _;
 use proxgrip::config::Config;
 use proxgrip::daemon::Command;
 use proxgrip::sim::inloop::InLoop;
@@ -580,7 +580,7 @@ struct Outcome {
 
 fn grasp_outcome(cfg: &Config) -> Outcome {
     let mut l = InLoop::new(cfg);
-    let n = l.run_until(500, |l, _| {
+    let n = l.until(500, |l, _| {
         l.core.ready()
             && l.core
                 .snapshot()
@@ -588,8 +588,8 @@ fn grasp_outcome(cfg: &Config) -> Outcome {
                 .iter()
                 .all(|d| d.state == Some(DriveState::Enabled))
     });
-    assert!(n < 500, "{:?}", l.core.snapshot().drives);
-    l.run_until(20, |_, _| false);
+    assert!(n.is_some(), "{:?}", l.core.snapshot().drives);
+    l.run(20);
     l.command(Command::Grasp {
         f_d: None,
         d_pd: None,
@@ -630,7 +630,7 @@ fn pct(a: f64, b: f64) -> f64 {
 /// on-drive impedance with 0, 2, 5 and 10 ms added each way on the
 /// actuators' CAN link. Asserts the 2 % bound on final K_i, held force,
 /// peak force and sinkage at 0 ms and at 2 ms.
-/// `cargo test --test drive_mit impedance_on_drive -- --nocapture`
+/// `cargo test --test drive drive_mit::impedance_on_drive -- --nocapture`
 #[test]
 fn impedance_on_drive_grasp_equals_torque_mode_within_2_percent() {
     let mut rows = Vec::new();

@@ -2,6 +2,7 @@
 //! in virtual time: the grasp outcome, the state machine and every safety
 //! reaction (fault code, counter, safe state within one tick, latching).
 
+use crate::support::rig::{ready, Rig, GRASP};
 use proxgrip::can::codec::DaemonState;
 use proxgrip::can::{ErrorFrame, FaultConfig};
 use proxgrip::config::{Config, SafeState};
@@ -10,25 +11,10 @@ use proxgrip::sim::inloop::{InLoop, DAEMON_NODE};
 use proxgrip::sim::node::SimFaults;
 use proxgrip::sim::run_grasp;
 
-fn ready(cfg: &Config) -> InLoop {
-    let mut l = InLoop::new(cfg);
-    let n = l.run_until(100, |l, _| l.core.ready());
-    assert!(n < 100, "daemon never became ready");
-    l.run_until(20, |_, _| false);
-    l
-}
-
-fn grasp() -> Command {
-    Command::Grasp {
-        f_d: None,
-        d_pd: None,
-    }
-}
-
 /// Runs a grasp for `secs` and returns (K_i, true force, true sinkage).
 fn grasp_outcome(cfg: &Config, secs: f64) -> (f64, f64, f64, InLoop) {
     let mut l = ready(cfg);
-    l.command(grasp()).unwrap();
+    l.command(GRASP).unwrap();
     let mut last = Record::default();
     for _ in 0..(secs * 1000.0) as u64 {
         last = l.step();
@@ -76,17 +62,17 @@ fn release_opens_then_idles_and_grasps_again() {
     let (_, _, _, mut l) = grasp_outcome(&Config::default(), 4.0);
     l.command(Command::Release).unwrap();
     assert_eq!(l.core.state(), DaemonState::Releasing);
-    let n = l.run_until(5000, |l, _| l.core.state() == DaemonState::Idle);
-    assert!(n < 5000, "never reopened");
+    let n = l.until(5000, |l, _| l.core.state() == DaemonState::Idle);
+    assert!(n.is_some(), "never reopened");
     assert!((l.gripper.plant().state().x[0] - 0.11).abs() < 0.001);
-    l.command(grasp()).unwrap();
+    l.command(GRASP).unwrap();
     assert_eq!(l.core.state(), DaemonState::Approaching);
 }
 
 #[test]
 fn commands_are_validated() {
     let mut l = InLoop::new(&Config::default());
-    assert_eq!(l.command(grasp()), Err(CommandError::NotReady));
+    assert_eq!(l.command(GRASP), Err(CommandError::NotReady));
     let mut l = ready(&Config::default());
     for (f_d, d_pd) in [
         (Some(-1.0), None),
@@ -102,9 +88,9 @@ fn commands_are_validated() {
         l.command(Command::ClearFault),
         Err(CommandError::WrongState { .. })
     ));
-    l.command(grasp()).unwrap();
+    l.command(GRASP).unwrap();
     assert!(matches!(
-        l.command(grasp()),
+        l.command(GRASP),
         Err(CommandError::WrongState { .. })
     ));
     assert_eq!(l.core.counters().commands_rejected, 6);
@@ -153,8 +139,8 @@ fn live_d_pd_change_takes_effect_in_running_grasp() {
     let mut cfg = Config::default();
     cfg.control.deformation.d_pd = 0.0;
     let mut l = ready(&cfg);
-    l.command(grasp()).unwrap();
-    l.run_until(1300, |_, _| false);
+    l.command(GRASP).unwrap();
+    l.run(1300);
     l.command(Command::SetGains {
         f_d: None,
         d_pd: Some(900.0),
@@ -171,14 +157,12 @@ fn live_d_pd_change_takes_effect_in_running_grasp() {
 /// that detected it already commanded the safe state.
 fn expect_fault(l: &mut InLoop, code: FaultCode, within_ticks: u64) -> Record {
     let mut rec = Record::default();
-    let n = l.run_until(within_ticks, |l, r| {
+    l.until(within_ticks, |l, r| {
         rec = *r;
         l.core.fault().is_some()
-    });
-    let f = l
-        .core
-        .fault()
-        .unwrap_or_else(|| panic!("no fault within {n} ticks, expected {code:?}"));
+    })
+    .unwrap_or_else(|| panic!("no fault within {within_ticks} ticks, expected {code:?}"));
+    let f = l.core.fault().expect("latched");
     assert_eq!(f.code, code);
     assert_eq!(l.core.state(), DaemonState::Fault);
     assert_eq!(rec.fault, code.code());
@@ -188,18 +172,18 @@ fn expect_fault(l: &mut InLoop, code: FaultCode, within_ticks: u64) -> Record {
 }
 
 fn assert_latched_then_cleared(l: &mut InLoop) {
-    l.run_until(50, |_, _| false);
+    l.run(50);
     assert_eq!(l.core.state(), DaemonState::Fault, "fault latches");
     l.command(Command::ClearFault).unwrap();
     assert_eq!(l.core.state(), DaemonState::Idle);
-    l.run_until(50, |_, _| false);
+    l.run(50);
     assert!(l.core.fault().is_none());
     // Open, then grasp again from the open position.
     l.command(Command::Release).unwrap();
-    let n = l.run_until(5000, |l, _| l.core.state() == DaemonState::Idle);
-    assert!(n < 5000, "never reopened after clear");
-    l.command(grasp()).unwrap();
-    l.run_until(500, |_, _| false);
+    let n = l.until(5000, |l, _| l.core.state() == DaemonState::Idle);
+    assert!(n.is_some(), "never reopened after clear");
+    l.command(GRASP).unwrap();
+    l.run(500);
     assert!(l.core.fault().is_none());
 }
 
@@ -243,7 +227,7 @@ fn bus_off_faults_then_recovers_when_bus_returns() {
         Err(CommandError::FaultPersists(FaultCode::BusOff))
     ));
     l.bus.inject_error(DAEMON_NODE, ErrorFrame::restarted());
-    l.run_until(20, |_, _| false);
+    l.run(20);
     assert_latched_then_cleared(&mut l);
 }
 
@@ -258,7 +242,7 @@ fn corrupted_frames_above_threshold_fault() {
     expect_fault(&mut l, FaultCode::E2eErrors, 3);
     assert!(l.core.counters().decode.checksum >= 5);
     l.gripper.set_faults(SimFaults::default());
-    l.run_until(200, |_, _| false);
+    l.run(200);
     assert_latched_then_cleared(&mut l);
 }
 
@@ -272,8 +256,8 @@ fn occasional_bad_frames_below_threshold_are_counted_not_fatal() {
             ..FaultConfig::default()
         },
     );
-    l.command(grasp()).unwrap();
-    l.run_until(3000, |_, _| false);
+    l.command(GRASP).unwrap();
+    l.run(3000);
     assert!(l.core.fault().is_none(), "{:?}", l.core.fault());
     assert!(l.core.counters().bad_frames > 0);
 }
@@ -309,7 +293,7 @@ fn travel_limit_stops_the_grasp() {
     let mut cfg = Config::default();
     cfg.gripper.travel_min[0] = 0.07; // finger 1 may not reach the object surface (0.06)
     let mut l = ready(&cfg);
-    l.command(grasp()).unwrap();
+    l.command(GRASP).unwrap();
     expect_fault(&mut l, FaultCode::TravelLimit, 3000);
     assert_eq!(l.core.fault().unwrap().finger, Some(0));
 }
@@ -320,9 +304,9 @@ fn force_commands_are_clamped_to_the_limit() {
     cfg.control.force_limit = 1.0;
     cfg.safety.hold_force_limit = 1.0;
     let mut l = ready(&cfg);
-    l.command(grasp()).unwrap();
+    l.command(GRASP).unwrap();
     let mut max_u = 0.0f64;
-    l.run_until(3000, |_, r| {
+    l.until(3000, |_, r| {
         max_u = max_u.max(r.u[0].abs()).max(r.u[1].abs());
         false
     });
@@ -355,7 +339,7 @@ fn hold_open_safe_state_opens_the_fingers() {
         ..SimFaults::default()
     });
     expect_fault(&mut l, FaultCode::SensorTimeout, 7);
-    l.run_until(3000, |_, _| false);
+    l.run(3000);
     let x = l.gripper.plant().state().x;
     assert!(
         (x[0] - 0.11).abs() < 0.002 && (x[1] + 0.11).abs() < 0.002,
@@ -382,10 +366,10 @@ fn drive_watchdog_zeroes_torque_when_daemon_stops_sending() {
 fn drive_watchdog_trip_fault_clears_after_the_daemon_returns() {
     let (_, _, _, mut l) = grasp_outcome(&Config::default(), 2.0);
     l.bus.silence(DAEMON_NODE, true);
-    l.run_until(30, |_, _| false); // drives trip (20 ms), daemon sees it
+    l.run(30); // drives trip (20 ms), daemon sees it
     l.bus.silence(DAEMON_NODE, false);
-    let n = l.run_until(100, |l, _| l.core.fault().is_some());
-    assert!(n < 100);
+    let n = l.until(100, |l, _| l.core.fault().is_some());
+    assert!(n.is_some());
     assert_eq!(l.core.fault().unwrap().code, FaultCode::DriveFault);
     // The clear restarts the re-enable grace; the Enable 0 → 1 edge resets the drives.
     assert_latched_then_cleared(&mut l);
@@ -397,7 +381,7 @@ fn restarted_daemon_holds_the_fingers_where_they_are() {
     let (_, _, _, mut l) = grasp_outcome(&Config::default(), 4.0);
     let x_before = l.gripper.plant().state().x;
     l.core = proxgrip::daemon::Core::new(&Config::default()); // a restart mid-grasp
-    l.run_until(500, |_, _| false);
+    l.run(500);
     assert!(l.core.ready() && l.core.fault().is_none());
     let x = l.gripper.plant().state().x;
     for j in 0..2 {
@@ -407,7 +391,7 @@ fn restarted_daemon_holds_the_fingers_where_they_are() {
         );
     }
     l.command(Command::Release).unwrap();
-    l.run_until(5000, |l, _| l.core.state() == DaemonState::Idle);
+    l.until(5000, |l, _| l.core.state() == DaemonState::Idle);
     assert!((l.gripper.plant().state().x[0] - 0.11).abs() < 0.001);
 }
 
@@ -438,7 +422,7 @@ fn fault_while_holding_releases_the_object_and_clears() {
         ..SimFaults::default()
     });
     expect_fault(&mut l, FaultCode::SensorTimeout, 7);
-    l.run_until(2000, |_, _| false);
+    l.run(2000);
     let st = l.gripper.plant().state();
     assert!(st.v.iter().all(|v| v.abs() < 1e-3), "{st:?}");
     assert!(l.gripper.plant().sinkage() < 1e-6, "object released");
@@ -458,7 +442,7 @@ fn clear_is_refused_while_any_cause_persists_even_after_an_estop() {
     ));
     assert_eq!(l.core.state(), DaemonState::Fault);
     l.bus.inject_error(DAEMON_NODE, ErrorFrame::restarted());
-    l.run_until(5, |_, _| false);
+    l.run(5);
     l.command(Command::ClearFault).unwrap();
 }
 
@@ -470,7 +454,7 @@ fn e2e_fault_cannot_be_cleared_while_corruption_continues() {
         ..SimFaults::default()
     });
     expect_fault(&mut l, FaultCode::E2eErrors, 3);
-    l.run_until(300, |_, _| false);
+    l.run(300);
     assert!(matches!(
         l.command(Command::ClearFault),
         Err(CommandError::FaultPersists(FaultCode::E2eErrors))
@@ -483,10 +467,10 @@ fn hold_open_safe_state_does_not_rearm_a_tripped_drive_before_clear() {
     cfg.safety.safe_state = SafeState::HoldOpen;
     let (_, _, _, mut l) = grasp_outcome(&cfg, 2.0);
     l.bus.silence(DAEMON_NODE, true);
-    l.run_until(30, |_, _| false);
+    l.run(30);
     l.bus.silence(DAEMON_NODE, false);
     expect_fault(&mut l, FaultCode::DriveFault, 100);
-    l.run_until(200, |_, _| false);
+    l.run(200);
     assert!(
         l.gripper.tripped(0) && l.gripper.tripped(1),
         "re-armed while faulted"
@@ -500,14 +484,14 @@ fn a_grasp_without_contact_in_time_is_given_up_and_opens() {
     let mut cfg = Config::default();
     cfg.safety.approach_timeout_ms = 500.0; // the paper's approach takes 1.4 s
     let mut l = ready(&cfg);
-    l.command(grasp()).unwrap();
-    let n = l.run_until(700, |l, _| l.core.state() != DaemonState::Approaching);
-    assert!((500..=502).contains(&n), "gave up after {n} ticks");
+    l.command(GRASP).unwrap();
+    let n = l.until(700, |l, _| l.core.state() != DaemonState::Approaching);
+    assert!(matches!(n, Some(500..=502)), "gave up after {n:?} ticks");
     assert_eq!(l.core.state(), DaemonState::Releasing);
     assert_eq!(l.core.counters().approach_timeouts, 1);
     assert!(l.core.fault().is_none());
-    let n = l.run_until(5000, |l, _| l.core.state() == DaemonState::Idle);
-    assert!(n < 5000);
+    let n = l.until(5000, |l, _| l.core.state() == DaemonState::Idle);
+    assert!(n.is_some());
     assert!((l.gripper.plant().state().x[0] - 0.11).abs() < 0.001);
 }
 
@@ -553,7 +537,7 @@ fn estop_wins_over_a_latched_fault_with_hold_open() {
     });
     expect_fault(&mut l, FaultCode::SensorTimeout, 7);
     mon.commands();
-    l.run_until(5, |_, _| false);
+    l.run(5);
     assert!(
         mon.commands()
             .iter()
@@ -575,7 +559,7 @@ fn estop_wins_over_a_latched_fault_with_hold_open() {
     assert_eq!(causes, [FaultCode::SensorTimeout, FaultCode::EStop]);
     // The first fault and its time stay in the report.
     assert_eq!(l.core.fault().unwrap().code, FaultCode::SensorTimeout);
-    l.run_until(20, |_, _| false);
+    l.run(20);
     assert!(mon.commands().iter().all(|(_, c)| c.is_disabled_zero()));
 
     // Clear while the sensor is still silent: refused, the e-stop stays, zero torque on.
@@ -584,11 +568,11 @@ fn estop_wins_over_a_latched_fault_with_hold_open() {
         Err(CommandError::FaultPersists(FaultCode::SensorTimeout))
     );
     assert!(l.core.causes().contains(FaultCode::EStop));
-    l.run_until(10, |_, _| false);
+    l.run(10);
     assert!(mon.commands().iter().all(|(_, c)| c.is_disabled_zero()));
     // Cause gone: the clear ends both.
     l.gripper.set_faults(SimFaults::default());
-    l.run_until(5, |_, _| false);
+    l.run(5);
     l.command(Command::ClearFault).unwrap();
     assert!(l.core.causes().is_empty() && l.core.fault().is_none());
     assert_eq!(l.core.state(), DaemonState::Idle);
@@ -602,7 +586,7 @@ fn every_cause_is_kept_and_clear_drops_only_those_gone() {
         drive_fault: [true, false],
         ..SimFaults::default()
     });
-    l.run_until(10, |_, _| false);
+    l.run(10);
     let c = l.core.causes();
     assert!(c.contains(FaultCode::SensorTimeout) && c.contains(FaultCode::DriveFault));
     // The drive recovers, the sensor does not: clear refused, drive_fault leaves the set.
@@ -610,7 +594,7 @@ fn every_cause_is_kept_and_clear_drops_only_those_gone() {
         sensor_silent: [false, true],
         ..SimFaults::default()
     });
-    l.run_until(3, |_, _| false);
+    l.run(3);
     assert_eq!(
         l.command(Command::ClearFault),
         Err(CommandError::FaultPersists(FaultCode::SensorTimeout))
@@ -628,18 +612,18 @@ fn restart_after_estop_starts_latched_at_zero_torque() {
     // What the runtime does when it finds the persisted latch at start.
     l.core = proxgrip::daemon::Core::new(&cfg);
     l.core.restore_estop(l.now_ns());
-    l.run_until(200, |_, _| false);
+    l.run(200);
     assert!(l.core.ready());
     assert_eq!(l.core.state(), DaemonState::Fault);
     assert!(l.core.causes().contains(FaultCode::EStop));
     let cmds = mon.commands();
     assert!(!cmds.is_empty() && cmds.iter().all(|(_, c)| c.is_disabled_zero()));
     assert!(matches!(
-        l.command(grasp()),
+        l.command(GRASP),
         Err(CommandError::WrongState { .. })
     ));
     l.command(Command::ClearFault).unwrap();
-    l.run_until(5, |_, _| false);
+    l.run(5);
     assert!(mon.commands().iter().any(|(_, c)| c.enable));
 }
 
@@ -650,13 +634,13 @@ fn start_policy_disabled_keeps_zero_torque_until_a_command() {
     cfg.safety.start_policy = StartPolicy::Disabled;
     let mut l = InLoop::new(&cfg);
     let mut mon = Monitor::new(&l, &cfg);
-    l.run_until(300, |_, _| false);
+    l.run(300);
     assert!(l.core.ready(), "not ready");
     assert_eq!(l.core.fault(), None);
     let cmds = mon.commands();
     assert!(cmds.len() > 100 && cmds.iter().all(|(_, c)| c.is_disabled_zero()));
     l.command(Command::Stop).unwrap(); // "hold where you are"
-    l.run_until(5, |_, _| false);
+    l.run(5);
     let cmds = mon.commands();
     assert!(cmds.iter().all(|(_, c)| c.enable), "{cmds:?}");
 
@@ -665,7 +649,7 @@ fn start_policy_disabled_keeps_zero_torque_until_a_command() {
     assert_eq!(cfg.safety.start_policy, StartPolicy::Hold);
     let mut l = InLoop::new(&cfg);
     let mut mon = Monitor::new(&l, &cfg);
-    l.run_until(300, |_, _| false);
+    l.run(300);
     let cmds = mon.commands();
     assert!(cmds.iter().rev().take(10).all(|(_, c)| c.enable));
 }
@@ -679,14 +663,14 @@ fn drive_that_never_reports_enabled_is_a_drive_fault() {
         ..SimFaults::default()
     });
     // safety.drive_enable_timeout_ms = 100: detected after 100 ms, not before.
-    let n = l.run_until(200, |l, _| l.core.fault().is_some());
-    assert!((100..=105).contains(&n), "after {n} ticks");
+    let n = l.until(200, |l, _| l.core.fault().is_some());
+    assert!(matches!(n, Some(100..=105)), "after {n:?} ticks");
     let f = l.core.fault().unwrap();
     assert_eq!((f.code, f.finger), (FaultCode::DriveFault, Some(1)));
     l.gripper.set_faults(SimFaults::default());
-    l.run_until(5, |_, _| false);
+    l.run(5);
     l.command(Command::ClearFault).unwrap();
-    l.run_until(200, |_, _| false);
+    l.run(200);
     assert!(
         l.core.fault().is_none(),
         "a drive that enables again clears"
@@ -699,12 +683,12 @@ fn a_tiny_measured_width_cannot_start_a_grasp() {
     cfg.object.width = 0.004;
     cfg.safety.min_object_width = 0.005;
     let mut l = ready(&cfg);
-    let e = l.command(grasp()).unwrap_err();
+    let e = l.command(GRASP).unwrap_err();
     assert!(matches!(e, CommandError::NarrowObject { .. }), "{e}");
     assert_eq!(l.core.state(), DaemonState::Idle);
     cfg.safety.min_object_width = 0.003;
     let mut l = ready(&cfg);
-    l.command(grasp()).unwrap();
+    l.command(GRASP).unwrap();
 }
 
 /// Review finding: `clear` ended the start policy "disabled", so a restart
@@ -717,13 +701,13 @@ fn start_policy_disabled_outlives_a_clear() {
     let mut l = InLoop::new(&cfg);
     let mut mon = Monitor::new(&l, &cfg);
     l.core.restore_estop(l.now_ns());
-    l.run_until(300, |_, _| false);
+    l.run(300);
     l.command(Command::ClearFault).unwrap();
     mon.commands();
-    l.run_until(50, |_, _| false);
+    l.run(50);
     let cmds = mon.commands();
     assert!(cmds.iter().all(|(_, c)| c.is_disabled_zero()), "{cmds:?}");
     l.command(Command::Stop).unwrap();
-    l.run_until(5, |_, _| false);
+    l.run(5);
     assert!(mon.commands().iter().all(|(_, c)| c.enable));
 }

@@ -12,11 +12,8 @@ use proxgrip::drive::mit::{MitCodec, MitConfig, MitDrive, MitModel, MitRanges};
 use proxgrip::drive::{
     DriveBackend, DriveCommand, DriveRequest, DriveState, DriveTransmission, TxFrames, VelocityUnit,
 };
-use proxgrip::rt::alloc_count::{self, AllocStats, CountingAllocator};
+use proxgrip::rt::alloc_count::{self, AllocStats};
 use std::hint::black_box;
-
-#[global_allocator]
-static ALLOC: CountingAllocator = CountingAllocator;
 
 const MS: u64 = 1_000_000;
 

@@ -11,8 +11,7 @@ use proxgrip::config::Config;
 use proxgrip::daemon::Command;
 use proxgrip::sim::inloop::InLoop;
 
-#[path = "support/drives.rs"]
-mod drives_cfg;
+use crate::support::drives as drives_cfg;
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum Protocol {

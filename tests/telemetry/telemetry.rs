@@ -51,9 +51,7 @@ fn grasp(out: &Path, extra: &[&str]) -> Output {
         .expect("run proxgripd")
 }
 
-#[path = "support/serial.rs"]
-mod serial;
-use serial::serial;
+use crate::support::serial::serial;
 
 #[test]
 fn sim_grasp_mcap_matches_csv_in_python_mcap() {

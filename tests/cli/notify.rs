@@ -6,6 +6,7 @@
 //!
 //! Every wait is bounded; the child is killed if the test fails.
 
+use crate::support::serial::serial;
 use std::os::unix::net::UnixDatagram;
 use std::path::Path;
 use std::process::{Child, Command, ExitStatus, Stdio};
@@ -84,6 +85,8 @@ impl Seen {
 
 #[test]
 fn ready_status_watchdog_then_clean_sigterm() {
+    // One real-time proxgripd at a time in this suite (cli.rs runs others).
+    let _serial = serial();
     let dir = tempfile::tempdir().expect("tempdir");
     let sock_path = dir.path().join("notify.sock");
     let sock = UnixDatagram::bind(&sock_path).expect("bind notify socket");

@@ -189,25 +189,11 @@ fn no_false_sensor_fault_over_the_whole_case_2_sweep() {
 
 // ---- the daemon: stuck sensors end in sensor_implausible, before any travel limit ----
 
+use crate::support::rig::{ready, Rig, GRASP};
 use proxgrip::can::codec::DaemonState;
 use proxgrip::daemon::{Command, FaultCode};
 use proxgrip::sim::inloop::InLoop;
 use proxgrip::sim::node::SimFaults;
-
-fn ready(cfg: &Config) -> InLoop {
-    let mut l = InLoop::new(cfg);
-    let n = l.run_until(100, |l, _| l.core.ready());
-    assert!(n < 100, "daemon never became ready");
-    l.run_until(20, |_, _| false);
-    l
-}
-
-fn grasp() -> Command {
-    Command::Grasp {
-        f_d: None,
-        d_pd: None,
-    }
-}
 
 /// Which reading a stuck-sensor fault freezes.
 #[derive(Debug, Clone, Copy)]
@@ -236,9 +222,10 @@ fn stuck(kind: Stuck, j: usize) -> SimFaults {
     }
 }
 
-/// Ticks until a fault latches (at most `max`), and the fault.
+/// Ticks until a fault latches (at most `max`): the ticks taken (`max`
+/// when none latched) and the fault.
 fn until_fault(l: &mut InLoop, max: u64) -> (u64, Option<proxgrip::daemon::Fault>) {
-    let n = l.run_until(max, |l, _| l.core.fault().is_some());
+    let n = l.until(max, |l, _| l.core.fault().is_some()).unwrap_or(max);
     (n, l.core.fault())
 }
 
@@ -250,8 +237,8 @@ fn stuck_sensor_during_the_approach_is_detected_within_100_ms() {
             for j in 0..2 {
                 for at_ms in [300, 700] {
                     let mut l = ready(&cfg);
-                    l.command(grasp()).unwrap();
-                    l.run_until(at_ms, |_, _| false);
+                    l.command(GRASP).unwrap();
+                    l.run(at_ms);
                     assert_eq!(l.core.state(), DaemonState::Approaching);
                     l.gripper.set_faults(stuck(kind, j));
                     let (n, f) = until_fault(&mut l, 1000);
@@ -277,9 +264,9 @@ fn stuck_sensor_during_the_approach_is_detected_within_100_ms() {
 #[test]
 fn stuck_sensor_while_holding_at_rest_is_no_fault_and_is_found_on_release() {
     let mut l = ready(&Config::default());
-    l.command(grasp()).unwrap();
-    let n = l.run_until(6000, |l, _| l.core.state() == DaemonState::Holding);
-    assert!(n < 6000, "never holding");
+    l.command(GRASP).unwrap();
+    let n = l.until(6000, |l, _| l.core.state() == DaemonState::Holding);
+    assert!(n.is_some(), "never holding");
     l.gripper.set_faults(stuck(Stuck::Both, 0));
     // A frozen value at rest is a still scene: no fault, and none needed.
     let (_, f) = until_fault(&mut l, 1000);
@@ -472,13 +459,13 @@ fn an_o_tof_lost_on_the_approach_does_not_give_up_a_held_object() {
     cfg.safety.approach_timeout_ms = 3000.0;
     let run = |tof_dead: [bool; 2]| {
         let mut l = ready(&cfg);
-        l.command(grasp()).unwrap();
-        l.run_until(500, |_, _| false);
+        l.command(GRASP).unwrap();
+        l.run(500);
         l.gripper.set_faults(SimFaults {
             tof_dead,
             ..SimFaults::default()
         });
-        l.run_until(6000, |_, _| false);
+        l.run(6000);
         assert_eq!(l.core.fault(), None, "{tof_dead:?}");
         assert_eq!(l.core.state(), DaemonState::Holding, "{tof_dead:?}");
         assert_eq!(l.core.counters().approach_timeouts, 0, "{tof_dead:?}");
@@ -512,10 +499,10 @@ fn stuck_sensor_during_contact_is_detected_within_100_ms() {
             for j in 0..2 {
                 for after_ms in [5, 20, 50] {
                     let mut l = ready(&cfg);
-                    l.command(grasp()).unwrap();
-                    let n = l.run_until(6000, |l, _| l.core.state() == DaemonState::Contact);
-                    assert!(n < 6000, "never in contact");
-                    l.run_until(after_ms, |_, _| false);
+                    l.command(GRASP).unwrap();
+                    let n = l.until(6000, |l, _| l.core.state() == DaemonState::Contact);
+                    assert!(n.is_some(), "never in contact");
+                    l.run(after_ms);
                     assert_eq!(l.core.state(), DaemonState::Contact);
                     l.gripper.set_faults(stuck(kind, j));
                     let (n, f) = until_fault(&mut l, 1000);

@@ -4,13 +4,14 @@
 //! the virtual ring link) keeps these deterministic; one short real-time
 //! run checks the threads and the eventfd/ppoll wait end to end.
 
+use crate::support::rig::{ready, GRASP};
 use proxgrip::can::codec::{decode_sync, DaemonState};
 use proxgrip::can::{ringbus, CanTransport, FaultConfig};
 use proxgrip::config::Config;
 use proxgrip::daemon::cycle::CycleMode;
 use proxgrip::daemon::runtime::{test_task, Daemon, StartOptions};
-use proxgrip::daemon::{Command, FaultCode, Record};
-use proxgrip::sim::inloop::{InLoop, DAEMON_NODE};
+use proxgrip::daemon::{FaultCode, Record};
+use proxgrip::sim::inloop::DAEMON_NODE;
 use proxgrip::sim::node::{SimFaults, SimGripper};
 use proxgrip::sim::{realtime, run_grasp};
 use std::time::Duration;
@@ -21,21 +22,6 @@ fn sync_cfg() -> Config {
     cfg.cycle.sync_counter_overflow = 240;
     cfg.validate().unwrap();
     cfg
-}
-
-fn grasp() -> Command {
-    Command::Grasp {
-        f_d: None,
-        d_pd: None,
-    }
-}
-
-fn ready(cfg: &Config) -> InLoop {
-    let mut l = InLoop::new(cfg);
-    let n = l.run_until(100, |l, _| l.core.ready());
-    assert!(n < 100, "daemon never became ready");
-    l.run_until(20, |_, _| false);
-    l
 }
 
 fn rel(a: f64, b: f64) -> f64 {
@@ -49,7 +35,7 @@ fn sync_in_loop_grasp_equals_offline_simulation() {
         cfg.control.deformation.d_pd = d_pd;
         let off = run_grasp(&cfg, None).unwrap();
         let mut l = ready(&cfg);
-        l.command(grasp()).unwrap();
+        l.command(GRASP).unwrap();
         let mut last = Record::default();
         for _ in 0..10_000 {
             last = l.step();

@@ -1,0 +1,6 @@
+//! The control API: the server, its clients and its limits.
+
+#[path = "../support/mod.rs"]
+mod support;
+
+mod api;
