@@ -15,7 +15,7 @@ use proxgrip::drive::{
 };
 
 const MS: u64 = 1_000_000;
-const NODE: u8 = 5;
+pub(crate) const NODE: u8 = 5;
 const RATED_MNM: u32 = 128; // 0.128 N·m, a 40 W EC motor
 /// `control.force_limit` [N]: 50 N · (10 mm / 20) / 0.8 = 31.25 mN·m at the
 /// shaft = 244.14 ‰ of 128 mN·m, so 0x6072 = 244.
@@ -54,9 +54,11 @@ fn trans() -> DriveTransmission {
     }
 }
 
-struct Rig {
+/// The master and one simulated drive (node [`NODE`]) in virtual time; also
+/// used by the EDS test (`drive_eds`) for the objects the start-up accesses.
+pub(crate) struct Rig {
     master: Cia402Drive,
-    sim: SimDrive,
+    pub(crate) sim: SimDrive,
     now: u64,
     /// Drop frames from the drive for which this returns true.
     drop_from_drive: fn(&Frame) -> bool,
@@ -65,12 +67,15 @@ struct Rig {
     drop_to_drive_once: Option<fn(&Frame) -> bool>,
     /// The master is dead (sends nothing, SYNC stops too).
     master_dead: bool,
-    sent: Vec<(u64, Frame)>,
+    /// Every frame the master sent, with its time.
+    pub(crate) sent: Vec<(u64, Frame)>,
+    /// Every frame the master received from the drive.
+    pub(crate) received: Vec<Frame>,
     events: Vec<Cia402Event>,
 }
 
 impl Rig {
-    fn new(p: SimPitfalls) -> Self {
+    pub(crate) fn new(p: SimPitfalls) -> Self {
         Self::with(p, cfg(), FORCE_LIMIT)
     }
 
@@ -89,6 +94,7 @@ impl Rig {
             drop_to_drive_once: None,
             master_dead: false,
             sent: Vec::new(),
+            received: Vec::new(),
             events: Vec::new(),
         }
     }
@@ -118,6 +124,7 @@ impl Rig {
             if (self.drop_from_drive)(f) || self.master_dead {
                 continue;
             }
+            self.received.push(*f);
             self.master.on_frame(at, &f.with_timestamp(at));
         }
         while let Some(e) = self.master.events.pop() {
@@ -131,7 +138,7 @@ impl Rig {
         }
     }
 
-    fn run_until(
+    pub(crate) fn run_until(
         &mut self,
         max: usize,
         req: DriveRequest,
@@ -178,7 +185,7 @@ impl Rig {
     }
 }
 
-fn enabled(s: &DriveState) -> bool {
+pub(crate) fn enabled(s: &DriveState) -> bool {
     *s == DriveState::Enabled
 }
 
