@@ -1,6 +1,7 @@
 //! The control API end to end: a real server on a temporary socket, backed by
-//! the real daemon core and the simulated gripper (`sim::inloop`) stepped by a
-//! background thread in virtual time; raw lines, the client and `proxgripctl`.
+//! the real daemon core and the simulated gripper (`sim::inloop`) in virtual
+//! time, which moves only while a test waits for a status ([`Rig::wait_for`]);
+//! raw lines, the client and `proxgripctl`.
 
 use std::io::{BufRead, BufReader, Read, Write};
 use std::os::unix::fs::{MetadataExt, PermissionsExt};
@@ -9,9 +10,9 @@ use std::path::{Path, PathBuf};
 use std::process::Command as Proc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
-use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
+use proxgrip::can::codec::DaemonState;
 use proxgrip::config::{ApiConfig, Config};
 use proxgrip::daemon::api::{
     ApiClient, ApiError, ApiServer, ApiTimeouts, Backend, BackendError, ClientError, ErrorKind,
@@ -19,15 +20,17 @@ use proxgrip::daemon::api::{
 };
 use proxgrip::daemon::{Command, Snapshot};
 use proxgrip::sim::inloop::InLoop;
+
+use crate::support::rig::Rig as _;
 use serde_json::{json, Value};
 use tempfile::TempDir;
 
 const TIMEOUT: Duration = Duration::from_secs(10);
 
-/// The in-loop simulator behind a mutex, stepped by a thread.
+/// The in-loop simulator behind a mutex (the server's client threads call
+/// it); stepped by the test itself.
 struct SimBackend {
     inner: Mutex<InLoop>,
-    paused: AtomicBool,
 }
 
 impl Backend for SimBackend {
@@ -45,13 +48,11 @@ impl Backend for SimBackend {
     }
 }
 
-/// A server, its backend, the stepping thread and the temp dir.
+/// A server, its backend and the temp dir.
 struct Rig {
     dir: TempDir,
     backend: Arc<SimBackend>,
     server: Option<ApiServer>,
-    stop: Arc<AtomicBool>,
-    stepper: Option<JoinHandle<()>>,
 }
 
 impl Rig {
@@ -66,21 +67,6 @@ impl Rig {
         tweak(&mut cfg.api);
         let backend = Arc::new(SimBackend {
             inner: Mutex::new(InLoop::new(&cfg)),
-            paused: AtomicBool::new(false),
-        });
-        let stop = Arc::new(AtomicBool::new(false));
-        let (b, s) = (Arc::clone(&backend), Arc::clone(&stop));
-        // About 20 ms of virtual time per ms of real time.
-        let stepper = std::thread::spawn(move || {
-            while !s.load(Ordering::Relaxed) {
-                if !b.paused.load(Ordering::Relaxed) {
-                    let mut l = b.inner.lock().unwrap();
-                    for _ in 0..20 {
-                        l.step();
-                    }
-                }
-                std::thread::sleep(Duration::from_millis(1));
-            }
         });
         let mut server =
             ApiServer::bind_with(&cfg.api, Arc::clone(&backend) as _, timeouts).unwrap();
@@ -89,8 +75,6 @@ impl Rig {
             dir,
             backend,
             server: Some(server),
-            stop,
-            stepper: Some(stepper),
         }
     }
 
@@ -110,19 +94,19 @@ impl Rig {
         self.server.as_ref().unwrap()
     }
 
-    /// Polls status until `done` or panics after `secs` of real time.
+    /// Polls status until `done`, stepping the simulator 20 periods between
+    /// polls; panics after `secs` of virtual time.
     fn wait_for(&self, c: &mut ApiClient, secs: u64, done: impl Fn(&Value) -> bool) -> Value {
-        let end = Instant::now() + Duration::from_secs(secs);
+        let mut left = secs * 1000;
         loop {
             let v = c.request(&Request::Status {}).unwrap();
             if done(&v) {
                 return v;
             }
-            assert!(
-                Instant::now() < end,
-                "condition not reached; last status {v}"
-            );
-            std::thread::sleep(Duration::from_millis(5));
+            assert!(left > 0, "condition not reached; last status {v}");
+            let steps = left.min(20);
+            self.backend.inner.lock().unwrap().run(steps);
+            left -= steps;
         }
     }
 
@@ -135,10 +119,6 @@ impl Drop for Rig {
     fn drop(&mut self) {
         if let Some(s) = self.server.take() {
             s.shutdown();
-        }
-        self.stop.store(true, Ordering::Relaxed);
-        if let Some(h) = self.stepper.take() {
-            let _ = h.join();
         }
     }
 }
@@ -256,7 +236,6 @@ fn grasp_approaches_then_holds_then_releases() {
     let rig = Rig::new();
     let mut c = rig.client();
     rig.ready(&mut c);
-    rig.backend.paused.store(true, Ordering::SeqCst);
     let r = c
         .request(&Request::Grasp {
             f_d: None,
@@ -268,7 +247,6 @@ fn grasp_approaches_then_holds_then_releases() {
     assert_eq!(v["state"], "approaching");
     assert_eq!(v["counters"]["grasps"], 1);
     assert!(v["grasp"]["contact_s"].is_null());
-    rig.backend.paused.store(false, Ordering::SeqCst);
 
     let v = rig.wait_for(&mut c, 60, |v| v["state"] != "approaching");
     assert_ne!(v["state"], "fault", "{v}");
@@ -577,11 +555,43 @@ fn ctl(args: &[&str]) -> (i32, String, String) {
         .args(args)
         .output()
         .unwrap();
+    ctl_result(out)
+}
+
+fn ctl_result(out: std::process::Output) -> (i32, String, String) {
     (
         out.status.code().unwrap_or(-1),
         String::from_utf8_lossy(&out.stdout).into_owned(),
         String::from_utf8_lossy(&out.stderr).into_owned(),
     )
+}
+
+impl Rig {
+    /// `proxgripctl` while the simulator steps, for commands that wait for
+    /// the gripper: at most `secs` of virtual time out of idle (the idle
+    /// periods before the command arrives do not count, however slowly the
+    /// process starts).
+    fn ctl_stepping(&self, args: &[&str], secs: u64) -> (i32, String, String) {
+        let mut child = Proc::new(env!("CARGO_BIN_EXE_proxgripctl"))
+            .args(args)
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        let mut left = secs * 1000;
+        while left > 0 && child.try_wait().unwrap().is_none() {
+            let steps = left.min(20);
+            let mut l = self.backend.inner.lock().unwrap();
+            l.run(steps);
+            if l.core.state() != DaemonState::Idle {
+                left -= steps;
+            }
+            drop(l);
+            // Let the server's client thread take the lock for the status.
+            std::thread::yield_now();
+        }
+        ctl_result(child.wait_with_output().unwrap())
+    }
 }
 
 #[test]
@@ -652,7 +662,10 @@ fn ctl_talks_to_the_daemon() {
     assert_eq!(code, 1);
     assert!(err.contains("out_of_range"), "{err}");
 
-    let (code, out, err) = ctl(&["--socket", sock, "grasp", "--wait", "--wait-timeout", "60"]);
+    let (code, out, err) = rig.ctl_stepping(
+        &["--socket", sock, "grasp", "--wait", "--wait-timeout", "60"],
+        60,
+    );
     assert_eq!(code, 0, "{out}{err}");
     assert!(out.starts_with("holding: contact "), "{out}");
     assert!(out.contains("K_i") && out.contains("sinkage"), "{out}");
