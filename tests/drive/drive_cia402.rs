@@ -10,49 +10,18 @@ use proxgrip::drive::cia402::sim::{FixedMapping, SimDrive, SimPitfalls};
 use proxgrip::drive::cia402::startup::{StartupError, StartupEvent, Step};
 use proxgrip::drive::cia402::{Cia402Config, Cia402Drive, Cia402Event};
 use proxgrip::drive::{
-    DriveBackend, DriveCommand, DriveRequest, DriveState, DriveTransmission, FaultCause, NotReady,
-    TxFrames, VelocityUnit,
+    DriveBackend, DriveCommand, DriveRequest, DriveState, FaultCause, NotReady, TxFrames,
 };
 
 const MS: u64 = 1_000_000;
+/// The drive under test: the first of [`cfg`]'s node IDs.
 pub(crate) const NODE: u8 = 5;
 const RATED_MNM: u32 = 128; // 0.128 N·m, a 40 W EC motor
 /// `control.force_limit` [N]: 50 N · (10 mm / 20) / 0.8 = 31.25 mN·m at the
 /// shaft = 244.14 ‰ of 128 mN·m, so 0x6072 = 244.
 const FORCE_LIMIT: f64 = 50.0;
 
-fn cfg() -> Cia402Config {
-    Cia402Config {
-        node_ids: [NODE, 6],
-        master_node_id: 0x7E,
-        cycle_us: 1000,
-        sdo_timeout_ms: 20,
-        boot_timeout_ms: 200,
-        heartbeat_ms: 10,
-        heartbeat_timeout_ms: 35,
-        feedback_timeout_ms: 10,
-        rpdo_timeout_ms: 20,
-        transition_timeout_ms: 20,
-        rated_torque_min_nm: 0.01,
-        rated_torque_max_nm: 10.0,
-        max_torque_permille: 2000,
-        retry_ms: 500,
-        allow_without_drive_torque_limit: false,
-    }
-}
-
-fn trans() -> DriveTransmission {
-    DriveTransmission {
-        pinion_radius_m: Some(0.01),
-        screw_lead_m: None,
-        gear_ratio: 20.0,
-        efficiency: 0.8,
-        direction: 1,
-        open_position_m: 0.0,
-        counts_per_rev: 4096,
-        velocity_unit: VelocityUnit::Rpm,
-    }
-}
+use crate::support::drives::{cia402_backend as cfg, rpm_transmission as trans};
 
 /// The master and one simulated drive (node [`NODE`]) in virtual time; also
 /// used by the EDS test (`drive_eds`) for the objects the start-up accesses.

@@ -370,16 +370,7 @@ fn mit_grasp_ends_within_5_percent_of_the_proxgrip_protocol() {
     let mit = drives_cfg::mit_cfg();
     let prox = Config::default();
     let (k_p, f_p, _) = grasp_outcome(&prox, 10.0);
-    let mut l = InLoop::new(&mit);
-    let n = l.until(500, |l, _| {
-        l.core.ready()
-            && l.core
-                .snapshot()
-                .drives
-                .iter()
-                .all(|d| d.state == Some(DriveState::Enabled))
-    });
-    assert!(n.is_some(), "{:?}", l.core.snapshot().drives);
+    let (mut l, _) = drives_cfg::until_enabled(&mit, 500);
     l.run(20);
     l.command(GRASP).unwrap();
     let mut last = Record::default();

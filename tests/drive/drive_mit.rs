@@ -2,9 +2,7 @@
 //! virtual time (1 ms cycle, 10 kHz inner loop).
 
 use proxgrip::drive::mit::sim::{MitSimActuator, MitSimFaults};
-use proxgrip::drive::mit::{
-    MitCodec, MitConfig, MitDrive, MitIncoming, MitModel, MitRanges, Special,
-};
+use proxgrip::drive::mit::{MitCodec, MitConfig, MitDrive, MitIncoming, MitRanges, Special};
 use proxgrip::drive::{
     DriveBackend, DriveCommand, DriveRequest, DriveState, DriveTransmission, FaultCause, TxFrames,
     VelocityUnit,
@@ -25,22 +23,7 @@ fn trans() -> DriveTransmission {
     }
 }
 
-fn cfg() -> MitConfig {
-    MitConfig {
-        node_ids: [1, 2],
-        model: Some(MitModel::Ak80_9),
-        p_max: None,
-        v_max: None,
-        t_max: None,
-        kp_max: None,
-        kd_max: None,
-        reply_id: 0,
-        feedback_timeout_ms: 10,
-        max_temperature_c: 80,
-        impedance_on_drive: false,
-        actuator_can_timeout_ms: 0,
-    }
-}
+use crate::support::drives::mit_backend as cfg;
 
 struct Rig {
     drive: MitDrive,
@@ -536,7 +519,6 @@ use crate::support::drives as drives_cfg;
 use crate::support::rig::Rig as _;
 use proxgrip::config::Config;
 use proxgrip::daemon::Command;
-use proxgrip::sim::inloop::InLoop;
 
 /// The gains' wire ranges for on-drive impedance on the 10 mm lever: K_i up
 /// to 2·f_d_max/min_object_width = 1000 N/m is K_p ≤ 0.125 N·m/rad
@@ -579,16 +561,7 @@ struct Outcome {
 }
 
 fn grasp_outcome(cfg: &Config) -> Outcome {
-    let mut l = InLoop::new(cfg);
-    let n = l.until(500, |l, _| {
-        l.core.ready()
-            && l.core
-                .snapshot()
-                .drives
-                .iter()
-                .all(|d| d.state == Some(DriveState::Enabled))
-    });
-    assert!(n.is_some(), "{:?}", l.core.snapshot().drives);
+    let (mut l, _) = drives_cfg::until_enabled(cfg, 500);
     l.run(20);
     l.command(Command::Grasp {
         f_d: None,

@@ -6,29 +6,16 @@
 
 use proxgrip::can::Frame;
 use proxgrip::drive::cia402::sim::SimDrive;
-use proxgrip::drive::cia402::{Cia402Config, Cia402Drive};
+use proxgrip::drive::cia402::Cia402Drive;
 use proxgrip::drive::mit::sim::MitSimActuator;
-use proxgrip::drive::mit::{MitCodec, MitConfig, MitDrive, MitModel, MitRanges};
-use proxgrip::drive::{
-    DriveBackend, DriveCommand, DriveRequest, DriveState, DriveTransmission, TxFrames, VelocityUnit,
-};
+use proxgrip::drive::mit::{MitCodec, MitConfig, MitDrive, MitRanges};
+use proxgrip::drive::{DriveBackend, DriveCommand, DriveRequest, DriveState, TxFrames};
 use proxgrip::rt::alloc_count::{self, AllocStats};
 use std::hint::black_box;
 
 const MS: u64 = 1_000_000;
 
-fn trans() -> DriveTransmission {
-    DriveTransmission {
-        pinion_radius_m: Some(0.01),
-        screw_lead_m: None,
-        gear_ratio: 20.0,
-        efficiency: 0.8,
-        direction: 1,
-        open_position_m: 0.0,
-        counts_per_rev: 4096,
-        velocity_unit: VelocityUnit::Rpm,
-    }
-}
+use crate::support::drives::{self, rpm_transmission as trans};
 
 fn counted<R>(total: &mut AllocStats, f: impl FnOnce() -> R) -> R {
     alloc_count::start();
@@ -42,23 +29,7 @@ fn counted<R>(total: &mut AllocStats, f: impl FnOnce() -> R) -> R {
 #[test]
 fn cia402_master_cycles_allocate_nothing() {
     assert!(alloc_count::is_installed());
-    let cfg = Cia402Config {
-        node_ids: [5, 6],
-        master_node_id: 0x7E,
-        cycle_us: 1000,
-        sdo_timeout_ms: 20,
-        boot_timeout_ms: 200,
-        heartbeat_ms: 10,
-        heartbeat_timeout_ms: 35,
-        feedback_timeout_ms: 10,
-        rpdo_timeout_ms: 20,
-        transition_timeout_ms: 20,
-        rated_torque_min_nm: 0.01,
-        rated_torque_max_nm: 10.0,
-        max_torque_permille: 2000,
-        retry_ms: 500,
-        allow_without_drive_torque_limit: false,
-    };
+    let cfg = drives::cia402_backend();
     let mut m = Cia402Drive::new(5, cfg, trans(), 50.0);
     let mut sim = SimDrive::new(5, 128);
     let mut boot = TxFrames::new();
@@ -115,18 +86,8 @@ fn cia402_master_cycles_allocate_nothing() {
 #[test]
 fn mit_backend_cycles_allocate_nothing() {
     let cfg = MitConfig {
-        node_ids: [1, 2],
-        model: Some(MitModel::Ak80_9),
-        p_max: None,
-        v_max: None,
-        t_max: None,
-        kp_max: None,
-        kd_max: None,
-        reply_id: 0,
-        feedback_timeout_ms: 10,
-        max_temperature_c: 80,
         impedance_on_drive: true,
-        actuator_can_timeout_ms: 0,
+        ..drives::mit_backend()
     };
     let mut m = MitDrive::new(1, &cfg, cfg.ranges().unwrap(), trans());
     let mut sim = MitSimActuator::new(MitCodec::new(1, 0, MitRanges::AK80_9));
