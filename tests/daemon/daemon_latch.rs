@@ -11,6 +11,8 @@ use proxgrip::sim::realtime;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
+use crate::support::rig::GRASP;
+
 fn cfg() -> Config {
     let mut c = Config::default();
     c.rt.require_realtime = false;
@@ -81,10 +83,7 @@ fn an_estop_survives_a_restart_until_clear() {
         daemon.control().snapshot().is_some()
     });
     assert!(estop_latched(&daemon), "restarted daemon starts latched");
-    let grasp = Command::Grasp {
-        f_d: None,
-        d_pd: None,
-    };
+    let grasp = GRASP;
     assert!(daemon
         .control()
         .submit(grasp, Duration::from_secs(1))

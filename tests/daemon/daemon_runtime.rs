@@ -37,6 +37,8 @@ use proxgrip::daemon::runtime::{RtTask, TestEnds, SAFE_STOP_TICKS};
 use proxgrip::daemon::{Command, FaultCode};
 use proxgrip::rt::LoopControl;
 
+use crate::support::rig::GRASP;
+
 /// The loop body on an in-memory bus with the simulated gripper, in virtual
 /// time, plus a monitor endpoint that sees what the daemon sends.
 struct Rig {
@@ -110,10 +112,7 @@ fn an_expired_request_is_refused_and_counted() {
     let mut r = Rig::new(&cfg);
     r.run(100);
     assert!(r.task.core().ready());
-    let grasp = Command::Grasp {
-        f_d: None,
-        d_pd: None,
-    };
+    let grasp = GRASP;
     r.ends.command_until(grasp, r.now); // already past at the next tick
     r.step();
     assert_eq!(r.ends.replies(), [Err(None)], "reported as expired");
@@ -136,10 +135,7 @@ fn an_orderly_stop_sends_zero_torque_for_three_periods() {
     let cfg = Config::default();
     let mut r = Rig::new(&cfg);
     r.run(100);
-    r.ends.command(Command::Grasp {
-        f_d: None,
-        d_pd: None,
-    });
+    r.ends.command(GRASP);
     r.run(1500);
     assert!(r.commands().iter().any(|c| c.enable && c.force.abs() > 0.1));
     r.ends.request_stop();
@@ -232,10 +228,7 @@ fn an_estop_gets_through_a_full_command_queue() {
     let cfg = Config::default();
     let mut r = Rig::new(&cfg);
     r.run(100);
-    r.ends.command(Command::Grasp {
-        f_d: None,
-        d_pd: None,
-    });
+    r.ends.command(GRASP);
     r.run(300);
     r.commands();
     assert_eq!(r.ends.replies(), [Ok(())]);
@@ -281,10 +274,7 @@ fn an_abandoned_request_is_never_executed() {
     let cfg = Config::default();
     let mut r = Rig::new(&cfg);
     r.run(100);
-    r.ends.command(Command::Grasp {
-        f_d: None,
-        d_pd: None,
-    });
+    r.ends.command(GRASP);
     assert!(r.ends.abandon(), "not yet claimed");
     r.step();
     assert_eq!(r.ends.replies(), [Err(None)]);

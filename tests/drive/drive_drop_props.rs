@@ -5,6 +5,7 @@
 //! daemon core commands zero force (and is faulted) at every tick from
 //! then on.
 
+use crate::support::rig::GRASP;
 use proptest::prelude::*;
 use proxgrip::can::codec::DaemonState;
 use proxgrip::config::Config;
@@ -70,11 +71,7 @@ fn check(p: Protocol, drops: &[Drop], release_at_ms: Option<u64>) -> Result<(), 
     let period_ns = (cfg.control.period * 1e9).round() as u64;
     let ms = |v: f64| (v * 1e6).round() as u64;
     let mut l = ready(&cfg);
-    l.command(Command::Grasp {
-        f_d: None,
-        d_pd: None,
-    })
-    .unwrap();
+    l.command(GRASP).unwrap();
     let t0 = l.now_ns();
     // The first moment by which some dropped input is older than its timeout.
     let mut deadline: Option<u64> = None;

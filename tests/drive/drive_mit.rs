@@ -516,9 +516,8 @@ fn the_travel_range_must_fit_p_max_through_the_transmission() {
 
 use crate::support::drives as drives_cfg;
 
-use crate::support::rig::Rig as _;
+use crate::support::rig::{Rig as _, GRASP};
 use proxgrip::config::Config;
-use proxgrip::daemon::Command;
 
 /// The gains' wire ranges for on-drive impedance on the 10 mm lever: K_i up
 /// to 2·f_d_max/min_object_width = 1000 N/m is K_p ≤ 0.125 N·m/rad
@@ -563,11 +562,7 @@ struct Outcome {
 fn grasp_outcome(cfg: &Config) -> Outcome {
     let (mut l, _) = drives_cfg::until_enabled(cfg, 500);
     l.run(20);
-    l.command(Command::Grasp {
-        f_d: None,
-        d_pd: None,
-    })
-    .unwrap();
+    l.command(GRASP).unwrap();
     let mut peak: f64 = 0.0;
     let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
     let mut last = None;
