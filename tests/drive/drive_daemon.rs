@@ -26,6 +26,14 @@ fn ready(cfg: &Config) -> (InLoop, u64) {
     (l, n)
 }
 
+/// Injects `faults` and steps until the core latches a fault, at most `max`
+/// periods.
+fn latch(l: &mut InLoop, faults: SimFaults, max: u64) {
+    l.gripper.set_faults(faults);
+    l.until(max, |l, _| l.core.state() == DaemonState::Fault)
+        .unwrap_or_else(|| panic!("no fault within {max} periods: {:?}", l.core.snapshot()));
+}
+
 fn grasp_outcome(cfg: &Config, secs: f64) -> (f64, f64, InLoop) {
     let (mut l, _) = if cfg.drive.cia402.is_some() {
         ready(cfg)
@@ -200,12 +208,14 @@ fn estop_quick_stops_the_drives_and_clear_resumes() {
 fn a_drive_fault_latches_drive_fault_with_its_code_and_clear_resets_it() {
     let cfg = cia_cfg();
     let (mut l, _) = ready(&cfg);
-    l.gripper.set_faults(SimFaults {
-        drive_fault: [false, true],
-        ..SimFaults::default()
-    });
-    let n = l.until(50, |l, _| l.core.state() == DaemonState::Fault);
-    assert!(n.is_some());
+    latch(
+        &mut l,
+        SimFaults {
+            drive_fault: [false, true],
+            ..SimFaults::default()
+        },
+        50,
+    );
     assert_eq!(l.core.fault().unwrap().code, FaultCode::DriveFault);
     assert_eq!(l.core.fault().unwrap().finger, Some(1));
     // The EMCY carries the code; 0x603F confirms it.
@@ -242,12 +252,14 @@ fn a_drive_fault_latches_drive_fault_with_its_code_and_clear_resets_it() {
 fn lost_drive_feedback_faults_and_zero_torque_is_commanded() {
     let cfg = cia_cfg();
     let (mut l, _) = ready(&cfg);
-    l.gripper.set_faults(SimFaults {
-        feedback_silent: [true, false],
-        ..SimFaults::default()
-    });
-    let n = l.until(60, |l, _| l.core.state() == DaemonState::Fault);
-    assert!(n.is_some());
+    latch(
+        &mut l,
+        SimFaults {
+            feedback_silent: [true, false],
+            ..SimFaults::default()
+        },
+        60,
+    );
     assert_eq!(l.core.fault().unwrap().code, FaultCode::FeedbackTimeout);
     assert_eq!(l.core.fault().unwrap().finger, Some(0));
     // The daemon commands zero torque: the drive disables.
@@ -714,12 +726,14 @@ fn an_overheating_mit_actuator_latches_drive_fault_with_its_temperature() {
     });
     l.run(50);
     assert!(l.core.fault().is_none(), "{:?}", l.core.fault());
-    l.gripper.set_faults(SimFaults {
-        drive_temperature_c: [0, hot],
-        ..SimFaults::default()
-    });
-    let n = l.until(20, |l, _| l.core.state() == DaemonState::Fault);
-    assert!(n.is_some());
+    latch(
+        &mut l,
+        SimFaults {
+            drive_temperature_c: [0, hot],
+            ..SimFaults::default()
+        },
+        20,
+    );
     let f = l.core.fault().unwrap();
     assert_eq!((f.code, f.finger), (FaultCode::DriveFault, Some(1)));
     l.step();

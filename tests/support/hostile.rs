@@ -166,10 +166,7 @@ fn closed(mut s: &UnixStream) -> bool {
     match s.read(&mut b) {
         Ok(0) => true,
         Ok(_) => false,
-        Err(e) => !matches!(
-            e.kind(),
-            std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
-        ),
+        Err(e) => !retryable(&e),
     }
 }
 
@@ -211,11 +208,7 @@ fn flood(s: &UnixStream, stop: &AtomicBool, counts: &Counts) {
                     Ok(n) => {
                         counts.reply_bytes.fetch_add(n as u64, Ordering::Relaxed);
                     }
-                    Err(e)
-                        if matches!(
-                            e.kind(),
-                            std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
-                        ) => {}
+                    Err(e) if retryable(&e) => {}
                     Err(_) => break,
                 }
             }
@@ -228,14 +221,18 @@ fn flood(s: &UnixStream, stop: &AtomicBool, counts: &Counts) {
                 Ok(()) => {
                     counts.flood_lines.fetch_add(lines, Ordering::Relaxed);
                 }
-                Err(e)
-                    if matches!(
-                        e.kind(),
-                        std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
-                    ) => {}
+                Err(e) if retryable(&e) => {}
                 Err(_) => break,
             }
         }
         done.store(true, Ordering::Relaxed);
     });
+}
+
+/// A read or write that timed out or would block: the peer is slow, not gone.
+fn retryable(e: &std::io::Error) -> bool {
+    matches!(
+        e.kind(),
+        std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+    )
 }
