@@ -233,3 +233,45 @@ fn a_clear_at_zero_torque_restarts_the_enable_timer() {
         Some(FaultCause::EnableTimeout)
     );
 }
+
+/// The timer table through the core: once a grasp has started, the
+/// earliest deadline is the sooner sensor stream's timeout, one ns past
+/// its newest sample's receive time + `can.sensor_timeout_ms`. With both
+/// sensors silent from there, `sensor_timeout` latches at the first tick
+/// at or after that deadline, not one tick before.
+#[test]
+fn a_silent_sensor_latches_at_the_deadline_the_core_reports() {
+    let mut cfg = Config::default();
+    // Feedback and status due later than the sensors, so the sensors' is the earliest.
+    cfg.can.feedback_timeout_ms = 4.0 * cfg.can.sensor_timeout_ms;
+    cfg.can.status_period_ms = 4.0 * cfg.can.sensor_timeout_ms;
+    let mut l = ready(&cfg);
+    l.run_until(20, |_, _| false);
+    l.command(Command::GRASP).unwrap();
+    l.step();
+    assert_eq!(l.core.state(), DaemonState::Approaching);
+    let timeout_ns = (cfg.can.sensor_timeout_ms * 1e6) as u64;
+    let due = (0..2)
+        .map(|j| l.core.sensors[j].expect("a sample").rx_ns + timeout_ns + 1)
+        .min()
+        .unwrap();
+    assert_eq!(l.core.next_deadline(), Some(due));
+    l.gripper.set_faults(SimFaults {
+        sensor_silent: [true; 2],
+        ..SimFaults::default()
+    });
+    loop {
+        let t = l.step().t_ns;
+        if t < due {
+            assert_eq!(
+                l.core.fault(),
+                None,
+                "at {t} ns, before the deadline {due} ns"
+            );
+            continue;
+        }
+        let fault = l.core.fault().expect("latched at the deadline");
+        assert_eq!((fault.code, fault.at_ns), (FaultCode::SensorTimeout, t));
+        break;
+    }
+}
