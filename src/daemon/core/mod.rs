@@ -16,7 +16,7 @@
 //! [`DriveBackend`](crate::drive::DriveBackend) per finger ([`DriveSet`]).
 //! The core asks for "force F, enabled / disabled / quick stop / hold open"
 //! and reads position, velocity, state and faults; it hands the backends
-//! its [`Supervision`] (since when it has wanted torque, whether it wants it
+//! its [`Supervision`](crate::drive::Supervision) (since when it has wanted torque, whether it wants it
 //! now), and the protocol — including proxgrip's watchdog handshake, its
 //! grace and the drive-side hold-open — lives in `crate::drive`. The core
 //! keeps the gripper's own frames: the sensor samples, the `Status`
@@ -49,7 +49,7 @@ pub use self::report::{
 };
 
 use self::clock::{FeedbackIn, SampleClock, SensorIn};
-use self::timers::Timers;
+use self::timers::{ms, Timers};
 use super::fault::{E2eWindow, Fault, FaultCode, FaultSet};
 use crate::can::codec::{DaemonState, DaemonStatus, GraspPhase};
 use crate::can::{BusState, Codec, E2eMonitor, Frame, Message};
@@ -148,7 +148,7 @@ impl Core {
             grasp: None,
             e2e_window: E2eWindow::new(
                 cfg.safety.e2e_error_threshold,
-                (cfg.safety.e2e_window_ms * 1e6) as u64,
+                ms(cfg.safety.e2e_window_ms),
             ),
             status_counter: 0,
             counters: Counters::default(),

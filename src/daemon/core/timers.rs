@@ -25,9 +25,9 @@ pub(super) struct Timeouts {
     settle: u64,
 }
 
-/// Milliseconds of the configuration in ns (truncated, as every timeout of
-/// the core always was).
-fn ms(v: f64) -> u64 {
+/// Milliseconds of the configuration in ns, truncated: the one conversion
+/// of the core's durations.
+pub(super) fn ms(v: f64) -> u64 {
     (v * 1e6) as u64
 }
 
