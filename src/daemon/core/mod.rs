@@ -8,7 +8,9 @@
 //! 2. [`Core::handle_command`] for each client command (take effect at this
 //!    tick boundary);
 //! 3. [`Core::tick`] once: supervises, steps the controller and returns the
-//!    frames to send plus one telemetry record.
+//!    frames to send plus one telemetry record;
+//! 4. [`Core::next_deadline`] if the driver wants to know how long it may
+//!    wait at most before the next tick has timed work to do.
 //!
 //! No clock, socket, lock or allocation inside: `now_ns` is passed in.
 //!
@@ -16,8 +18,8 @@
 //! [`DriveBackend`](crate::drive::DriveBackend) per finger ([`DriveSet`]).
 //! The core asks for "force F, enabled / disabled / quick stop / hold open"
 //! and reads position, velocity, state and faults; it hands the backends
-//! its [`Supervision`](crate::drive::Supervision) (since when it has wanted torque, whether it wants it
-//! now), and the protocol — including proxgrip's watchdog handshake, its
+//! its [`Supervision`](crate::drive::Supervision) (since when it has
+//! wanted torque, whether it wants it now), and the protocol — including proxgrip's watchdog handshake, its
 //! grace and the drive-side hold-open — lives in `crate::drive`. The core
 //! keeps the gripper's own frames: the sensor samples, the `Status`
 //! heartbeat and the E2E check of every frame on the gripper's ID block
