@@ -29,6 +29,17 @@ fn ready_with_drive_not_enabling(cfg: &Config, no_enable: [bool; 2]) -> InLoop {
     l
 }
 
+/// Runs until a fault latches: within 100..=105 ticks (the 100 ms enable
+/// timeout), finger `j`'s drive latched with `EnableTimeout`.
+fn expect_enable_timeout(l: &mut InLoop, j: usize) {
+    let n = l.run_until(200, |l, _| l.core.fault().is_some());
+    assert!((100..=105).contains(&n), "after {n} ticks");
+    assert_eq!(
+        l.core.snapshot().drives[j].latched.map(|f| f.cause),
+        Some(FaultCause::EnableTimeout)
+    );
+}
+
 /// The simulated drives power up tripped and stay tripped at zero
 /// torque under the start policy "disabled" (no fault: the daemon wants
 /// no torque). The first motion command re-arms them: their trip, still
@@ -63,12 +74,7 @@ fn hold_open_keeps_the_enable_timer_across_a_clear() {
     let mut cfg = Config::default();
     cfg.safety.safe_state = SafeState::HoldOpen;
     let mut l = ready_with_drive_not_enabling(&cfg, [false, true]);
-    let n = l.run_until(200, |l, _| l.core.fault().is_some());
-    assert!((100..=105).contains(&n), "after {n} ticks");
-    assert_eq!(
-        l.core.snapshot().drives[1].latched.map(|f| f.cause),
-        Some(FaultCause::EnableTimeout)
-    );
+    expect_enable_timeout(&mut l, 1);
     l.run_until(20, |_, _| false);
     assert_eq!(
         l.command(Command::ClearFault),
@@ -207,12 +213,7 @@ fn an_estop_and_clear_in_one_tick_restart_the_enable_timer() {
     assert_eq!(l.core.fault(), None);
     l.command(Command::EStop).unwrap();
     l.command(Command::ClearFault).unwrap();
-    let n = l.run_until(200, |l, _| l.core.fault().is_some());
-    assert!((100..=105).contains(&n), "after {n} ticks");
-    assert_eq!(
-        l.core.snapshot().drives[0].latched.map(|f| f.cause),
-        Some(FaultCause::EnableTimeout)
-    );
+    expect_enable_timeout(&mut l, 0);
 }
 
 /// With the default safe state a clear restarts the timer: accepted,
@@ -226,12 +227,7 @@ fn a_clear_at_zero_torque_restarts_the_enable_timer() {
     assert_eq!(l.core.fault().map(|f| f.code), Some(FaultCode::DriveFault));
     l.run_until(20, |_, _| false);
     l.command(Command::ClearFault).unwrap();
-    let n = l.run_until(200, |l, _| l.core.fault().is_some());
-    assert!((100..=105).contains(&n), "after {n} ticks");
-    assert_eq!(
-        l.core.snapshot().drives[0].latched.map(|f| f.cause),
-        Some(FaultCause::EnableTimeout)
-    );
+    expect_enable_timeout(&mut l, 0);
 }
 
 /// The timer table through the core: once a grasp has started, the
