@@ -5,12 +5,8 @@ use proxgrip::config::Config;
 use proxgrip::daemon::{Command, Record};
 use proxgrip::sim::inloop::InLoop;
 
-/// A grasp with the configured F_d and D_pd.
-// Until `Command::GRASP` exists in the daemon core.
-pub const GRASP: Command = Command::Grasp {
-    f_d: None,
-    d_pd: None,
-};
+/// A grasp with the configured F_d and D_pd (short for [`Command::GRASP`]).
+pub const GRASP: Command = Command::GRASP;
 
 /// Stepping helpers on [`InLoop`].
 pub trait Rig {
