@@ -1,15 +1,18 @@
 //! The daemon's real-time loop body allocates nothing: thousands of ticks of
-//! [`RtTask::tick`] — receive, decode, command, control, supervise, encode,
+//! [`RtTask`] — receive, decode, command, control, supervise, encode,
 //! send, telemetry, raw-CAN-frame and snapshot rings — through a full grasp,
 //! under a counting global allocator. The CAN frame ring is drained in the
 //! first half and left full in the second, so both its push and its
-//! counted-drop path run under the counter. The simulated gripper runs on the same thread
-//! between ticks, outside the counted region.
+//! counted-drop path run under the counter. The simulated gripper runs on the
+//! same thread between the task's two halves ([`Bench::period`]), outside the
+//! counted region.
 
 use proxgrip::can::codec::DaemonState;
-use proxgrip::can::{ringbus, CanTransport};
+use proxgrip::can::ringbus::{self, RingEndpoint, VirtualClock};
+use proxgrip::can::{CanTransport, Frame};
 use proxgrip::config::Config;
-use proxgrip::daemon::runtime::test_task;
+use proxgrip::daemon::cycle::CycleMode;
+use proxgrip::daemon::runtime::{test_task, RtTask, TestEnds, SAFE_STOP_TICKS};
 use proxgrip::daemon::Command;
 use proxgrip::drive::FaultCause;
 use proxgrip::rt::alloc_count::{self, AllocStats, CountingAllocator};
@@ -19,37 +22,90 @@ use std::hint::black_box;
 #[global_allocator]
 static ALLOC: CountingAllocator = CountingAllocator;
 
+/// The simulated gripper's end of the link (and the link's virtual clock,
+/// if it has one), and what the loop body allocated so far.
+struct Bench {
+    g: RingEndpoint,
+    clock: Option<VirtualClock>,
+    sim: SimGripper,
+    counted: AllocStats,
+}
+
+impl Bench {
+    fn new(cfg: &Config, g: RingEndpoint, clock: Option<VirtualClock>) -> Self {
+        Self {
+            g,
+            clock,
+            sim: SimGripper::new(cfg),
+            counted: AllocStats::default(),
+        }
+    }
+
+    /// Runs `f`, under the counter with `measure`.
+    fn count<R>(&mut self, measure: bool, f: impl FnOnce() -> R) -> R {
+        if !measure {
+            return f();
+        }
+        alloc_count::start();
+        let r = f();
+        let n = alloc_count::stop();
+        self.counted.allocs += n.allocs;
+        self.counted.bytes += n.bytes;
+        r
+    }
+
+    /// Period `k` as a single-threaded driver runs it: the task's `begin`,
+    /// the simulated gripper (frames in, each shown to `seen`; its samples,
+    /// on the SYNC in SYNC mode, and its drive frames out), the task's
+    /// `finish`. The task's halves are counted with `measure`.
+    fn period<T: CanTransport>(
+        &mut self,
+        task: &mut RtTask<T>,
+        k: u64,
+        measure: bool,
+        seen: &mut dyn FnMut(&Frame),
+    ) {
+        let now = 1_000_000_000 + k * 1_000_000;
+        if let Some(c) = &self.clock {
+            c.set(now);
+        }
+        let done = self.count(measure, || task.begin(now));
+        while let Ok(Some(f)) = self.g.try_recv() {
+            seen(&f);
+            self.sim.handle_frame(now, &f);
+        }
+        let sample_at = if task.cycle().mode() == CycleMode::Sync {
+            self.sim.take_sync()
+        } else {
+            Some(now)
+        };
+        if let Some(at) = sample_at {
+            for f in self.sim.tick(at).iter().flatten() {
+                let _ = self.g.try_send(f);
+            }
+        }
+        let g = &mut self.g;
+        self.sim.drain_drive_frames(|f| {
+            let _ = g.try_send(f);
+        });
+        if done.is_none() {
+            self.count(measure, || black_box(task.finish(k)));
+        }
+    }
+}
+
 #[test]
 fn grasp_ticks_allocate_nothing() {
     assert!(alloc_count::is_installed());
     let cfg = Config::default();
     let (d, g) = ringbus::link(64);
-    let (d, mut g) = (d.keep_timestamps(), g.keep_timestamps());
+    let (d, g) = (d.keep_timestamps(), g.keep_timestamps());
     let (mut task, mut ends) = test_task(&cfg, d);
-    let mut sim = SimGripper::new(&cfg);
-    let mut counted = AllocStats::default();
+    let mut bench = Bench::new(&cfg, g, None);
     let mut states = Vec::with_capacity(8);
     let mut can = (0, 0);
-    let mut tick = |task: &mut proxgrip::daemon::runtime::RtTask<_>, k: u64, measure: bool| {
-        let now = 1_000_000_000 + k * 1_000_000;
-        while let Ok(Some(f)) = g.try_recv() {
-            sim.handle_frame(now, &f);
-        }
-        for f in sim.tick(now).iter().flatten() {
-            let _ = g.try_send(f);
-        }
-        if measure {
-            alloc_count::start();
-            black_box(task.tick(k, now));
-            let n = alloc_count::stop();
-            counted.allocs += n.allocs;
-            counted.bytes += n.bytes;
-        } else {
-            task.tick(k, now);
-        }
-    };
     for k in 0..100 {
-        tick(&mut task, k, false);
+        bench.period(&mut task, k, false, &mut |_| {});
         ends.drain();
     }
     assert!(task.core().ready());
@@ -64,7 +120,7 @@ fn grasp_ticks_allocate_nothing() {
                 d_pd: Some(600.0),
             });
         }
-        tick(&mut task, k, true);
+        bench.period(&mut task, k, true, &mut |_| {});
         if states.last() != Some(&task.core().state()) {
             states.push(task.core().state());
         }
@@ -92,18 +148,19 @@ fn grasp_ticks_allocate_nothing() {
     // The e-stop line, an expired request, a latched fault, and the safe stop.
     let line = task.estop_line();
     line.post();
-    tick(&mut task, 6100, true);
+    bench.period(&mut task, 6100, true, &mut |_| {});
     assert_eq!(task.core().state(), DaemonState::Fault);
     ends.command_until(Command::ClearFault, 0);
     for k in 6101..6200 {
-        tick(&mut task, k, true);
+        bench.period(&mut task, k, true, &mut |_| {});
     }
     assert_eq!(task.core().counters().commands_expired, 1);
     ends.request_stop();
-    for k in 6200..6200 + u64::from(proxgrip::daemon::runtime::SAFE_STOP_TICKS) {
-        tick(&mut task, k, true);
+    for k in 6200..6200 + u64::from(SAFE_STOP_TICKS) {
+        bench.period(&mut task, k, true, &mut |_| {});
     }
     ends.drain();
+    let counted = bench.counted;
     assert_eq!(
         counted.allocs, 0,
         "{} bytes allocated in the loop",
@@ -121,42 +178,14 @@ fn grasp_ticks_allocate_nothing() {
 #[test]
 fn sync_mode_grasp_ticks_allocate_nothing() {
     let mut cfg = Config::default();
-    cfg.cycle.mode = proxgrip::daemon::cycle::CycleMode::Sync;
+    cfg.cycle.mode = CycleMode::Sync;
     cfg.cycle.sync_counter_overflow = 240;
-    let (d, mut g, clock) = ringbus::virtual_link(64);
+    let (d, g, clock) = ringbus::virtual_link(64);
     let (mut task, mut ends) = test_task(&cfg, d);
-    let mut sim = SimGripper::new(&cfg);
-    let mut counted = AllocStats::default();
+    let mut bench = Bench::new(&cfg, g, Some(clock));
     let mut states = Vec::with_capacity(8);
-    let mut tick = |task: &mut proxgrip::daemon::runtime::RtTask<_>, k: u64, measure: bool| {
-        let now = 1_000_000_000 + k * 1_000_000;
-        clock.set(now);
-        if measure {
-            alloc_count::start();
-        }
-        let done = task.begin(now);
-        let n = alloc_count::stop();
-        counted.allocs += n.allocs;
-        while let Ok(Some(f)) = g.try_recv() {
-            sim.handle_frame(now, &f);
-        }
-        if let Some(at) = sim.take_sync() {
-            for f in sim.tick(at).iter().flatten() {
-                let _ = g.try_send(f);
-            }
-        }
-        if done.is_none() {
-            if measure {
-                alloc_count::start();
-            }
-            black_box(task.finish(k));
-            let n = alloc_count::stop();
-            counted.allocs += n.allocs;
-            counted.bytes += n.bytes;
-        }
-    };
     for k in 0..100 {
-        tick(&mut task, k, false);
+        bench.period(&mut task, k, false, &mut |_| {});
         ends.drain();
     }
     assert!(task.core().ready());
@@ -165,7 +194,7 @@ fn sync_mode_grasp_ticks_allocate_nothing() {
         d_pd: None,
     });
     for k in 100..6100 {
-        tick(&mut task, k, true);
+        bench.period(&mut task, k, true, &mut |_| {});
         if states.last() != Some(&task.core().state()) {
             states.push(task.core().state());
         }
@@ -182,6 +211,7 @@ fn sync_mode_grasp_ticks_allocate_nothing() {
         ]
     );
     assert_eq!(task.cycle().counters().incomplete, 0);
+    let counted = bench.counted;
     assert_eq!(counted.allocs, 0, "{} bytes allocated", counted.bytes);
 }
 
@@ -191,7 +221,7 @@ fn sync_mode_grasp_ticks_allocate_nothing() {
 #[test]
 fn sync_mode_real_wait_allocates_nothing() {
     let mut cfg = Config::default();
-    cfg.cycle.mode = proxgrip::daemon::cycle::CycleMode::Sync;
+    cfg.cycle.mode = CycleMode::Sync;
     cfg.rt.require_realtime = false;
     cfg.can.sensor_timeout_ms = 50.0;
     cfg.can.feedback_timeout_ms = 50.0;
@@ -235,47 +265,20 @@ mod drives_cfg;
 #[test]
 fn cia402_backend_ticks_allocate_nothing() {
     let cfg = drives_cfg::cia_cfg();
-    let (d, mut g, clock) = ringbus::virtual_link(64);
+    let (d, g, clock) = ringbus::virtual_link(64);
     let (mut task, mut ends) = test_task(&cfg, d);
-    let mut sim = SimGripper::new(&cfg);
-    let mut counted = AllocStats::default();
-    let mut tick =
-        |task: &mut proxgrip::daemon::runtime::RtTask<_>, sim: &mut SimGripper, k: u64| {
-            let now = 1_000_000_000 + k * 1_000_000;
-            clock.set(now);
-            alloc_count::start();
-            let done = task.begin(now);
-            let n = alloc_count::stop();
-            counted.allocs += n.allocs;
-            while let Ok(Some(f)) = g.try_recv() {
-                sim.handle_frame(now, &f);
-            }
-            if let Some(at) = sim.take_sync() {
-                for f in sim.tick(at).iter().flatten() {
-                    let _ = g.try_send(f);
-                }
-            }
-            sim.drain_drive_frames(|f| {
-                let _ = g.try_send(f);
-            });
-            if done.is_none() {
-                alloc_count::start();
-                black_box(task.finish(k));
-                let n = alloc_count::stop();
-                counted.allocs += n.allocs;
-                counted.bytes += n.bytes;
-            }
-        };
+    let mut bench = Bench::new(&cfg, g, Some(clock));
     let k = drive_scenario(
         &mut task,
         &mut ends,
-        &mut sim,
-        &mut tick,
+        &mut bench,
+        &mut |_| {},
         2000,
         Some(|f| f.code != 0),
     );
     assert!(k > 6000);
     assert!(task.cycle().counters().complete > 6000);
+    let counted = bench.counted;
     assert_eq!(counted.allocs, 0, "{} bytes allocated", counted.bytes);
 }
 
@@ -286,29 +289,11 @@ fn cia402_backend_ticks_allocate_nothing() {
 fn mit_backend_ticks_allocate_nothing() {
     let cfg = drives_cfg::mit_cfg();
     let (d, g) = ringbus::link(64);
-    let (d, mut g) = (d.keep_timestamps(), g.keep_timestamps());
+    let (d, g) = (d.keep_timestamps(), g.keep_timestamps());
     let (mut task, mut ends) = test_task(&cfg, d);
-    let mut sim = SimGripper::new(&cfg);
-    let mut counted = AllocStats::default();
-    let mut tick =
-        |task: &mut proxgrip::daemon::runtime::RtTask<_>, sim: &mut SimGripper, k: u64| {
-            let now = 1_000_000_000 + k * 1_000_000;
-            while let Ok(Some(f)) = g.try_recv() {
-                sim.handle_frame(now, &f);
-            }
-            for f in sim.tick(now).iter().flatten() {
-                let _ = g.try_send(f);
-            }
-            sim.drain_drive_frames(|f| {
-                let _ = g.try_send(f);
-            });
-            alloc_count::start();
-            black_box(task.tick(k, now));
-            let n = alloc_count::stop();
-            counted.allocs += n.allocs;
-            counted.bytes += n.bytes;
-        };
-    drive_scenario(&mut task, &mut ends, &mut sim, &mut tick, 500, None);
+    let mut bench = Bench::new(&cfg, g, None);
+    drive_scenario(&mut task, &mut ends, &mut bench, &mut |_| {}, 500, None);
+    let counted = bench.counted;
     assert_eq!(counted.allocs, 0, "{} bytes allocated", counted.bytes);
 }
 
@@ -323,61 +308,49 @@ fn proxgrip_backend_ticks_allocate_nothing() {
     assert_eq!(cfg.drive.protocol, proxgrip::drive::DriveProtocol::Proxgrip);
     cfg.safety.safe_state = proxgrip::config::SafeState::HoldOpen;
     let (d, g) = ringbus::link(64);
-    let (d, mut g) = (d.keep_timestamps(), g.keep_timestamps());
+    let (d, g) = (d.keep_timestamps(), g.keep_timestamps());
     let (mut task, mut ends) = test_task(&cfg, d);
-    let mut sim = SimGripper::new(&cfg);
-    let mut counted = AllocStats::default();
+    let mut bench = Bench::new(&cfg, g, None);
     let codec = proxgrip::can::Codec::from_config(&cfg.can);
     let mut hold_open = 0u64;
-    let mut tick =
-        |task: &mut proxgrip::daemon::runtime::RtTask<_>, sim: &mut SimGripper, k: u64| {
-            let now = 1_000_000_000 + k * 1_000_000;
-            while let Ok(Some(f)) = g.try_recv() {
-                if let Ok(proxgrip::can::Message::MotorCommand(_, c)) =
-                    codec.decode(&f).map(|d| d.message)
-                {
-                    hold_open += u64::from(c.mode == proxgrip::can::codec::DriveMode::HoldOpen);
-                }
-                sim.handle_frame(now, &f);
-            }
-            for f in sim.tick(now).iter().flatten() {
-                let _ = g.try_send(f);
-            }
-            alloc_count::start();
-            black_box(task.tick(k, now));
-            let n = alloc_count::stop();
-            counted.allocs += n.allocs;
-            counted.bytes += n.bytes;
-        };
+    let mut seen = |f: &Frame| {
+        if let Ok(proxgrip::can::Message::MotorCommand(_, c)) = codec.decode(f).map(|d| d.message) {
+            hold_open += u64::from(c.mode == proxgrip::can::codec::DriveMode::HoldOpen);
+        }
+    };
     drive_scenario(
         &mut task,
         &mut ends,
-        &mut sim,
-        &mut tick,
+        &mut bench,
+        &mut seen,
         500,
         Some(|f| f.cause == FaultCause::DriveReported && f.code == 0),
     );
-    let c = sim.counters();
+    let c = bench.sim.counters();
     assert!(c.commands > 6000 && c.rejected == 0, "{c:?}");
     assert!(hold_open > 2 * 40, "the drive fault held open: {hold_open}");
+    let counted = bench.counted;
     assert_eq!(counted.allocs, 0, "{} bytes allocated", counted.bytes);
 }
 
-/// The drive backends' common run, ticked by `tick` (which counts the
-/// allocations): until both drives are enabled (within `enable_ticks`), a
-/// whole grasp, an e-stop and its clear, with `drive_fault` a drive fault
-/// (CiA 402: EMCY, 0x603F; proxgrip: the status bit) whose latched details
-/// it must satisfy, and its clear, then the safe stop. Returns the ticks run.
-fn drive_scenario<T: proxgrip::can::CanTransport>(
-    task: &mut proxgrip::daemon::runtime::RtTask<T>,
-    ends: &mut proxgrip::daemon::runtime::TestEnds,
-    sim: &mut SimGripper,
-    tick: &mut dyn FnMut(&mut proxgrip::daemon::runtime::RtTask<T>, &mut SimGripper, u64),
+/// The drive backends' common run, every period counted ([`Bench::period`],
+/// the gripper's received frames shown to `seen`): until both drives are
+/// enabled (within `enable_ticks`), a whole grasp, an e-stop and its clear,
+/// with `drive_fault` a drive fault (CiA 402: EMCY, 0x603F; proxgrip: the
+/// status bit) whose latched details it must satisfy, and its clear, then
+/// the safe stop. Returns the ticks run.
+fn drive_scenario<T: CanTransport>(
+    task: &mut RtTask<T>,
+    ends: &mut TestEnds,
+    bench: &mut Bench,
+    seen: &mut dyn FnMut(&Frame),
     enable_ticks: u64,
     drive_fault: Option<fn(&proxgrip::drive::DriveFault) -> bool>,
 ) -> u64 {
     let mut states = Vec::with_capacity(8);
     let mut k = 0;
+    let mut tick =
+        |task: &mut RtTask<T>, bench: &mut Bench, k: u64| bench.period(task, k, true, seen);
     while !(task.core().ready()
         && task
             .core()
@@ -387,7 +360,7 @@ fn drive_scenario<T: proxgrip::can::CanTransport>(
             .all(|d| d.state == Some(proxgrip::drive::DriveState::Enabled)))
     {
         assert!(k < enable_ticks, "drives never enabled");
-        tick(task, sim, k);
+        tick(task, bench, k);
         ends.drain();
         k += 1;
     }
@@ -396,7 +369,7 @@ fn drive_scenario<T: proxgrip::can::CanTransport>(
         d_pd: None,
     });
     for _ in 0..6000 {
-        tick(task, sim, k);
+        tick(task, bench, k);
         k += 1;
         if states.last() != Some(&task.core().state()) {
             states.push(task.core().state());
@@ -416,24 +389,24 @@ fn drive_scenario<T: proxgrip::can::CanTransport>(
     // E-stop: quick stop; clear.
     task.estop_line().post();
     for _ in 0..50 {
-        tick(task, sim, k);
+        tick(task, bench, k);
         k += 1;
     }
     assert_eq!(task.core().state(), DaemonState::Fault);
     ends.command(Command::ClearFault);
     for _ in 0..200 {
-        tick(task, sim, k);
+        tick(task, bench, k);
         k += 1;
     }
     ends.drain();
     if let Some(latched_ok) = drive_fault {
         // A drive fault (CiA 402: EMCY, 0x603F by SDO); clear.
-        sim.set_faults(proxgrip::sim::node::SimFaults {
+        bench.sim.set_faults(proxgrip::sim::node::SimFaults {
             drive_fault: [true, false],
             ..Default::default()
         });
         for _ in 0..50 {
-            tick(task, sim, k);
+            tick(task, bench, k);
             k += 1;
         }
         assert_eq!(
@@ -442,18 +415,18 @@ fn drive_scenario<T: proxgrip::can::CanTransport>(
         );
         let latched = task.core().snapshot().drives[0].latched;
         assert!(latched.as_ref().is_some_and(latched_ok), "{latched:?}");
-        sim.set_faults(Default::default());
+        bench.sim.set_faults(Default::default());
         ends.command(Command::ClearFault);
         for _ in 0..300 {
-            tick(task, sim, k);
+            tick(task, bench, k);
             k += 1;
         }
         ends.drain();
     }
     assert!(task.core().fault().is_none(), "{:?}", task.core().fault());
     ends.request_stop();
-    for _ in 0..proxgrip::daemon::runtime::SAFE_STOP_TICKS {
-        tick(task, sim, k);
+    for _ in 0..SAFE_STOP_TICKS {
+        tick(task, bench, k);
         k += 1;
     }
     k

@@ -1,5 +1,5 @@
 //! `proxgripd`: the gripper daemon. A thin front end over
-//! [`proxgrip::daemon::runtime`]; see `docs/operations.md`.
+//! [`proxgrip::daemon::host`]; see `docs/operations.md`.
 
 #[macro_use]
 #[path = "common/mod.rs"]
@@ -10,7 +10,7 @@ use proxgrip::can::codec::DaemonState;
 use proxgrip::can::{ringbus, SocketCanTransport};
 use proxgrip::config::Config;
 use proxgrip::daemon::api::{ApiServer, Backend};
-use proxgrip::daemon::runtime::{Daemon, LiveSnapshot, StartOptions, SubmitError};
+use proxgrip::daemon::host::{Daemon, LiveSnapshot, StartOptions, SubmitError};
 use proxgrip::daemon::Command;
 use proxgrip::sim::{output, realtime, run_grasp};
 use std::path::PathBuf;

@@ -5,7 +5,9 @@ pub mod api;
 pub mod core;
 pub mod cycle;
 pub mod fault;
-pub mod runtime;
+pub mod host;
+/// The former name of [`host`], kept so existing paths still resolve.
+pub use host as runtime;
 
 pub use self::core::{
     Command, CommandError, Core, Counters, GraspReport, Record, Snapshot, TxFrames,

@@ -36,6 +36,11 @@ pub mod runner;
 pub mod sched;
 pub mod stats;
 
+/// Stack of the non-RT service threads (housekeeping, API, live view).
+/// `mlockall` (MCL_FUTURE) makes every mapped stack resident, so they are
+/// kept small.
+pub const SERVICE_STACK: usize = 256 << 10;
+
 pub use clock::{now_ns, sleep_until_ns, Deadline};
 pub use config::{RtConfig, RtConfigError};
 pub use error::RtError;

@@ -7,29 +7,48 @@
 //! t, samples out); the daemon takes the samples, its queued commands, and
 //! ticks (commands out).
 //!
-//! In `[cycle] mode = "sync"` the daemon first reads what is waiting and
-//! sends the SYNC, the gripper samples on it, and the daemon waits for the
-//! cycle's inputs through the bus's virtual-time wait (the bus clock moves
-//! to a delayed frame or to the deadline), then ticks at that time — the
-//! same read path ([`crate::daemon::runtime::receive`]) as the RT loop.
+//! The daemon side is the RT loop's own body
+//! ([`crate::daemon::host::task::LoopBody`]): [`InLoop::step`] runs its
+//! `begin`, the simulated gripper, then its `finish`, on a core and cycle kept
+//! here in view. In `[cycle] mode = "sync"`, `begin` reads what is waiting and
+//! sends the SYNC, the gripper samples on it, and `finish` waits for the
+//! cycle's inputs through the bus's virtual-time wait (the bus clock moves to
+//! a delayed frame or to the deadline), then ticks at that time.
+//!
+//! Two differences from the daemon's loop, both because this driver is one
+//! thread in virtual time: client commands go to the core directly at the tick
+//! boundary ([`InLoop::command`], with the core's verdict at once) instead of
+//! through the command ring, and reads are not bounded per tick (a read costs
+//! no real time here). Drive events stay queued in the core for the caller
+//! ([`Core::pop_drive_event`]).
 
 use crate::can::{CanTransport, MemBus, MemEndpoint};
 use crate::config::Config;
 use crate::daemon::cycle::{Cycle, CycleMode};
-use crate::daemon::runtime::receive;
+use crate::daemon::host::rings::{HostEnds, Rings};
+use crate::daemon::host::task::LoopBody;
+use crate::daemon::host::EStopLine;
 use crate::daemon::{Command, CommandError, Core, Record};
 use crate::sim::node::SimGripper;
+use std::sync::Arc;
 
 /// Node names on the in-memory bus.
 pub const DAEMON_NODE: &str = "proxgripd";
 /// Node name of the simulated gripper.
 pub const GRIPPER_NODE: &str = "gripper";
 
+/// Telemetry records between two periods at most: one per [`InLoop::step`],
+/// drained by it.
+const RECORD_RING: usize = 4;
+
 /// A daemon and a simulated gripper on one in-memory bus.
 pub struct InLoop {
     /// The bus (fault injection, clock).
     pub bus: MemBus,
-    daemon_ep: MemEndpoint,
+    /// The RT loop's body on the daemon's endpoint.
+    body: LoopBody<MemEndpoint>,
+    /// The other ends of its rings (the records come back here).
+    host: HostEnds,
     gripper_ep: MemEndpoint,
     /// The daemon core under test.
     pub core: Core,
@@ -39,6 +58,7 @@ pub struct InLoop {
     pub cycle: Cycle,
     now_ns: u64,
     period_ns: u64,
+    tick: u64,
 }
 
 impl InLoop {
@@ -47,15 +67,24 @@ impl InLoop {
         let bus = MemBus::with_seed(cfg.sensor.noise_seed);
         let daemon_ep = bus.endpoint(DAEMON_NODE);
         let gripper_ep = bus.endpoint(GRIPPER_NODE);
+        let (rt, host) = Rings {
+            telemetry: RECORD_RING,
+            can_frames: 0,
+            drive_events: false,
+            estop: Arc::new(EStopLine::default()),
+        }
+        .split();
         Self {
             bus,
-            daemon_ep,
+            body: LoopBody::new(daemon_ep, rt).unbounded(),
+            host,
             gripper_ep,
             core: Core::new(cfg),
             gripper: SimGripper::new(cfg),
             cycle: Cycle::for_config(cfg),
             now_ns: 1_000_000_000,
             period_ns: (cfg.control.period * 1e9).round() as u64,
+            tick: 0,
         }
     }
 
@@ -69,27 +98,16 @@ impl InLoop {
         self.core.handle_command(self.now_ns, cmd)
     }
 
-    /// One control period.
+    /// One control period: the loop body's `begin`, the simulated gripper
+    /// (it takes the commands that arrived and ticks: plant up to t, samples
+    /// out, on the SYNC in SYNC mode), then the body's `finish`.
     pub fn step(&mut self) -> Record {
         self.now_ns += self.period_ns;
         let now = self.now_ns;
         self.bus.set_now(now);
         let sync = self.cycle.mode() == CycleMode::Sync;
-        let mut budget = usize::MAX;
-        if sync {
-            receive(
-                &mut self.daemon_ep,
-                &mut self.core,
-                &mut self.cycle,
-                now,
-                &mut budget,
-                false,
-                &mut |_| {},
-            );
-            if let Some(f) = self.cycle.open(self.bus.now()) {
-                let _ = self.daemon_ep.try_send(&f);
-            }
-        }
+        // No orderly stop is ever asked for here, so `begin` never ends the tick.
+        let _ = self.body.begin(&mut self.core, &mut self.cycle, now);
         while let Ok(Some(f)) = self.gripper_ep.try_recv() {
             self.gripper.handle_frame(now, &f);
         }
@@ -111,29 +129,13 @@ impl InLoop {
                 let _ = ep.try_send(f);
             });
         }
-        receive(
-            &mut self.daemon_ep,
-            &mut self.core,
-            &mut self.cycle,
-            now,
-            &mut budget,
-            sync,
-            &mut |_| {},
-        );
-        let t = if sync {
-            self.cycle.close();
-            self.bus.now().max(now)
-        } else {
-            now
-        };
-        self.core.handle_bus_state(self.daemon_ep.bus_state());
-        let (frames, rec) = self.core.tick(t);
-        for f in frames.iter() {
-            let _ = self.daemon_ep.try_send(f);
-        }
-        rec
+        let _ = self.body.finish(&mut self.core, &mut self.cycle, self.tick);
+        self.tick += 1;
+        while self.host.snap_rx.pop().is_ok() {}
+        // `finish` publishes exactly one record, into a ring drained here
+        // every period: it is always there.
+        self.host.telem_rx.pop().unwrap_or_default()
     }
-
     /// Steps until `done` holds or `max_steps` ran; returns the steps taken.
     pub fn run_until(
         &mut self,

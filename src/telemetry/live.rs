@@ -102,7 +102,7 @@ impl LiveServer {
         let s = stop.clone();
         let thread = std::thread::Builder::new()
             .name("proxgrip-live".into())
-            .stack_size(crate::daemon::runtime::SERVICE_STACK)
+            .stack_size(crate::rt::SERVICE_STACK)
             .spawn(move || server.run(&s))?;
         tracing::info!(url = %format!("ws://{addr}"), "live view (Foxglove WebSocket) listening");
         Ok(LiveServer {

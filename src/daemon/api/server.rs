@@ -539,7 +539,7 @@ fn spawn(
     let d = dispatch.clone();
     std::thread::Builder::new()
         .name(name.into())
-        .stack_size(crate::daemon::runtime::SERVICE_STACK)
+        .stack_size(crate::rt::SERVICE_STACK)
         .spawn(move || tracing::dispatcher::with_default(&d, f))
         .map_err(ApiError::Spawn)
 }
