@@ -16,6 +16,7 @@ use proxgrip::daemon::runtime::{test_task, RtTask, TestEnds, SAFE_STOP_TICKS};
 use proxgrip::daemon::Command;
 use proxgrip::drive::FaultCause;
 use proxgrip::rt::alloc_count::{self, AllocStats, CountingAllocator};
+use proxgrip::sim::inloop::gripper_period;
 use proxgrip::sim::node::SimGripper;
 use std::hint::black_box;
 
@@ -55,9 +56,9 @@ impl Bench {
     }
 
     /// Period `k` as a single-threaded driver runs it: the task's `begin`,
-    /// the simulated gripper (frames in, each shown to `seen`; its samples,
-    /// on the SYNC in SYNC mode, and its drive frames out), the task's
-    /// `finish`. The task's halves are counted with `measure`.
+    /// the simulated gripper ([`gripper_period`], its received frames shown
+    /// to `seen`), the task's `finish`. The task's halves are counted with
+    /// `measure`.
     fn period<T: CanTransport>(
         &mut self,
         task: &mut RtTask<T>,
@@ -70,24 +71,8 @@ impl Bench {
             c.set(now);
         }
         let done = self.count(measure, || task.begin(now));
-        while let Ok(Some(f)) = self.g.try_recv() {
-            seen(&f);
-            self.sim.handle_frame(now, &f);
-        }
-        let sample_at = if task.cycle().mode() == CycleMode::Sync {
-            self.sim.take_sync()
-        } else {
-            Some(now)
-        };
-        if let Some(at) = sample_at {
-            for f in self.sim.tick(at).iter().flatten() {
-                let _ = self.g.try_send(f);
-            }
-        }
-        let g = &mut self.g;
-        self.sim.drain_drive_frames(|f| {
-            let _ = g.try_send(f);
-        });
+        let sync = task.cycle().mode() == CycleMode::Sync;
+        gripper_period(&mut self.sim, &mut self.g, now, sync, seen);
         if done.is_none() {
             self.count(measure, || black_box(task.finish(k)));
         }

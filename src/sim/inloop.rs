@@ -22,7 +22,7 @@
 //! no real time here). Drive events stay queued in the core for the caller
 //! ([`Core::pop_drive_event`]).
 
-use crate::can::{CanTransport, MemBus, MemEndpoint};
+use crate::can::{CanTransport, Frame, MemBus, MemEndpoint};
 use crate::config::Config;
 use crate::daemon::cycle::{Cycle, CycleMode};
 use crate::daemon::host::rings::{HostEnds, Rings};
@@ -36,6 +36,36 @@ use std::sync::Arc;
 pub const DAEMON_NODE: &str = "proxgripd";
 /// Node name of the simulated gripper.
 pub const GRIPPER_NODE: &str = "gripper";
+
+/// The simulated gripper's half of a period, between the loop body's
+/// `begin` and `finish` (one thread): it takes the frames that arrived on
+/// `ep` (each shown to `seen`) and sends its drives' answers, then samples
+/// (in SYNC mode at the SYNC it received, if any; else at `now`) and sends
+/// the samples and what its drives answered since.
+pub fn gripper_period(
+    gripper: &mut SimGripper,
+    ep: &mut impl CanTransport,
+    now: u64,
+    sync: bool,
+    seen: &mut dyn FnMut(&Frame),
+) {
+    while let Ok(Some(f)) = ep.try_recv() {
+        seen(&f);
+        gripper.handle_frame(now, &f);
+    }
+    gripper.drain_drive_frames(|f| {
+        let _ = ep.try_send(f);
+    });
+    let sample_at = if sync { gripper.take_sync() } else { Some(now) };
+    if let Some(at) = sample_at {
+        for f in gripper.tick(at).iter().flatten() {
+            let _ = ep.try_send(f);
+        }
+        gripper.drain_drive_frames(|f| {
+            let _ = ep.try_send(f);
+        });
+    }
+}
 
 /// Telemetry records between two periods at most: one per [`InLoop::step`],
 /// drained by it.
@@ -108,27 +138,13 @@ impl InLoop {
         let sync = self.cycle.mode() == CycleMode::Sync;
         // No orderly stop is ever asked for here, so `begin` never ends the tick.
         let _ = self.body.begin(&mut self.core, &mut self.cycle, now);
-        while let Ok(Some(f)) = self.gripper_ep.try_recv() {
-            self.gripper.handle_frame(now, &f);
-        }
-        let ep = &mut self.gripper_ep;
-        self.gripper.drain_drive_frames(|f| {
-            let _ = ep.try_send(f);
-        });
-        let sample_at = if sync {
-            self.gripper.take_sync()
-        } else {
-            Some(now)
-        };
-        if let Some(at) = sample_at {
-            for f in self.gripper.tick(at).iter().flatten() {
-                let _ = self.gripper_ep.try_send(f);
-            }
-            let ep = &mut self.gripper_ep;
-            self.gripper.drain_drive_frames(|f| {
-                let _ = ep.try_send(f);
-            });
-        }
+        gripper_period(
+            &mut self.gripper,
+            &mut self.gripper_ep,
+            now,
+            sync,
+            &mut |_| {},
+        );
         let _ = self.body.finish(&mut self.core, &mut self.cycle, self.tick);
         self.tick += 1;
         while self.host.snap_rx.pop().is_ok() {}

@@ -30,7 +30,7 @@ pub mod task;
 #[cfg(any(test, feature = "testing"))]
 pub mod testing;
 
-/// Stack of the non-RT service threads (moved to [`crate::rt`]).
+/// Stack of the non-RT service threads ([`crate::rt::SERVICE_STACK`]).
 pub use crate::rt::SERVICE_STACK;
 pub use client::{ControlHandle, SubmitError};
 pub use daemon::{Daemon, RuntimeError, Shutdown, StartOptions};

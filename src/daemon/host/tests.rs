@@ -30,11 +30,10 @@ fn loop_takes(task: &mut RtTask<RingEndpoint>) {
     task.ack_estop(taken);
 }
 
-/// Also-check (a) of issue 21: housekeeping drained records without an
-/// e-stop (a `clear`), then an API e-stop was posted, written and taken
-/// by the loop before housekeeping looked at the line: it saw nothing
-/// pending and removed the file the API had just answered "persisted"
-/// for (until the next pass, 5 ms later, wrote it again).
+/// Housekeeping drains records without an e-stop (a `clear`) while an API
+/// e-stop is posted, written and taken by the loop: by the time it looks
+/// at the line nothing is pending, so only the mark taken before the drain
+/// keeps it from removing the file the API answered "persisted" for.
 #[test]
 fn an_estop_taken_during_the_drain_keeps_the_latch_file() {
     let dir = tempfile::tempdir().unwrap();
@@ -94,11 +93,10 @@ fn sigusr1_between_take_and_ack_keeps_the_latch_file() {
     );
 }
 
-/// Also-check (c) of issue 21: housekeeping failed to spawn after the
-/// loop had started, and `start` dropped the loop's handle: the loop ran
-/// on, detached, commanding the drives, with nobody to stop it. Now the
-/// loop stops as in an orderly exit (the safe-stop periods) and the
-/// error names the thread.
+/// Housekeeping fails to spawn after the loop has started: the loop must
+/// not run on detached, commanding the drives with nobody to stop it. It
+/// stops as in an orderly exit (the safe-stop periods) and the error names
+/// the thread.
 #[test]
 fn a_failed_housekeeping_spawn_stops_the_loop_safely() {
     use crate::can::codec::MotorCommand;
