@@ -8,7 +8,7 @@
 //! ticks (commands out).
 //!
 //! The daemon side is the RT loop's own body
-//! ([`crate::daemon::host::task::LoopBody`]): [`InLoop::step`] runs its
+//! (`daemon::host::task::LoopBody`): [`InLoop::step`] runs its
 //! `begin`, the simulated gripper, then its `finish`, on a core and cycle kept
 //! here in view. In `[cycle] mode = "sync"`, `begin` reads what is waiting and
 //! sends the SYNC, the gripper samples on it, and `finish` waits for the

@@ -1,5 +1,5 @@
 //! The e-stop latch file: an e-stop survives a restart. The API thread
-//! writes it before answering an e-stop; housekeeping's [`LatchKeeper`]
+//! writes it before answering an e-stop; housekeeping's `LatchKeeper`
 //! keeps it in step with what the loop's records show.
 
 use super::estop::EStopLine;

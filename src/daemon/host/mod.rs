@@ -6,7 +6,7 @@
 //! - `proxgrip-rt` (SCHED_FIFO, [`crate::rt::spawn`]): each period drains at most
 //!   [`MAX_RX_PER_TICK`] frames, applies queued commands, ticks the core and
 //!   sends its frames ([`task`]). It talks to the rest only through lock-free
-//!   SPSC rings ([`rings`]): commands in, replies / telemetry records /
+//!   SPSC rings (`rings`): commands in, replies / telemetry records /
 //!   snapshots out. It never allocates, locks, blocks or logs
 //!   (`tests/daemon_no_alloc.rs`).
 //! - `proxgrip-hk` (normal priority, [`housekeeping`]): drains telemetry into

@@ -1,8 +1,8 @@
 //! The loop body: one period of the daemon on the `proxgrip-rt` thread.
 //!
-//! [`RtTask`] owns the sans-IO [`Core`], its [`Cycle`] and a [`LoopBody`]
+//! [`RtTask`] owns the sans-IO [`Core`], its [`Cycle`] and a `LoopBody`
 //! (the transport and the loop's ends of the rings). The body's
-//! [`LoopBody::begin`] / [`LoopBody::finish`] borrow the core and cycle, so
+//! `LoopBody::begin` / `LoopBody::finish` borrow the core and cycle, so
 //! the virtual-time driver ([`crate::sim::inloop`]) runs this same code on a
 //! core it keeps in view, with its simulated gripper between the two halves.
 
@@ -78,14 +78,14 @@ impl<T: CanTransport> RtTask<T> {
         }
     }
 
-    /// The top of a tick ([`LoopBody::begin`]). Single-threaded drivers let
+    /// The top of a tick (`LoopBody::begin`). Single-threaded drivers let
     /// their simulated nodes answer the SYNC between this and [`Self::finish`].
     pub fn begin(&mut self, now_ns: u64) -> Option<LoopControl> {
         self.body.begin(&mut self.core, &mut self.cycle, now_ns)
     }
 
     /// The rest of a tick after [`Self::begin`] returned `None`
-    /// ([`LoopBody::finish`]).
+    /// (`LoopBody::finish`).
     pub fn finish(&mut self, tick: u64) -> LoopControl {
         self.body.finish(&mut self.core, &mut self.cycle, tick)
     }
@@ -348,7 +348,7 @@ impl<T: CanTransport> LoopBody<T> {
 /// passed, sleeping in [`CanTransport::wait_readable`] in between (bounded
 /// by the deadline: never a spin). Frames go to [`Core::handle_frame`] with
 /// loop time `now_ns` (and, while waiting, to [`Cycle::note`]). Returns the
-/// receive errors seen. [`LoopBody`] reads through this.
+/// receive errors seen. `LoopBody` reads through this.
 #[allow(clippy::too_many_arguments)]
 pub fn receive<T: CanTransport>(
     transport: &mut T,
