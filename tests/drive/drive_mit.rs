@@ -2,9 +2,7 @@
 //! virtual time (1 ms cycle, 10 kHz inner loop).
 
 use proxgrip::drive::mit::sim::{MitSimActuator, MitSimFaults};
-use proxgrip::drive::mit::{
-    MitCodec, MitConfig, MitDrive, MitIncoming, MitModel, MitRanges, Special,
-};
+use proxgrip::drive::mit::{MitCodec, MitConfig, MitDrive, MitIncoming, MitRanges, Special};
 use proxgrip::drive::{
     DriveBackend, DriveCommand, DriveRequest, DriveState, DriveTransmission, FaultCause, TxFrames,
     VelocityUnit,
@@ -25,22 +23,7 @@ fn trans() -> DriveTransmission {
     }
 }
 
-fn cfg() -> MitConfig {
-    MitConfig {
-        node_ids: [1, 2],
-        model: Some(MitModel::Ak80_9),
-        p_max: None,
-        v_max: None,
-        t_max: None,
-        kp_max: None,
-        kd_max: None,
-        reply_id: 0,
-        feedback_timeout_ms: 10,
-        max_temperature_c: 80,
-        impedance_on_drive: false,
-        actuator_can_timeout_ms: 0,
-    }
-}
+use crate::support::drives::mit_backend as cfg;
 
 struct Rig {
     drive: MitDrive,
@@ -531,12 +514,10 @@ fn the_travel_range_must_fit_p_max_through_the_transmission() {
 // in-memory bus, in virtual time.
 // ---------------------------------------------------------------------------
 
-#[path = "support/drives.rs"]
-mod drives_cfg;
+use crate::support::drives as drives_cfg;
 
+use crate::support::rig::{Rig as _, GRASP};
 use proxgrip::config::Config;
-use proxgrip::daemon::Command;
-use proxgrip::sim::inloop::InLoop;
 
 /// The gains' wire ranges for on-drive impedance on the 10 mm lever: K_i up
 /// to 2·f_d_max/min_object_width = 1000 N/m is K_p ≤ 0.125 N·m/rad
@@ -579,22 +560,9 @@ struct Outcome {
 }
 
 fn grasp_outcome(cfg: &Config) -> Outcome {
-    let mut l = InLoop::new(cfg);
-    let n = l.run_until(500, |l, _| {
-        l.core.ready()
-            && l.core
-                .snapshot()
-                .drives
-                .iter()
-                .all(|d| d.state == Some(DriveState::Enabled))
-    });
-    assert!(n < 500, "{:?}", l.core.snapshot().drives);
-    l.run_until(20, |_, _| false);
-    l.command(Command::Grasp {
-        f_d: None,
-        d_pd: None,
-    })
-    .unwrap();
+    let (mut l, _) = drives_cfg::until_enabled(cfg, 500);
+    l.run(20);
+    l.command(GRASP).unwrap();
     let mut peak: f64 = 0.0;
     let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
     let mut last = None;
@@ -630,7 +598,7 @@ fn pct(a: f64, b: f64) -> f64 {
 /// on-drive impedance with 0, 2, 5 and 10 ms added each way on the
 /// actuators' CAN link. Asserts the 2 % bound on final K_i, held force,
 /// peak force and sinkage at 0 ms and at 2 ms.
-/// `cargo test --test drive_mit impedance_on_drive -- --nocapture`
+/// `cargo test --test drive drive_mit::impedance_on_drive -- --nocapture`
 #[test]
 fn impedance_on_drive_grasp_equals_torque_mode_within_2_percent() {
     let mut rows = Vec::new();

@@ -7,6 +7,7 @@
 //! same thread between the task's two halves ([`Bench::period`]), outside the
 //! counted region.
 
+use crate::support::rig::GRASP;
 use proxgrip::can::codec::DaemonState;
 use proxgrip::can::ringbus::{self, RingEndpoint, VirtualClock};
 use proxgrip::can::{CanTransport, Frame};
@@ -15,13 +16,10 @@ use proxgrip::daemon::cycle::CycleMode;
 use proxgrip::daemon::runtime::{test_task, RtTask, TestEnds, SAFE_STOP_TICKS};
 use proxgrip::daemon::Command;
 use proxgrip::drive::FaultCause;
-use proxgrip::rt::alloc_count::{self, AllocStats, CountingAllocator};
+use proxgrip::rt::alloc_count::{self, AllocStats};
 use proxgrip::sim::inloop::gripper_period;
 use proxgrip::sim::node::SimGripper;
 use std::hint::black_box;
-
-#[global_allocator]
-static ALLOC: CountingAllocator = CountingAllocator;
 
 /// The simulated gripper's end of the link (and the link's virtual clock,
 /// if it has one), and what the loop body allocated so far.
@@ -94,10 +92,7 @@ fn grasp_ticks_allocate_nothing() {
         ends.drain();
     }
     assert!(task.core().ready());
-    ends.command(Command::Grasp {
-        f_d: None,
-        d_pd: None,
-    });
+    ends.command(GRASP);
     for k in 100..6100 {
         if k == 3000 {
             ends.command(Command::SetGains {
@@ -174,10 +169,7 @@ fn sync_mode_grasp_ticks_allocate_nothing() {
         ends.drain();
     }
     assert!(task.core().ready());
-    ends.command(Command::Grasp {
-        f_d: None,
-        d_pd: None,
-    });
+    ends.command(GRASP);
     for k in 100..6100 {
         bench.period(&mut task, k, true, &mut |_| {});
         if states.last() != Some(&task.core().state()) {
@@ -239,8 +231,7 @@ fn sync_mode_real_wait_allocates_nothing() {
     assert_eq!(counted.allocs, 0);
 }
 
-#[path = "support/drives.rs"]
-mod drives_cfg;
+use crate::support::drives as drives_cfg;
 
 /// With CiA 402 drive backends (`[drive] protocol = "cia402"`, SYNC mode):
 /// counted from the first tick, so the bring-up (NMT, every SDO step of the
@@ -349,10 +340,7 @@ fn drive_scenario<T: CanTransport>(
         ends.drain();
         k += 1;
     }
-    ends.command(Command::Grasp {
-        f_d: None,
-        d_pd: None,
-    });
+    ends.command(GRASP);
     for _ in 0..6000 {
         tick(task, bench, k);
         k += 1;
