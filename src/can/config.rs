@@ -1,19 +1,11 @@
 //! [`CanConfig`]: the `[can]` section of the daemon configuration.
 
 use super::spec::ID_SPAN;
+use crate::config::check::{Checker, Violation};
 use serde::{Deserialize, Serialize};
 
-/// Why a [`CanConfig`] was rejected; names the key.
-#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-#[error("`can.{key}` = {value} is invalid: must be {allowed}")]
-pub struct CanConfigError {
-    /// Key inside `[can]`, e.g. `base_id`.
-    pub key: &'static str,
-    /// The rejected value as text.
-    pub value: String,
-    /// Human-readable allowed range.
-    pub allowed: &'static str,
-}
+/// Why a [`CanConfig`] was rejected; names the key (`can.*`).
+pub type CanConfigError = Violation;
 
 /// CAN bus settings. Defaults: `can0`, base ID 0x100, the protocol's timeouts.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -55,12 +47,10 @@ impl Default for CanConfig {
 impl CanConfig {
     /// Check every value; the error names the first bad key.
     pub fn validate(&self) -> Result<(), CanConfigError> {
-        let fail = |key, value: String, allowed| {
-            Err(CanConfigError {
-                key,
-                value,
-                allowed,
-            })
+        let fail = |key: &str, value: String, allowed| {
+            let mut c = Checker::new();
+            c.scope("can").fail(key, value, allowed);
+            c.first()
         };
         let name_ok = !self.interface.is_empty()
             && self.interface.len() < libc::IFNAMSIZ
@@ -127,7 +117,7 @@ mod tests {
         for (key, edit) in cases {
             let mut c = CanConfig::default();
             edit(&mut c);
-            assert_eq!(c.validate().unwrap_err().key, key);
+            assert_eq!(c.validate().unwrap_err().key, format!("can.{key}"));
         }
     }
 }

@@ -6,10 +6,15 @@
 //!
 //! Pure and allocation-free: no clocks, sockets or threads.
 
+pub mod config;
 pub mod mvdc;
 pub mod plausibility;
 pub mod stability;
 pub mod vdyn;
 
+pub use config::{
+    ControlConfig, ControlSections, DeformationConfig, ImpactReductionConfig, PlausibilityConfig,
+    SimultaneousContactConfig,
+};
 pub use mvdc::{GraspGains, Internals, Mvdc, Output, Params, Sample, StartError};
 pub use plausibility::{Phase, PlausibilityParams, SampleGate, StuckMonitor};

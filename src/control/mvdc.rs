@@ -34,9 +34,9 @@
 //! impulse cut off by a bound is paid back by the opposite one before K_i
 //! moves again. No filter is applied.
 
+use super::config::ControlSections;
 use super::plausibility::{ln_or_neg_inf, PlausibilityParams, SampleGate, HELD_ENCODER};
 use super::vdyn::{PerMass, VParams, VState};
-use crate::config::Config;
 
 /// One sampled reading of both fingers.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -97,7 +97,7 @@ pub enum StartError {
     Implausible,
 }
 
-/// Fixed parameters of the controller, derived from [`Config`].
+/// Fixed parameters of the controller, derived from its configuration sections.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Params {
     /// `control.period` [s]: the step length the parameters were checked
@@ -140,9 +140,11 @@ pub struct Params {
 }
 
 impl Params {
-    /// Takes the controller's parameters from a validated configuration.
-    pub fn from_config(c: &Config) -> Self {
-        let k = &c.control;
+    /// Takes the controller's parameters from validated sections (a
+    /// `&Config` converts into them).
+    pub fn from_config<'a>(c: impl Into<ControlSections<'a>>) -> Self {
+        let c = c.into();
+        let k = c.control;
         let (s, i, d) = (&k.simultaneous_contact, &k.impact_reduction, &k.deformation);
         Self {
             period: k.period,

@@ -28,8 +28,9 @@
 //! detected once its finger moves again relative to the object while both
 //! O-ToF readings are informative (docs/robustness.md).
 
+use super::config::ControlSections;
 use super::Sample;
-use crate::config::{Config, RliModel};
+use crate::plant::config::RliModel;
 
 /// Bit of [`Verdict::held`]: ξ_j held (bit j).
 pub const HELD_XI: u8 = 0b0000_0001;
@@ -38,7 +39,7 @@ pub const HELD_L: u8 = 0b0000_0100;
 /// Bit of [`Verdict::held`]: the encoder values were implausible, the sample was not used.
 pub const HELD_ENCODER: u8 = 0b0001_0000;
 
-/// The plausibility bounds, derived from [`Config`].
+/// The plausibility bounds, derived from the controller's sections.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PlausibilityParams {
     /// Whether the gate is on (off: every finite sample passes, for comparison runs).
@@ -70,17 +71,18 @@ pub struct PlausibilityParams {
 }
 
 impl PlausibilityParams {
-    /// From a validated configuration.
-    pub fn from_config(c: &Config) -> Self {
+    /// From validated sections (a `&Config` converts into them).
+    pub fn from_config<'a>(c: impl Into<ControlSections<'a>>) -> Self {
+        let c = c.into();
         let p = &c.control.plausibility;
-        let n = &c.sensor;
+        let n = c.sensor;
         // The steepest d ln ξ/dl of the model over its range (eq. 14: c;
         // eq. 7: n/(l + l0), largest at the saturation sinkage).
         let slope = match n.rli_model {
             RliModel::Exponential => n.rli_c.abs(),
             RliModel::Power => n.power_n / (n.power_l0 - n.rli_saturation_sinkage),
         };
-        let g = &c.gripper;
+        let g = c.gripper;
         let m = p.travel_margin;
         Self {
             enabled: p.enabled,
@@ -373,9 +375,10 @@ pub struct StuckMonitor {
 }
 
 impl StuckMonitor {
-    /// A monitor for a validated configuration.
-    pub fn new(c: &Config) -> Self {
-        let n = &c.sensor;
+    /// A monitor for validated sections (a `&Config` converts into them).
+    pub fn new<'a>(c: impl Into<ControlSections<'a>>) -> Self {
+        let c = c.into();
+        let n = c.sensor;
         Self::with(
             PlausibilityParams::from_config(c),
             (n.rli_model, n.rli_c.abs(), n.power_n, n.power_l0),

@@ -26,7 +26,9 @@
 use crate::can::codec::{SyncError, SyncProducer};
 use crate::can::e2e::checksum;
 use crate::can::spec::{SYNC_COB_ID_DEFAULT, SYNC_COUNTER_OVERFLOW_MAX};
-use crate::can::{Codec, Finger, Frame, MessageKind};
+use crate::can::{CanConfig, Codec, Finger, Frame, MessageKind};
+use crate::config::check::{Checker, Violation};
+use crate::drive::DriveConfig;
 use crate::rt::Histogram;
 use embedded_can::Frame as _;
 use serde::{Deserialize, Serialize};
@@ -75,28 +77,17 @@ impl Default for CycleConfig {
     }
 }
 
-/// A `[cycle]` value that is not allowed; names the key.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-#[error("`cycle.{key}` = {value} is invalid: must be {allowed}")]
-pub struct CycleConfigError {
-    /// Key inside `[cycle]`.
-    pub key: &'static str,
-    /// The rejected value.
-    pub value: String,
-    /// What is allowed.
-    pub allowed: &'static str,
-}
+/// A `[cycle]` value that is not allowed; names the key (`cycle.*`).
+pub type CycleConfigError = Violation;
 
 impl CycleConfig {
     /// Checks every key against the control period [s] and the gripper's
     /// `can.base_id`.
     pub fn validate(&self, period_s: f64, base_id: u16) -> Result<(), CycleConfigError> {
-        let fail = |key, value: String, allowed| {
-            Err(CycleConfigError {
-                key,
-                value,
-                allowed,
-            })
+        let fail = |key: &str, value: String, allowed| {
+            let mut c = Checker::new();
+            c.scope("cycle").fail(key, value, allowed);
+            c.first()
         };
         if self.sync_cob_id > 0x7FF {
             return fail(
@@ -220,14 +211,12 @@ impl Cycle {
         }
     }
 
-    /// The cycle of a whole validated configuration: with `[drive] protocol
-    /// = "cia402"` a drive's inputs are its two TPDOs (0x180 + node, 0x280 +
-    /// node) instead of the proxgrip `MotorFeedback`.
-    pub fn for_config(cfg: &crate::config::Config) -> Self {
-        let mut c = Self::new(&cfg.cycle, &Codec::from_config(&cfg.can));
-        if let (crate::drive::DriveProtocol::Cia402, Some(k)) =
-            (cfg.drive.protocol, cfg.drive.cia402)
-        {
+    /// The cycle of validated `[cycle]`, `[can]` and `[drive]` sections:
+    /// with `[drive] protocol = "cia402"` a drive's inputs are its two TPDOs
+    /// (0x180 + node, 0x280 + node) instead of the proxgrip `MotorFeedback`.
+    pub fn for_config(cycle: &CycleConfig, can: &CanConfig, drive: &DriveConfig) -> Self {
+        let mut c = Self::new(cycle, &Codec::from_config(can));
+        if let (crate::drive::DriveProtocol::Cia402, Some(k)) = (drive.protocol, drive.cia402) {
             for (j, n) in k.node_ids.iter().enumerate() {
                 c.inputs[2 + j] = Input::Pdo {
                     id: 0x180 + u16::from(*n),
@@ -447,7 +436,8 @@ mod tests {
     fn config_is_checked_against_the_period_and_the_gripper_ids() {
         let ok = CycleConfig::default();
         ok.validate(0.001, 0x100).unwrap();
-        let bad = |c: CycleConfig| c.validate(0.001, 0x100).unwrap_err().key;
+        // The key below `cycle.`.
+        let bad = |c: CycleConfig| c.validate(0.001, 0x100).unwrap_err().key[6..].to_string();
         let c = |f: fn(&mut CycleConfig)| {
             let mut c = CycleConfig::default();
             f(&mut c);

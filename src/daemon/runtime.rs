@@ -676,7 +676,7 @@ fn task<T: CanTransport>(
             estop_seen: 0,
             stopping: 0,
             claim: claim.clone(),
-            cycle: Cycle::for_config(cfg),
+            cycle: Cycle::for_config(&cfg.cycle, &cfg.can, &cfg.drive),
             now_ns: 0,
             rx_left: 0,
             inputs_ns: 0,

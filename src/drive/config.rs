@@ -24,6 +24,7 @@ use super::mit::{MitConfig, MitConfigError};
 use super::transmission::{
     torque_to_permille, DriveTransmission, TransmissionConfig, TransmissionError,
 };
+use crate::config::check::{Checker, Violation};
 use serde::{Deserialize, Serialize};
 
 /// The wire protocol of the finger drives.
@@ -107,25 +108,15 @@ pub struct DriveContext {
 /// the slope is K_p's).
 pub const MIT_KP_STEP_OF_FLOOR: f64 = 0.05;
 
-/// A `[drive]` value that is not allowed: the dotted key (below `drive.`),
-/// the value and what is allowed, like the rest of `crate::config`.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-#[error("`drive.{key}` = {value} is invalid: must be {allowed}")]
-pub struct DriveConfigError {
-    /// Key below `drive.`, e.g. `cia402.node_ids[1]`.
-    pub key: String,
-    /// The rejected value.
-    pub value: String,
-    /// What is allowed.
-    pub allowed: &'static str,
-}
+/// A `[drive]` value that is not allowed (`drive.*`).
+pub type DriveConfigError = Violation;
 
-fn err(key: impl Into<String>, value: impl ToString, allowed: &'static str) -> DriveConfigError {
-    DriveConfigError {
-        key: key.into(),
-        value: value.to_string(),
-        allowed,
-    }
+/// `key` below `drive.` = `value` is not `allowed`.
+fn err(key: impl AsRef<str>, value: impl ToString, allowed: &'static str) -> DriveConfigError {
+    let mut c = Checker::new();
+    c.scope("drive")
+        .fail(key.as_ref(), value.to_string(), allowed);
+    c.into_violations().remove(0)
 }
 
 fn from_transmission(e: TransmissionError, t: &DriveTransmission) -> DriveConfigError {
@@ -521,7 +512,9 @@ mod tests {
         rx.sort_unstable();
         assert_eq!(rx, [0x000, 0x080, 0x205, 0x206, 0x605, 0x606, 0x77E]);
         assert!(DriveConfig::default().master_rx_ids().is_empty());
-        let key = |d: DriveConfig, c: DriveContext| d.validate(&c).unwrap_err().key;
+        // The key below `drive.`.
+        let key =
+            |d: DriveConfig, c: DriveContext| d.validate(&c).unwrap_err().key[6..].to_string();
         assert_eq!(
             key(
                 d,
@@ -607,14 +600,14 @@ mod tests {
             travel_max: [0.13, 0.05],
             ..free
         };
-        assert_eq!(d.validate(&wide).unwrap_err().key, "mit.p_max");
-        assert_eq!(d.validate(&ctx()).unwrap_err().key, "protocol");
+        assert_eq!(d.validate(&wide).unwrap_err().key, "drive.mit.p_max");
+        assert_eq!(d.validate(&ctx()).unwrap_err().key, "drive.protocol");
         let e = d
             .validate(&DriveContext {
                 force_limit: 1e4,
                 ..free
             })
             .unwrap_err();
-        assert_eq!(e.key, "mit.t_max");
+        assert_eq!(e.key, "drive.mit.t_max");
     }
 }

@@ -2,9 +2,9 @@
 //! finer than the control period while u_j is held (zero-order hold, as a
 //! motor drive holds its last setpoint).
 
+use super::config::PlantSections;
 use super::object::Object;
 use super::sensor::{SensorModel, SensorReading};
-use crate::config::Config;
 use crate::control::vdyn::flush;
 use crate::control::Sample;
 use nalgebra::Vector4;
@@ -30,15 +30,17 @@ pub struct Plant {
 }
 
 impl Plant {
-    /// Fingers open at x_init, object at rest, from a validated configuration.
-    pub fn new(cfg: &Config) -> Self {
+    /// Fingers open at x_init, object at rest, from validated sections (a
+    /// `&Config` converts into them).
+    pub fn new<'a>(cfg: impl Into<PlantSections<'a>>) -> Self {
+        let cfg = cfg.into();
         let x = cfg.gripper.x_init;
         Self {
             inv_mass: 1.0 / cfg.gripper.finger_mass,
-            h_max: cfg.control.period / f64::from(cfg.sim.substeps),
+            h_max: cfg.period / f64::from(cfg.substeps),
             state: Vector4::new(x[0], x[1], 0.0, 0.0),
-            object: Object::new(&cfg.object),
-            sensors: SensorModel::new(&cfg.sensor),
+            object: Object::new(cfg.object),
+            sensors: SensorModel::new(cfg.sensor),
         }
     }
 
@@ -133,6 +135,7 @@ impl Plant {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::config::Config;
 
     #[test]
     fn free_finger_accelerates_as_eq1() {

@@ -4,11 +4,13 @@
 //! Used by the offline simulator in virtual time and by the simulated
 //! gripper on the bus; neither reads a clock here.
 
+pub mod config;
 pub mod object;
 pub mod sensor;
 
 mod gripper;
 
+pub use config::{GripperConfig, ObjectConfig, PlantSections, RliModel, SensorConfig};
 pub use gripper::{Plant, PlantState};
 pub use object::Object;
 pub use sensor::{SensorModel, SensorReading};

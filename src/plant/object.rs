@@ -7,7 +7,7 @@
 //! - While squeezed the deformation is shared equally, so each fingertip
 //!   sinks ΔW/2 and the centre is the fingers' midpoint.
 
-use crate::config::ObjectConfig;
+use super::config::ObjectConfig;
 
 /// Object state: stiffness, rest width and current centre.
 #[derive(Debug, Clone, Copy, PartialEq)]

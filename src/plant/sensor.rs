@@ -9,7 +9,7 @@
 //! - Below its minimum range the O-ToF reports the minimum with a flag; above
 //!   its maximum it reports "out of range" (value = maximum, not valid).
 
-use crate::config::{RliModel, SensorConfig};
+use super::config::{RliModel, SensorConfig};
 use rand::SeedableRng;
 use rand_distr::{Distribution, StandardNormal};
 use rand_pcg::Pcg64Mcg;

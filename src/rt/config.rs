@@ -1,5 +1,6 @@
 //! [`RtConfig`]: the `[rt]` section of the daemon's TOML.
 
+use crate::config::check::{Checker, Violation};
 use serde::{Deserialize, Serialize};
 
 /// Highest SCHED_FIFO priority on Linux (`sched_get_priority_max(SCHED_FIFO)`).
@@ -54,27 +55,16 @@ impl Default for RtConfig {
     }
 }
 
-/// A value of [`RtConfig`] outside its allowed range.
-#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-#[error("`{key}` = {value} is invalid: must be {allowed}")]
-pub struct RtConfigError {
-    /// Dotted key, e.g. `rt.priority`.
-    pub key: &'static str,
-    /// The rejected value as text.
-    pub value: String,
-    /// Human-readable allowed range.
-    pub allowed: &'static str,
-}
+/// A value of [`RtConfig`] outside its allowed range (`rt.*`).
+pub type RtConfigError = Violation;
 
 impl RtConfig {
     /// Range-checks every field; reports the first violation.
     pub fn validate(&self) -> Result<(), RtConfigError> {
-        let fail = |key, value: String, allowed| {
-            Err(RtConfigError {
-                key,
-                value,
-                allowed,
-            })
+        let fail = |key: &str, value: String, allowed| {
+            let mut c = Checker::new();
+            c.scope("").fail(key, value, allowed);
+            c.first()
         };
         if !(1..=MAX_FIFO_PRIORITY).contains(&self.priority) {
             return fail("rt.priority", self.priority.to_string(), "in 1..=99");

@@ -8,7 +8,7 @@ pub const CAP_SYS_NICE: u32 = 23;
 pub const CAP_IPC_LOCK: u32 = 14;
 
 /// A failure of the real-time runtime. OS errors are kept as `errno`.
-#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum RtError {
     /// The configuration is out of range.
     #[error("invalid real-time configuration: {0}")]

@@ -53,7 +53,7 @@ impl InLoop {
             gripper_ep,
             core: Core::new(cfg),
             gripper: SimGripper::new(cfg),
-            cycle: Cycle::for_config(cfg),
+            cycle: Cycle::for_config(&cfg.cycle, &cfg.can, &cfg.drive),
             now_ns: 1_000_000_000,
             period_ns: (cfg.control.period * 1e9).round() as u64,
         }

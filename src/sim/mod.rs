@@ -6,6 +6,7 @@
 
 pub mod cases;
 pub mod cia402;
+pub mod config;
 pub mod control;
 pub mod inject;
 pub mod inloop;
