@@ -10,6 +10,7 @@ use crate::control::stability::Instability;
 use serde::{Deserialize, Serialize};
 
 pub mod check;
+pub mod duration;
 mod stability;
 mod validate;
 
@@ -24,6 +25,7 @@ pub use crate::plant::config::{GripperConfig, ObjectConfig, RliModel, SensorConf
 pub use crate::rt::RtConfig;
 pub use crate::sim::config::{SimConfig, SimFaults};
 pub use check::{Checker, Rule, Scope, Violation};
+pub use duration::Millis;
 
 use std::path::{Path, PathBuf};
 
@@ -212,6 +214,21 @@ impl Default for SafetyConfig {
 }
 
 impl Config {
+    /// The control period [ns]: `[control] period` is its one source; the
+    /// loop's `[rt]`, the cycle and the drives take it from here, and
+    /// `rt.period_ns` or `drive.cia402.cycle_us`, if written, must equal it.
+    pub fn period_ns(&self) -> u64 {
+        (self.control.period * 1e9).round() as u64
+    }
+
+    /// The loop thread's settings at the control period.
+    pub fn rt_config(&self) -> crate::rt::RtConfig {
+        crate::rt::RtConfig {
+            period_ns: self.period_ns(),
+            ..self.rt
+        }
+    }
+
     /// Where a latched e-stop is persisted: `safety.latch_file`, or
     /// `estop.latch` beside the API socket.
     pub fn latch_path(&self) -> PathBuf {

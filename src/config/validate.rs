@@ -55,11 +55,10 @@ impl Config {
         }
     }
 
-    /// `[rt] period_ns` may still be set, but only to `control.period`:
-    /// the control period is `[control] period`.
+    /// `[rt] period_ns` may still be written, but only as `control.period`
+    /// ([`Config::period_ns`]).
     fn check_period(&self, c: &mut Checker) {
-        let k = &self.control;
-        if k.period.is_finite() && self.rt.period_ns != (k.period * 1e9).round() as u64 {
+        if self.control.period.is_finite() && self.rt.period_ns != self.period_ns() {
             c.scope("rt").fail(
                 "period_ns",
                 self.rt.period_ns,

@@ -3,6 +3,7 @@
 //! [`crate::config::Config`].
 
 use crate::config::check::{Rule, Scope};
+use crate::config::duration::Millis;
 use crate::plant::config::{GripperConfig, SensorConfig};
 use serde::{Deserialize, Serialize};
 
@@ -154,9 +155,9 @@ pub struct PlausibilityConfig {
     /// Cross-check mismatch that makes a sensor stuck [m].
     pub stuck_distance: f64,
     /// Time the filtered mismatch must stay above it [ms].
-    pub stuck_time_ms: f64,
+    pub stuck_time_ms: Millis,
     /// Time constant of the mismatch filter [ms].
-    pub filter_ms: f64,
+    pub filter_ms: Millis,
     /// A ξ or l held (implausible) for longer than this during a grasp is a
     /// sensor fault [ms].
     pub max_hold_ms: f64,
@@ -174,8 +175,8 @@ impl Default for PlausibilityConfig {
             travel_margin: 0.05,
             l_margin: 0.001,
             stuck_distance: 0.002,
-            stuck_time_ms: 5.0,
-            filter_ms: 5.0,
+            stuck_time_ms: Millis::new(5.0),
+            filter_ms: Millis::new(5.0),
             max_hold_ms: 150.0,
         }
     }
@@ -266,7 +267,7 @@ impl ControlConfig {
             ("surface_speed", q.surface_speed),
             ("travel_margin", q.travel_margin),
             ("l_margin", q.l_margin),
-            ("stuck_time_ms", q.stuck_time_ms),
+            ("stuck_time_ms", q.stuck_time_ms.ms()),
         ] {
             pl.num(key, v, NonNegative);
         }
@@ -274,7 +275,7 @@ impl ControlConfig {
             ("slope_margin", q.slope_margin),
             ("v_max", q.v_max),
             ("stuck_distance", q.stuck_distance),
-            ("filter_ms", q.filter_ms),
+            ("filter_ms", q.filter_ms.ms()),
             ("max_hold_ms", q.max_hold_ms),
         ] {
             pl.num(key, v, Positive);

@@ -98,8 +98,8 @@ impl PlausibilityParams {
             tof_min: n.tof_min,
             l_margin: p.l_margin,
             stuck_distance: p.stuck_distance,
-            stuck_time: p.stuck_time_ms * 1e-3,
-            filter_time: p.filter_ms * 1e-3,
+            stuck_time: p.stuck_time_ms.as_secs_f64(),
+            filter_time: p.filter_ms.as_secs_f64(),
             max_hold: p.max_hold_ms * 1e-3,
         }
     }

@@ -28,6 +28,7 @@ use crate::can::e2e::checksum;
 use crate::can::spec::{SYNC_COB_ID_DEFAULT, SYNC_COUNTER_OVERFLOW_MAX};
 use crate::can::{CanConfig, Codec, Finger, Frame, MessageKind};
 use crate::config::check::{Checker, Violation};
+use crate::config::duration::Millis;
 use crate::drive::DriveConfig;
 use crate::rt::Histogram;
 use embedded_can::Frame as _;
@@ -63,7 +64,7 @@ pub struct CycleConfig {
     /// a real 1 Mbit/s bus: SYNC plus the four answers take 0.48 ms on the
     /// wire, 0.59 ms with worst-case bit stuffing (`docs/can-protocol.md`),
     /// and leaves 0.3 ms for the tick and the two commands.
-    pub input_deadline_ms: f64,
+    pub input_deadline_ms: Millis,
 }
 
 impl Default for CycleConfig {
@@ -72,7 +73,7 @@ impl Default for CycleConfig {
             mode: CycleMode::Free,
             sync_cob_id: SYNC_COB_ID_DEFAULT,
             sync_counter_overflow: 0,
-            input_deadline_ms: 0.7,
+            input_deadline_ms: Millis::new(0.7),
         }
     }
 }
@@ -111,7 +112,7 @@ impl CycleConfig {
                 "0 (no counter) or 2..=240 (CiA 301 object 0x1019)",
             );
         }
-        let d = self.input_deadline_ms;
+        let d = self.input_deadline_ms.ms();
         if !(d.is_finite() && d > 0.0 && d < period_s * 1e3) {
             return fail(
                 "input_deadline_ms",
@@ -201,7 +202,7 @@ impl Cycle {
             inputs,
             stream: [0, 1, 2, 3, 2, 3],
             all_in: 0b1111,
-            deadline_after_ns: (cfg.input_deadline_ms * 1e6).round() as u64,
+            deadline_after_ns: cfg.input_deadline_ms.ns(),
             sync_ns: 0,
             counter: None,
             arrived: 0,
@@ -453,9 +454,12 @@ mod tests {
             bad(c(|c| c.sync_counter_overflow = 241)),
             "sync_counter_overflow"
         );
-        assert_eq!(bad(c(|c| c.input_deadline_ms = 1.0)), "input_deadline_ms");
         assert_eq!(
-            bad(c(|c| c.input_deadline_ms = f64::NAN)),
+            bad(c(|c| c.input_deadline_ms = Millis::new(1.0))),
+            "input_deadline_ms"
+        );
+        assert_eq!(
+            bad(c(|c| c.input_deadline_ms = Millis::new(f64::NAN))),
             "input_deadline_ms"
         );
         let t: CycleConfig =

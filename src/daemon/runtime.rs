@@ -1643,8 +1643,7 @@ impl Daemon {
             }
             None => None,
         };
-        let mut rtc = cfg.rt;
-        rtc.period_ns = (cfg.control.period * 1e9).round() as u64;
+        let rtc = cfg.rt_config();
         let period = Duration::from_nanos(rtc.period_ns);
         let sink = Telemetry::start(&cfg.telemetry, opts.mcap.clone(), period)?;
         let wants_can = cfg.telemetry.can_frames && sink.is_some();

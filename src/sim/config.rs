@@ -3,6 +3,7 @@
 //! [`crate::config::Config`].
 
 use crate::config::check::{Checker, Rule, Scope, Violation};
+use crate::config::duration::Millis;
 use crate::drive::DriveProtocol;
 use serde::{Deserialize, Serialize};
 
@@ -31,7 +32,7 @@ pub struct SimConfig {
     pub mit_can_timeout_ms: f64,
     /// One-way delay added to the simulated MIT actuators' CAN link [ms]
     /// (commands and replies; the sensor frames are not delayed).
-    pub mit_bus_delay_ms: f64,
+    pub mit_bus_delay_ms: Millis,
     /// Protocol of the simulated drives (`proxgrip-sim`). Optional: absent,
     /// it is `[drive] protocol`; given, it must equal it (the simulated
     /// drives are set up from this file's `[drive.*]` sections, which only
@@ -50,7 +51,7 @@ impl Default for SimConfig {
             drive_rated_torque_nm: 0.1,
             mit_inner_rate_hz: 10_000.0,
             mit_can_timeout_ms: 0.0,
-            mit_bus_delay_ms: 0.0,
+            mit_bus_delay_ms: Millis::new(0.0),
             drive_protocol: None,
         }
     }
@@ -264,7 +265,7 @@ impl SimConfig {
         );
         c.range(
             "mit_bus_delay_ms",
-            m.mit_bus_delay_ms,
+            m.mit_bus_delay_ms.ms(),
             0.0..=100.0,
             "from 0 to 100",
         );

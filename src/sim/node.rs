@@ -121,7 +121,7 @@ impl SimGripper {
                     s.with_timing(
                         cfg.sim.mit_inner_rate_hz,
                         (cfg.sim.mit_can_timeout_ms * 1e6).round() as u64,
-                        (cfg.sim.mit_bus_delay_ms * 1e6).round() as u64,
+                        cfg.sim.mit_bus_delay_ms.ns(),
                     )
                 }),
                 _ => None,
