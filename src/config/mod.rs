@@ -11,6 +11,7 @@ use serde::{Deserialize, Serialize};
 
 pub mod check;
 pub mod duration;
+mod sections;
 mod stability;
 mod validate;
 
@@ -422,28 +423,6 @@ pub struct Config {
     pub cycle: crate::daemon::cycle::CycleConfig,
     /// Finger drives: protocol, transmission, CiA 402 / MIT settings (`docs/drives.md`).
     pub drive: crate::drive::DriveConfig,
-}
-
-impl<'a> From<&'a Config> for crate::control::ControlSections<'a> {
-    fn from(c: &'a Config) -> Self {
-        Self {
-            control: &c.control,
-            gripper: &c.gripper,
-            sensor: &c.sensor,
-        }
-    }
-}
-
-impl<'a> From<&'a Config> for crate::plant::PlantSections<'a> {
-    fn from(c: &'a Config) -> Self {
-        Self {
-            gripper: &c.gripper,
-            object: &c.object,
-            sensor: &c.sensor,
-            period: c.control.period,
-            substeps: c.sim.substeps,
-        }
-    }
 }
 
 /// The error of `v` found in `origin` at `line:column`.

@@ -140,8 +140,7 @@ pub struct Params {
 }
 
 impl Params {
-    /// Takes the controller's parameters from validated sections (a
-    /// `&Config` converts into them).
+    /// From validated sections (a `&Config` converts into them).
     pub fn from_config<'a>(c: impl Into<ControlSections<'a>>) -> Self {
         let c = c.into();
         let k = c.control;

@@ -68,6 +68,22 @@ pub struct DriveConfig {
     pub mit: Option<MitConfig>,
 }
 
+/// The sections the drive backends are built from: `[drive]`, `[can]`
+/// (IDs, watchdog) and the limits `control.force_limit` [N] and
+/// `safety.drive_enable_timeout_ms`. [`crate::config::Config`] converts
+/// into it.
+#[derive(Debug, Clone, Copy)]
+pub struct DriveSections<'a> {
+    /// `[drive]`.
+    pub drive: &'a DriveConfig,
+    /// `[can]`.
+    pub can: &'a crate::can::CanConfig,
+    /// `control.force_limit` [N].
+    pub force_limit: f64,
+    /// `safety.drive_enable_timeout_ms` [ms].
+    pub enable_timeout_ms: f64,
+}
+
 /// What `[drive]` is checked against from the rest of the configuration.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct DriveContext {

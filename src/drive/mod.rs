@@ -55,7 +55,7 @@ pub mod proxgrip;
 pub mod set;
 pub mod transmission;
 
-pub use config::{DriveConfig, DriveConfigError, DriveContext, DriveProtocol};
+pub use config::{DriveConfig, DriveConfigError, DriveContext, DriveProtocol, DriveSections};
 pub use set::{AnyDrive, DriveEvent, DriveSet};
 pub use transmission::{
     DriveTransmission, PerFinger, TransmissionConfig, TransmissionError, VelocityUnit,

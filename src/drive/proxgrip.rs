@@ -37,13 +37,13 @@
 //! transmission). No events are queued: the core latches and reports the
 //! faults like any backend's.
 
+use super::config::DriveSections;
 use super::{
     DriveBackend, DriveCommand, DriveFault, DriveFeedback, DriveRequest, DriveState, FaultCause,
     NotReady, Supervision, TxFrames,
 };
 use crate::can::codec::{DriveMode, DriveStatus, MotorCommand, MotorFeedback};
 use crate::can::{Codec, Finger, Frame, Message, MessageKind};
-use crate::config::Config;
 
 /// One finger's proxgrip drive.
 #[derive(Debug, Clone, Copy)]
@@ -99,15 +99,16 @@ impl ProxgripDrive {
         }
     }
 
-    /// Finger `finger`'s drive of a validated configuration: grace
+    /// Finger `finger`'s drive of validated sections: grace
     /// 2 × `can.command_watchdog_ms`, timeout `safety.drive_enable_timeout_ms`.
-    pub fn from_config(finger: Finger, cfg: &Config) -> Self {
+    pub fn from_config<'a>(finger: Finger, cfg: impl Into<DriveSections<'a>>) -> Self {
+        let cfg = cfg.into();
         let ms = |v: f64| (v * 1e6) as u64;
         Self::new(
             finger,
-            Codec::from_config(&cfg.can),
+            Codec::from_config(cfg.can),
             ms(2.0 * cfg.can.command_watchdog_ms),
-            ms(cfg.safety.drive_enable_timeout_ms),
+            ms(cfg.enable_timeout_ms),
         )
     }
 

@@ -18,12 +18,11 @@
 //! by a non-RT thread with [`DriveEvent::log`].
 
 use super::cia402::{Cia402Drive, Cia402Event};
-use super::config::DriveProtocol;
+use super::config::{DriveProtocol, DriveSections};
 use super::mit::{MitDrive, MitEvent};
 use super::proxgrip::ProxgripDrive;
 use super::{DriveBackend, DriveFeedback, DriveRequest, Supervision, TxFrames};
 use crate::can::{Finger, Frame};
-use crate::config::Config;
 
 /// One finger's backend, whichever protocol.
 // Held by value on purpose: a restart of the CiA 402 start-up runs on the
@@ -212,8 +211,9 @@ pub struct DriveSet {
 }
 
 impl DriveSet {
-    /// The backends of a validated configuration's `[drive]` section (the
-    /// proxgrip backend also takes `[can]` and `[safety]` settings).
+    /// The backends of a validated `[drive]` section (the proxgrip backend
+    /// also takes `[can]` and the enable timeout; a `&Config` converts into
+    /// the sections).
     ///
     /// # Panics
     ///
@@ -221,8 +221,9 @@ impl DriveSet {
     /// missing, or MIT ranges that do not resolve: configurations that
     /// [`DriveConfig::validate`](super::config::DriveConfig::validate)
     /// refuses (`Config` loading runs it). Never a quiet other protocol.
-    pub fn from_config(cfg: &Config) -> Self {
-        let d = &cfg.drive;
+    pub fn from_config<'a>(cfg: impl Into<DriveSections<'a>>) -> Self {
+        let cfg = cfg.into();
+        let d = cfg.drive;
         let transmission = || {
             d.transmission
                 .expect("[drive.transmission] given: checked by DriveConfig::validate")
@@ -238,12 +239,7 @@ impl DriveSet {
                     .expect("[drive.cia402] given: checked by DriveConfig::validate");
                 let t = transmission();
                 [0, 1].map(|j| {
-                    AnyDrive::Cia402(Cia402Drive::new(
-                        c.node_ids[j],
-                        c,
-                        t[j],
-                        cfg.control.force_limit,
-                    ))
+                    AnyDrive::Cia402(Cia402Drive::new(c.node_ids[j], c, t[j], cfg.force_limit))
                 })
             }
             DriveProtocol::Mit => {
@@ -257,7 +253,7 @@ impl DriveSet {
                 [0, 1].map(|j| {
                     AnyDrive::Mit(
                         MitDrive::new(m.node_ids[j], &m, ranges, t[j])
-                            .with_force_limit(cfg.control.force_limit),
+                            .with_force_limit(cfg.force_limit),
                     )
                 })
             }
@@ -370,6 +366,7 @@ impl DriveSet {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::config::Config;
 
     #[test]
     fn the_default_configuration_gets_proxgrip_backends() {
