@@ -155,6 +155,13 @@ impl Scope<'_> {
         self.require(rule.holds(v), key, v, rule.text());
     }
 
+    /// Each `(key, value, rule)` in order: a section's table of plain keys.
+    pub fn nums(&mut self, checks: &[(&str, f64, Rule)]) {
+        for &(key, v, rule) in checks {
+            self.num(key, v, rule);
+        }
+    }
+
     /// Finite and > 0.
     pub fn positive(&mut self, key: &str, v: f64) {
         self.num(key, v, Rule::Positive);

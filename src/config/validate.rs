@@ -81,20 +81,22 @@ impl Config {
                 "an integer in 1..=64",
             );
         }
-        c.num("safety.settle_velocity", f.settle_velocity, Positive);
-        c.num("safety.settle_time_ms", f.settle_time_ms, NonNegative);
-        c.num("safety.settle_k_i_rate", f.settle_k_i_rate, Positive);
-        c.num("safety.f_d_max", f.f_d_max, Positive);
-        c.num(
-            "safety.approach_timeout_ms",
-            f.approach_timeout_ms,
-            NonNegative,
-        );
-        c.num("safety.d_pd_max", f.d_pd_max, NonNegative);
-        c.num("safety.hold_kp", f.hold_kp, NonNegative);
-        c.num("safety.hold_kd", f.hold_kd, NonNegative);
-        c.num("safety.hold_force_limit", f.hold_force_limit, Positive);
-        c.num("safety.open_tolerance", f.open_tolerance, Positive);
+        c.nums(&[
+            ("safety.settle_velocity", f.settle_velocity, Positive),
+            ("safety.settle_time_ms", f.settle_time_ms, NonNegative),
+            ("safety.settle_k_i_rate", f.settle_k_i_rate, Positive),
+            ("safety.f_d_max", f.f_d_max, Positive),
+            (
+                "safety.approach_timeout_ms",
+                f.approach_timeout_ms,
+                NonNegative,
+            ),
+            ("safety.d_pd_max", f.d_pd_max, NonNegative),
+            ("safety.hold_kp", f.hold_kp, NonNegative),
+            ("safety.hold_kd", f.hold_kd, NonNegative),
+            ("safety.hold_force_limit", f.hold_force_limit, Positive),
+            ("safety.open_tolerance", f.open_tolerance, Positive),
+        ]);
         if f.hold_force_limit.is_finite() && f.hold_force_limit > k.force_limit {
             c.fail(
                 "safety.hold_force_limit",

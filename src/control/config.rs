@@ -219,10 +219,12 @@ impl ControlConfig {
                 "at most 65 N (the range of MotorCommand.ForceSetpoint: raw ±32500 × 2 mN)",
             );
         }
-        c.num("xi_floor", k.xi_floor, Positive);
-        c.num("epsilon_tolerance", k.epsilon_tolerance, NonNegative);
-        c.num("max_log_rate", k.max_log_rate, Positive);
-        c.num("max_sample_gap", k.max_sample_gap, Positive);
+        c.nums(&[
+            ("xi_floor", k.xi_floor, Positive),
+            ("epsilon_tolerance", k.epsilon_tolerance, NonNegative),
+            ("max_log_rate", k.max_log_rate, Positive),
+            ("max_sample_gap", k.max_sample_gap, Positive),
+        ]);
         if k.max_sample_gap.is_finite() && k.period.is_finite() && k.max_sample_gap < k.period {
             c.fail(
                 "max_sample_gap",
@@ -232,15 +234,19 @@ impl ControlConfig {
         }
         let s = &k.simultaneous_contact;
         let mut sc = c.scope("simultaneous_contact");
-        sc.num("m_a2", s.m_a2, Positive);
-        sc.num("d_a2", s.d_a2, NonNegative);
-        sc.num("k_a2", s.k_a2, NonNegative);
-        sc.num("k_s", s.k_s, NonNegative);
+        sc.nums(&[
+            ("m_a2", s.m_a2, Positive),
+            ("d_a2", s.d_a2, NonNegative),
+            ("k_a2", s.k_a2, NonNegative),
+            ("k_s", s.k_s, NonNegative),
+        ]);
         let i = &k.impact_reduction;
         let mut ir = c.scope("impact_reduction");
-        ir.num("m_a1", i.m_a1, Positive);
-        ir.num("d_a1", i.d_a1, NonNegative);
-        ir.num("k_a1", i.k_a1, NonNegative);
+        ir.nums(&[
+            ("m_a1", i.m_a1, Positive),
+            ("d_a1", i.d_a1, NonNegative),
+            ("k_a1", i.k_a1, NonNegative),
+        ]);
         ir.pair("d_p", i.d_p, Finite);
         if i.d_p[0] < 0.0 || i.d_p[1] > 0.0 {
             ir.fail(
@@ -251,14 +257,16 @@ impl ControlConfig {
         }
         let d = &k.deformation;
         let mut de = c.scope("deformation");
-        de.num("m_aa", d.m_aa, Positive);
-        de.num("d_aa", d.d_aa, Positive);
-        de.num("f_d", d.f_d, Positive);
-        de.num("zeta", d.zeta, Positive);
-        de.num("epsilon", d.epsilon, NonNegative);
-        de.num("d_pd", d.d_pd, NonNegative);
-        de.num("k_i_floor", d.k_i_floor, Positive);
-        de.num("gate_hysteresis", d.gate_hysteresis, NonNegative);
+        de.nums(&[
+            ("m_aa", d.m_aa, Positive),
+            ("d_aa", d.d_aa, Positive),
+            ("f_d", d.f_d, Positive),
+            ("zeta", d.zeta, Positive),
+            ("epsilon", d.epsilon, NonNegative),
+            ("d_pd", d.d_pd, NonNegative),
+            ("k_i_floor", d.k_i_floor, Positive),
+            ("gate_hysteresis", d.gate_hysteresis, NonNegative),
+        ]);
         let q = &k.plausibility;
         let mut pl = c.scope("plausibility");
         for (key, v) in [

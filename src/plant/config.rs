@@ -150,16 +150,18 @@ impl SensorConfig {
     pub fn check(&self, c: &mut Scope<'_>) {
         use Rule::*;
         let n = self;
-        c.num("rli_a", n.rli_a, Positive);
-        c.num("rli_c", n.rli_c, Negative);
-        c.num(
-            "rli_saturation_sinkage",
-            n.rli_saturation_sinkage,
-            NonNegative,
-        );
-        c.num("power_gain", n.power_gain, Positive);
-        c.num("power_l0", n.power_l0, Positive);
-        c.num("power_n", n.power_n, Positive);
+        c.nums(&[
+            ("rli_a", n.rli_a, Positive),
+            ("rli_c", n.rli_c, Negative),
+            (
+                "rli_saturation_sinkage",
+                n.rli_saturation_sinkage,
+                NonNegative,
+            ),
+            ("power_gain", n.power_gain, Positive),
+            ("power_l0", n.power_l0, Positive),
+            ("power_n", n.power_n, Positive),
+        ]);
         if n.rli_model == RliModel::Power && n.power_l0 <= n.rli_saturation_sinkage {
             c.fail(
                 "power_l0",
