@@ -462,10 +462,15 @@ impl Config {
 
     /// Parses and validates TOML text; `origin` names it in error messages.
     pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, ConfigError> {
-        let cfg: Config = toml::from_str(text).map_err(|e| ConfigError::Parse {
+        let mut cfg: Config = toml::from_str(text).map_err(|e| ConfigError::Parse {
             origin: origin.to_string(),
             message: e.to_string().trim_end().to_string(),
         })?;
+        // The loop runs at the control period: `rt.period_ns` not written
+        // is that period, written it must equal it (checked below).
+        if cfg.control.period.is_finite() && locate(text, "rt.period_ns").is_none() {
+            cfg.rt.period_ns = cfg.period_ns();
+        }
         match cfg.violations().into_iter().next() {
             None => Ok(cfg),
             Some(v) => {
@@ -943,6 +948,24 @@ mod tests {
                     allowed.starts_with(&format!("at most {max} N ")),
                     "{allowed}"
                 );
+            }
+            other => panic!("{other:?}"),
+        }
+    }
+
+    #[test]
+    fn the_control_period_is_the_one_source_of_the_loop_period() {
+        let c = Config::from_toml_str("[control]\nperiod = 0.002\n", "p.toml").unwrap();
+        assert_eq!(
+            (c.rt.period_ns, c.rt_config().period_ns),
+            (2_000_000, 2_000_000)
+        );
+        match Config::from_toml_str(
+            "[control]\nperiod = 0.002\n[rt]\nperiod_ns = 1000000\n",
+            "p.toml",
+        ) {
+            Err(ConfigError::Invalid { key, line, .. }) => {
+                assert_eq!((key.as_str(), line), ("rt.period_ns", 4))
             }
             other => panic!("{other:?}"),
         }
