@@ -1,7 +1,7 @@
 //! [`CanConfig`]: the `[can]` section of the daemon configuration.
 
 use super::spec::ID_SPAN;
-use crate::config::check::{Checker, Violation};
+use crate::config::check::Violation;
 use serde::{Deserialize, Serialize};
 
 /// Why a [`CanConfig`] was rejected; names the key (`can.*`).
@@ -48,9 +48,7 @@ impl CanConfig {
     /// Check every value; the error names the first bad key.
     pub fn validate(&self) -> Result<(), CanConfigError> {
         let fail = |key: &str, value: String, allowed| {
-            let mut c = Checker::new();
-            c.scope("can").fail(key, value, allowed);
-            c.first()
+            Err(Violation::new(format!("can.{key}"), value, allowed))
         };
         let name_ok = !self.interface.is_empty()
             && self.interface.len() < libc::IFNAMSIZ

@@ -25,6 +25,18 @@ pub struct Violation {
     pub(crate) unstable: Option<Box<(String, Instability)>>,
 }
 
+impl Violation {
+    /// `key` (full dotted) = `value` is not `allowed`.
+    pub fn new(key: impl Into<String>, value: impl fmt::Display, allowed: &'static str) -> Self {
+        Self {
+            key: key.into(),
+            value: value.to_string(),
+            allowed,
+            unstable: None,
+        }
+    }
+}
+
 /// A rule a number must satisfy.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Rule {
@@ -129,12 +141,7 @@ impl Scope<'_> {
     /// Reports `key` = `value` as not `allowed`.
     pub fn fail(&mut self, key: &str, value: impl fmt::Display, allowed: &'static str) {
         let key = self.key(key);
-        self.c.push(Violation {
-            key,
-            value: value.to_string(),
-            allowed,
-            unstable: None,
-        });
+        self.c.push(Violation::new(key, value, allowed));
     }
 
     /// Reports `key` unless `ok`.

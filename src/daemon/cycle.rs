@@ -27,7 +27,7 @@ use crate::can::codec::{SyncError, SyncProducer};
 use crate::can::e2e::checksum;
 use crate::can::spec::{SYNC_COB_ID_DEFAULT, SYNC_COUNTER_OVERFLOW_MAX};
 use crate::can::{CanConfig, Codec, Finger, Frame, MessageKind};
-use crate::config::check::{Checker, Violation};
+use crate::config::check::Violation;
 use crate::config::duration::Millis;
 use crate::drive::DriveConfig;
 use crate::rt::Histogram;
@@ -86,9 +86,7 @@ impl CycleConfig {
     /// `can.base_id`.
     pub fn validate(&self, period_s: f64, base_id: u16) -> Result<(), CycleConfigError> {
         let fail = |key: &str, value: String, allowed| {
-            let mut c = Checker::new();
-            c.scope("cycle").fail(key, value, allowed);
-            c.first()
+            Err(Violation::new(format!("cycle.{key}"), value, allowed))
         };
         if self.sync_cob_id > 0x7FF {
             return fail(

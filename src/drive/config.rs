@@ -24,7 +24,7 @@ use super::mit::{MitConfig, MitConfigError};
 use super::transmission::{
     torque_to_permille, DriveTransmission, TransmissionConfig, TransmissionError,
 };
-use crate::config::check::{Checker, Violation};
+use crate::config::check::Violation;
 use serde::{Deserialize, Serialize};
 
 /// The wire protocol of the finger drives.
@@ -129,10 +129,11 @@ pub type DriveConfigError = Violation;
 
 /// `key` below `drive.` = `value` is not `allowed`.
 fn err(key: impl AsRef<str>, value: impl ToString, allowed: &'static str) -> DriveConfigError {
-    let mut c = Checker::new();
-    c.scope("drive")
-        .fail(key.as_ref(), value.to_string(), allowed);
-    c.into_violations().remove(0)
+    Violation::new(
+        format!("drive.{}", key.as_ref()),
+        value.to_string(),
+        allowed,
+    )
 }
 
 fn from_transmission(e: TransmissionError, t: &DriveTransmission) -> DriveConfigError {

@@ -1,6 +1,6 @@
 //! [`RtConfig`]: the `[rt]` section of the daemon's TOML.
 
-use crate::config::check::{Checker, Violation};
+use crate::config::check::Violation;
 use serde::{Deserialize, Serialize};
 
 /// Highest SCHED_FIFO priority on Linux (`sched_get_priority_max(SCHED_FIFO)`).
@@ -61,11 +61,7 @@ pub type RtConfigError = Violation;
 impl RtConfig {
     /// Range-checks every field; reports the first violation.
     pub fn validate(&self) -> Result<(), RtConfigError> {
-        let fail = |key: &str, value: String, allowed| {
-            let mut c = Checker::new();
-            c.scope("").fail(key, value, allowed);
-            c.first()
-        };
+        let fail = |key: &str, value: String, allowed| Err(Violation::new(key, value, allowed));
         if !(1..=MAX_FIFO_PRIORITY).contains(&self.priority) {
             return fail("rt.priority", self.priority.to_string(), "in 1..=99");
         }
