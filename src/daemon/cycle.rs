@@ -26,7 +26,10 @@
 use crate::can::codec::{SyncError, SyncProducer};
 use crate::can::e2e::checksum;
 use crate::can::spec::{SYNC_COB_ID_DEFAULT, SYNC_COUNTER_OVERFLOW_MAX};
-use crate::can::{Codec, Finger, Frame, MessageKind};
+use crate::can::{CanConfig, Codec, Finger, Frame, MessageKind};
+use crate::config::check::Violation;
+use crate::config::duration::Millis;
+use crate::drive::DriveConfig;
 use crate::rt::Histogram;
 use embedded_can::Frame as _;
 use serde::{Deserialize, Serialize};
@@ -61,7 +64,7 @@ pub struct CycleConfig {
     /// a real 1 Mbit/s bus: SYNC plus the four answers take 0.48 ms on the
     /// wire, 0.59 ms with worst-case bit stuffing (`docs/can-protocol.md`),
     /// and leaves 0.3 ms for the tick and the two commands.
-    pub input_deadline_ms: f64,
+    pub input_deadline_ms: Millis,
 }
 
 impl Default for CycleConfig {
@@ -70,33 +73,20 @@ impl Default for CycleConfig {
             mode: CycleMode::Free,
             sync_cob_id: SYNC_COB_ID_DEFAULT,
             sync_counter_overflow: 0,
-            input_deadline_ms: 0.7,
+            input_deadline_ms: Millis::new(0.7),
         }
     }
 }
 
-/// A `[cycle]` value that is not allowed; names the key.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-#[error("`cycle.{key}` = {value} is invalid: must be {allowed}")]
-pub struct CycleConfigError {
-    /// Key inside `[cycle]`.
-    pub key: &'static str,
-    /// The rejected value.
-    pub value: String,
-    /// What is allowed.
-    pub allowed: &'static str,
-}
+/// A `[cycle]` value that is not allowed; names the key (`cycle.*`).
+pub type CycleConfigError = Violation;
 
 impl CycleConfig {
     /// Checks every key against the control period [s] and the gripper's
     /// `can.base_id`.
     pub fn validate(&self, period_s: f64, base_id: u16) -> Result<(), CycleConfigError> {
-        let fail = |key, value: String, allowed| {
-            Err(CycleConfigError {
-                key,
-                value,
-                allowed,
-            })
+        let fail = |key: &str, value: String, allowed| {
+            Err(Violation::new(format!("cycle.{key}"), value, allowed))
         };
         if self.sync_cob_id > 0x7FF {
             return fail(
@@ -120,7 +110,7 @@ impl CycleConfig {
                 "0 (no counter) or 2..=240 (CiA 301 object 0x1019)",
             );
         }
-        let d = self.input_deadline_ms;
+        let d = self.input_deadline_ms.ms();
         if !(d.is_finite() && d > 0.0 && d < period_s * 1e3) {
             return fail(
                 "input_deadline_ms",
@@ -210,7 +200,7 @@ impl Cycle {
             inputs,
             stream: [0, 1, 2, 3, 2, 3],
             all_in: 0b1111,
-            deadline_after_ns: (cfg.input_deadline_ms * 1e6).round() as u64,
+            deadline_after_ns: cfg.input_deadline_ms.ns(),
             sync_ns: 0,
             counter: None,
             arrived: 0,
@@ -220,14 +210,12 @@ impl Cycle {
         }
     }
 
-    /// The cycle of a whole validated configuration: with `[drive] protocol
-    /// = "cia402"` a drive's inputs are its two TPDOs (0x180 + node, 0x280 +
-    /// node) instead of the proxgrip `MotorFeedback`.
-    pub fn for_config(cfg: &crate::config::Config) -> Self {
-        let mut c = Self::new(&cfg.cycle, &Codec::from_config(&cfg.can));
-        if let (crate::drive::DriveProtocol::Cia402, Some(k)) =
-            (cfg.drive.protocol, cfg.drive.cia402)
-        {
+    /// The cycle of validated `[cycle]`, `[can]` and `[drive]` sections:
+    /// with `[drive] protocol = "cia402"` a drive's inputs are its two TPDOs
+    /// (0x180 + node, 0x280 + node) instead of the proxgrip `MotorFeedback`.
+    pub fn for_config(cycle: &CycleConfig, can: &CanConfig, drive: &DriveConfig) -> Self {
+        let mut c = Self::new(cycle, &Codec::from_config(can));
+        if let (crate::drive::DriveProtocol::Cia402, Some(k)) = (drive.protocol, drive.cia402) {
             for (j, n) in k.node_ids.iter().enumerate() {
                 c.inputs[2 + j] = Input::Pdo {
                     id: 0x180 + u16::from(*n),
@@ -447,7 +435,8 @@ mod tests {
     fn config_is_checked_against_the_period_and_the_gripper_ids() {
         let ok = CycleConfig::default();
         ok.validate(0.001, 0x100).unwrap();
-        let bad = |c: CycleConfig| c.validate(0.001, 0x100).unwrap_err().key;
+        // The key below `cycle.`.
+        let bad = |c: CycleConfig| c.validate(0.001, 0x100).unwrap_err().key[6..].to_string();
         let c = |f: fn(&mut CycleConfig)| {
             let mut c = CycleConfig::default();
             f(&mut c);
@@ -463,9 +452,12 @@ mod tests {
             bad(c(|c| c.sync_counter_overflow = 241)),
             "sync_counter_overflow"
         );
-        assert_eq!(bad(c(|c| c.input_deadline_ms = 1.0)), "input_deadline_ms");
         assert_eq!(
-            bad(c(|c| c.input_deadline_ms = f64::NAN)),
+            bad(c(|c| c.input_deadline_ms = Millis::new(1.0))),
+            "input_deadline_ms"
+        );
+        assert_eq!(
+            bad(c(|c| c.input_deadline_ms = Millis::new(f64::NAN))),
             "input_deadline_ms"
         );
         let t: CycleConfig =

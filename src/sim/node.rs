@@ -12,6 +12,7 @@
 //! `WatchdogTripped`; it resumes only after valid commands with an Enable
 //! 0 → 1 edge. Drives power up tripped.
 
+pub use super::config::{limits, SimFaults, SimFaultsError};
 use crate::can::codec::{DriveMode, DriveStatus, MotorCommand, MotorFeedback, SensorSample};
 use crate::can::spec::{FB_POSITION, FB_VELOCITY, SENSOR_RLI_LN};
 use crate::can::{Codec, E2eMonitor, Finger, Frame, Message};
@@ -22,183 +23,6 @@ use crate::sim::cia402::SimCia402;
 use crate::sim::mit::SimMit;
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64;
-
-/// Faults the simulated gripper can inject, per finger where it applies.
-/// All off by default; `*_rate` are probabilities per frame, `*_per_s` are
-/// frame rates. The node applies the frame-content faults; the bus-level ones
-/// (`sensor_delay_ms`, `sensor_jitter_ms`, `garbage_per_s`, `flood_per_s`)
-/// are applied by [`super::inject::BusInjector`] in the real-time runner.
-/// Every value is bounded, see [`SimFaults::validate`].
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct SimFaults {
-    /// Probability that a sensor frame starts a loss burst.
-    pub sensor_drop_rate: f64,
-    /// Further sensor frames lost after the first of a burst.
-    pub sensor_drop_burst: u32,
-    /// Sensor board j sends nothing.
-    pub sensor_silent: [bool; 2],
-    /// Drive j sends no feedback.
-    pub feedback_silent: [bool; 2],
-    /// Sensor j repeats its last reading (fresh counter and time, stale value).
-    pub sensor_stuck: [bool; 2],
-    /// Sensor j repeats its last O-RLI value ξ only (the O-ToF stays live).
-    pub rli_stuck: [bool; 2],
-    /// Sensor j repeats its last O-ToF value l only (the O-RLI stays live).
-    pub tof_stuck: [bool; 2],
-    /// Sensor j's O-ToF reads out of range (no target) whatever is there.
-    pub tof_dead: [bool; 2],
-    /// Sensor j raises its SensorFault flag.
-    pub sensor_fault_flag: [bool; 2],
-    /// Drive j reports a drive fault.
-    pub drive_fault: [bool; 2],
-    /// Drive j ignores commands (applies zero torque) but still reports.
-    pub motor_unresponsive: [bool; 2],
-    /// Drive j cannot enable its power stage (STO low, DC bus off): zero
-    /// torque and `Enabled` stays 0 whatever it is commanded.
-    pub drive_no_enable: [bool; 2],
-    /// MIT actuator j reports this temperature [°C] in its replies (0: its
-    /// own reading, 35 °C); above `drive.mit.max_temperature_c` it is the
-    /// over-temperature fault. Other protocols ignore it.
-    pub drive_temperature_c: [u8; 2],
-    /// CiA 402 drive j's SDO server does not answer (a start-up then fails).
-    pub drive_sdo_silent: [bool; 2],
-    /// CiA 402 drive j sends no heartbeat (nor boot-up message).
-    pub drive_heartbeat_silent: [bool; 2],
-    /// CiA 402 drive j sends no TPDO1 (statusword, position) while its
-    /// TPDO2 keeps coming.
-    pub drive_tpdo1_silent: [bool; 2],
-    /// CiA 402 drive j sends no TPDO2 (velocity, torque) while its TPDO1
-    /// keeps coming.
-    pub drive_tpdo2_silent: [bool; 2],
-    /// Probability that a sent frame's CRC byte is corrupted.
-    pub corrupt_rate: f64,
-    /// Sensor frames are held this long before they go on the bus [ms]
-    /// (fixed-size queue; order per stream is kept).
-    pub sensor_delay_ms: f64,
-    /// Plus a uniform random extra delay of up to this much [ms].
-    pub sensor_jitter_ms: f64,
-    /// Garbage frames with our sensor/feedback IDs (wrong DLC or random
-    /// payload) per second.
-    pub garbage_per_s: f64,
-    /// High-priority flood frames (ID `flood_id`, 8 bytes) per second.
-    pub flood_per_s: f64,
-    /// ID of the flood frames (default 0x001: wins arbitration on a real bus).
-    pub flood_id: u16,
-}
-
-impl Default for SimFaults {
-    fn default() -> Self {
-        Self {
-            sensor_drop_rate: 0.0,
-            sensor_drop_burst: 0,
-            sensor_silent: [false; 2],
-            feedback_silent: [false; 2],
-            sensor_stuck: [false; 2],
-            rli_stuck: [false; 2],
-            tof_stuck: [false; 2],
-            tof_dead: [false; 2],
-            sensor_fault_flag: [false; 2],
-            drive_fault: [false; 2],
-            motor_unresponsive: [false; 2],
-            drive_no_enable: [false; 2],
-            drive_temperature_c: [0; 2],
-            drive_sdo_silent: [false; 2],
-            drive_heartbeat_silent: [false; 2],
-            drive_tpdo1_silent: [false; 2],
-            drive_tpdo2_silent: [false; 2],
-            corrupt_rate: 0.0,
-            sensor_delay_ms: 0.0,
-            sensor_jitter_ms: 0.0,
-            garbage_per_s: 0.0,
-            flood_per_s: 0.0,
-            flood_id: 0x001,
-        }
-    }
-}
-
-/// Upper bounds of the injectable faults (vcan only: never an unbounded flood).
-pub mod limits {
-    /// Longest sensor loss burst [frames].
-    pub const MAX_DROP_BURST: u32 = 10_000;
-    /// Largest `sensor_delay_ms + sensor_jitter_ms` [ms].
-    pub const MAX_DELAY_MS: f64 = 500.0;
-    /// Largest `garbage_per_s`.
-    pub const MAX_GARBAGE_PER_S: f64 = 1_000.0;
-    /// Largest `flood_per_s`.
-    pub const MAX_FLOOD_PER_S: f64 = 20_000.0;
-}
-
-/// A [`SimFaults`] value outside its bound.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-#[error("sim.faults.{key} = {value} is invalid: must be {allowed}")]
-pub struct SimFaultsError {
-    /// Field name.
-    pub key: &'static str,
-    /// Rejected value.
-    pub value: String,
-    /// Allowed range.
-    pub allowed: &'static str,
-}
-
-impl SimFaults {
-    /// Whether any fault is switched on.
-    pub fn any(&self) -> bool {
-        *self != Self::default()
-    }
-
-    /// Checks every bound; the error names the first bad field.
-    pub fn validate(&self) -> Result<(), SimFaultsError> {
-        let fail = |key, value: f64, allowed| {
-            Err(SimFaultsError {
-                key,
-                value: value.to_string(),
-                allowed,
-            })
-        };
-        let prob = |v: f64| v.is_finite() && (0.0..=1.0).contains(&v);
-        if !prob(self.sensor_drop_rate) {
-            return fail("sensor_drop_rate", self.sensor_drop_rate, "in 0..=1");
-        }
-        if !prob(self.corrupt_rate) {
-            return fail("corrupt_rate", self.corrupt_rate, "in 0..=1");
-        }
-        if self.sensor_drop_burst > limits::MAX_DROP_BURST {
-            return fail(
-                "sensor_drop_burst",
-                f64::from(self.sensor_drop_burst),
-                "at most 10000",
-            );
-        }
-        let nonneg = |v: f64, max: f64| v.is_finite() && (0.0..=max).contains(&v);
-        if !nonneg(self.sensor_delay_ms, limits::MAX_DELAY_MS) {
-            return fail("sensor_delay_ms", self.sensor_delay_ms, "in 0..=500");
-        }
-        if !nonneg(self.sensor_jitter_ms, limits::MAX_DELAY_MS)
-            || self.sensor_delay_ms + self.sensor_jitter_ms > limits::MAX_DELAY_MS
-        {
-            return fail(
-                "sensor_jitter_ms",
-                self.sensor_jitter_ms,
-                "in 0..=500 with sensor_delay_ms + sensor_jitter_ms <= 500",
-            );
-        }
-        if !nonneg(self.garbage_per_s, limits::MAX_GARBAGE_PER_S) {
-            return fail("garbage_per_s", self.garbage_per_s, "in 0..=1000");
-        }
-        if !nonneg(self.flood_per_s, limits::MAX_FLOOD_PER_S) {
-            return fail("flood_per_s", self.flood_per_s, "in 0..=20000");
-        }
-        if self.flood_id > 0x7FF {
-            return fail(
-                "flood_id",
-                f64::from(self.flood_id),
-                "a standard ID <= 0x7FF",
-            );
-        }
-        Ok(())
-    }
-}
 
 /// Counters of the simulated nodes.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
@@ -297,7 +121,7 @@ impl SimGripper {
                     s.with_timing(
                         cfg.sim.mit_inner_rate_hz,
                         (cfg.sim.mit_can_timeout_ms * 1e6).round() as u64,
-                        (cfg.sim.mit_bus_delay_ms * 1e6).round() as u64,
+                        cfg.sim.mit_bus_delay_ms.ns(),
                     )
                 }),
                 _ => None,

@@ -65,7 +65,7 @@ impl<T: CanTransport> RtTask<T> {
     pub(crate) fn new(cfg: &Config, transport: T, ends: RtEnds) -> Self {
         Self {
             core: Core::new(cfg),
-            cycle: Cycle::for_config(cfg),
+            cycle: Cycle::for_config(&cfg.cycle, &cfg.can, &cfg.drive),
             body: LoopBody::new(transport, ends),
         }
     }
