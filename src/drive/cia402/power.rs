@@ -119,6 +119,80 @@ pub enum PowerTarget {
     QuickStop,
 }
 
+/// One hop of the master towards a [`PowerTarget`]: the CiA 402
+/// transition it commands (CiA 402-2 Figure 6, numbered as there) and its
+/// controlword; `transition: None` is a hold (at the target already, or in
+/// a state the drive leaves by itself: 0, 1, 13, 14).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Hop {
+    /// The spec's transition number, `None` for a hold.
+    pub transition: Option<u8>,
+    /// Controlword to send ([`cw`]).
+    pub controlword: u16,
+}
+
+const fn go(transition: u8, controlword: u16) -> Hop {
+    Hop {
+        transition: Some(transition),
+        controlword,
+    }
+}
+
+const fn hold(controlword: u16) -> Hop {
+    Hop {
+        transition: None,
+        controlword,
+    }
+}
+
+/// Fault reset, rising edge of bit 7: Fault → Switch on disabled (15).
+/// Not in [`TRANSITIONS`]: [`PowerMachine`] runs it as an edge held over
+/// several cycles when asked to ([`PowerMachine::request_fault_reset`]).
+pub const FAULT_RESET_HOP: Hop = go(15, cw::FAULT_RESET);
+
+/// The power machine as one table: state × target → the one hop towards
+/// the target, one transition per cycle (like ros2_canopen's
+/// `command.cpp`). Targets in the order `Enabled`, `Disabled`, `QuickStop`.
+///
+/// - Enabled walks 2 → 3 → 4; a quick stop active goes out through 12
+///   rather than back through 16, so a stop is never undone by itself.
+/// - Disabled ends in Ready to switch on (2, 6, 8, 12).
+/// - QuickStop is 11 from Operation enabled; from a state with the power
+///   stage off it disables voltage (7, 10) rather than switching on.
+/// - Fault, fault reaction, not ready and undefined patterns are held with
+///   Disable voltage: the drive leaves them by itself or by a fault reset.
+#[rustfmt::skip]
+pub const TRANSITIONS: [(PowerState, [Hop; 3]); 9] = {
+    use cw::*;
+    use PowerState as S;
+    [
+        //                     Enabled                  Disabled               QuickStop
+        (S::NotReadyToSwitchOn, [hold(DISABLE_VOLTAGE), hold(DISABLE_VOLTAGE), hold(DISABLE_VOLTAGE)]),
+        (S::SwitchOnDisabled, [go(2, SHUTDOWN), go(2, SHUTDOWN), hold(DISABLE_VOLTAGE)]),
+        (S::ReadyToSwitchOn, [go(3, SWITCH_ON), hold(SHUTDOWN), go(7, DISABLE_VOLTAGE)]),
+        (S::SwitchedOn, [go(4, ENABLE_OPERATION), go(6, SHUTDOWN), go(10, DISABLE_VOLTAGE)]),
+        (S::OperationEnabled, [hold(ENABLE_OPERATION), go(8, SHUTDOWN), go(11, QUICK_STOP)]),
+        (S::QuickStopActive, [go(12, DISABLE_VOLTAGE), go(12, DISABLE_VOLTAGE), hold(QUICK_STOP)]),
+        (S::FaultReactionActive, [hold(DISABLE_VOLTAGE), hold(DISABLE_VOLTAGE), hold(DISABLE_VOLTAGE)]),
+        (S::Fault, [hold(DISABLE_VOLTAGE), hold(DISABLE_VOLTAGE), hold(DISABLE_VOLTAGE)]),
+        (S::Unknown, [hold(DISABLE_VOLTAGE), hold(DISABLE_VOLTAGE), hold(DISABLE_VOLTAGE)]),
+    ]
+};
+
+/// The row of [`TRANSITIONS`] for `state` and `target`.
+pub fn hop(state: PowerState, target: PowerTarget) -> Hop {
+    let col = match target {
+        PowerTarget::Enabled => 0,
+        PowerTarget::Disabled => 1,
+        PowerTarget::QuickStop => 2,
+    };
+    // Every state has its row; the fallback is the table's own hold.
+    TRANSITIONS
+        .iter()
+        .find(|(s, _)| *s == state)
+        .map_or(hold(cw::DISABLE_VOLTAGE), |(_, hops)| hops[col])
+}
+
 /// One cycle's output of the power machine.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct PowerStep {
@@ -193,35 +267,9 @@ impl PowerMachine {
         if state != S::Fault {
             self.reset_phase = 0;
         }
-        let cw = match (target, state) {
-            (_, S::Fault | S::FaultReactionActive | S::NotReadyToSwitchOn | S::Unknown) => {
-                cw::DISABLE_VOLTAGE
-            }
-            (PowerTarget::Enabled, S::SwitchOnDisabled) => cw::SHUTDOWN,
-            (PowerTarget::Enabled, S::ReadyToSwitchOn) => cw::SWITCH_ON,
-            (PowerTarget::Enabled, S::SwitchedOn | S::OperationEnabled) => cw::ENABLE_OPERATION,
-            (PowerTarget::Enabled | PowerTarget::Disabled, S::QuickStopActive) => {
-                cw::DISABLE_VOLTAGE
-            }
-            (PowerTarget::Disabled, _) => cw::SHUTDOWN,
-            (PowerTarget::QuickStop, S::OperationEnabled | S::QuickStopActive) => cw::QUICK_STOP,
-            (PowerTarget::QuickStop, _) => cw::DISABLE_VOLTAGE,
-        };
-        // Is this a transition (the state should change) or a hold?
-        let holds = matches!(
-            (target, state),
-            (PowerTarget::Enabled, S::OperationEnabled)
-                | (PowerTarget::Disabled, S::ReadyToSwitchOn)
-                | (
-                    PowerTarget::QuickStop,
-                    S::QuickStopActive | S::SwitchOnDisabled
-                )
-                | (
-                    _,
-                    S::Fault | S::FaultReactionActive | S::NotReadyToSwitchOn | S::Unknown
-                )
-        );
-        if holds {
+        let hop = hop(state, target);
+        let cw = hop.controlword;
+        if hop.transition.is_none() {
             self.pending = None;
             self.stuck = false;
         } else {
@@ -252,6 +300,83 @@ impl PowerMachine {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// CiA 402-2 Figure 6 (IEC 61800-7-201), as the Python `canopen`
+    /// package's `profiles/p402.py` `TRANSITIONTABLE` writes it: transition
+    /// number → (from, to, controlword). An independent copy of the
+    /// standard, not derived from [`TRANSITIONS`].
+    const SPEC: [(u8, PowerState, PowerState, u16); 14] = {
+        use PowerState::*;
+        [
+            (2, SwitchOnDisabled, ReadyToSwitchOn, 0x0006),
+            (3, ReadyToSwitchOn, SwitchedOn, 0x0007),
+            (4, SwitchedOn, OperationEnabled, 0x000F),
+            (5, OperationEnabled, SwitchedOn, 0x0007),
+            (6, SwitchedOn, ReadyToSwitchOn, 0x0006),
+            (7, ReadyToSwitchOn, SwitchOnDisabled, 0x0000),
+            (8, OperationEnabled, ReadyToSwitchOn, 0x0006),
+            (9, OperationEnabled, SwitchOnDisabled, 0x0000),
+            (10, SwitchedOn, SwitchOnDisabled, 0x0000),
+            (11, OperationEnabled, QuickStopActive, 0x0002),
+            (12, QuickStopActive, SwitchOnDisabled, 0x0000),
+            (15, Fault, SwitchOnDisabled, 0x0080),
+            (16, QuickStopActive, OperationEnabled, 0x000F),
+            // 0, 1, 13, 14 are the drive's own: no controlword.
+            (14, FaultReactionActive, Fault, 0x0000),
+        ]
+    };
+
+    fn spec(n: u8) -> (PowerState, PowerState, u16) {
+        let (_, from, to, cw) = SPEC.iter().find(|r| r.0 == n).copied().unwrap();
+        (from, to, cw)
+    }
+
+    #[test]
+    fn every_row_is_the_standards_transition_from_its_state() {
+        let targets = [
+            PowerTarget::Enabled,
+            PowerTarget::Disabled,
+            PowerTarget::QuickStop,
+        ];
+        let mut seen = 0;
+        for (state, hops) in TRANSITIONS {
+            for (target, h) in targets.into_iter().zip(hops) {
+                assert_eq!(hop(state, target), h);
+                let Some(n) = h.transition else { continue };
+                seen += 1;
+                let (from, to, bits) = spec(n);
+                assert_eq!(from, state, "{state:?} → {target:?}: transition {n}");
+                assert_eq!(
+                    h.controlword, bits,
+                    "{state:?} → {target:?}: transition {n}"
+                );
+                // The transition leads towards the target: from where it
+                // ends, the walk goes on or holds, never straight back.
+                let next = hop(to, target);
+                if let Some(m) = next.transition {
+                    assert_ne!(
+                        spec(m).1,
+                        state,
+                        "{state:?} → {target:?}: {n} then {m} loops"
+                    );
+                }
+            }
+        }
+        assert_eq!(seen, 11);
+        let (from, _, bits) = spec(15);
+        assert_eq!(
+            (from, FAULT_RESET_HOP.controlword),
+            (PowerState::Fault, bits)
+        );
+        // Where the walk ends is the target's state.
+        for (state, target) in [
+            (PowerState::OperationEnabled, PowerTarget::Enabled),
+            (PowerState::ReadyToSwitchOn, PowerTarget::Disabled),
+            (PowerState::QuickStopActive, PowerTarget::QuickStop),
+        ] {
+            assert_eq!(hop(state, target).transition, None, "{state:?}");
+        }
+    }
 
     #[test]
     fn statusword_patterns_round_trip() {
