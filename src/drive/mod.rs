@@ -468,6 +468,15 @@ pub trait DriveBackend {
     /// [`poll`](Self::poll); a backend whose checks run on the daemon's
     /// timers (proxgrip) evaluates them against it. Default: ignored.
     fn supervise(&mut self, _now_ns: u64, _sup: &Supervision) {}
+    /// The first instant [ns] at which one of the backend's timeouts runs
+    /// out (a [`poll`](Self::poll) at or after it acts on it), as of the
+    /// last call; `None` if no timer is running. The earliest entry of the
+    /// backend's timer table, like CANopenNode's `timerNext` or
+    /// quinn-proto's `poll_timeout`: a driver may sleep until then, and a
+    /// test may jump there. Default: no timers.
+    fn next_deadline(&self) -> Option<u64> {
+        None
+    }
     /// The force setpoint [N] the last poll put on the wire under a
     /// `Force` request, where it may differ from the request (proxgrip's
     /// re-enable handshake sends 0 every other cycle while the drive reports its trip); `None`: as requested.

@@ -336,7 +336,7 @@ pub fn permille_to_torque(permille: i16, rated_nm: f64) -> f64 {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use proptest::prelude::*;
 

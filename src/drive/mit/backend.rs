@@ -110,6 +110,45 @@ enum Mode {
     On,
 }
 
+/// The MIT backend's timer table: the stamps its timeouts run from and
+/// the one timeout they share, so "what runs out next" is one function
+/// ([`Timers::deadline`]).
+#[derive(Debug, Clone, Copy)]
+struct Timers {
+    /// `feedback_timeout_ms` [ns]: reply supervision, [`MitDrive`]'s
+    /// `silent`, and how long a frame in flight waits for its answer.
+    reply_timeout_ns: u64,
+    /// Receive time of the newest reply.
+    last_reply: Option<u64>,
+    /// When the last fault reset went out: until a reply stamped after it
+    /// the actuator is not `Ready` (its stamp stays, so its age shows).
+    reset: Option<u64>,
+}
+
+impl Timers {
+    /// A reply stream last heard of (or expected from) at `t` has run out
+    /// at `now_ns`.
+    fn expired(&self, t: u64, now_ns: u64) -> bool {
+        now_ns.saturating_sub(t) > self.reply_timeout_ns
+    }
+
+    /// The first instant at which [`Self::expired`] holds for `t`.
+    fn deadline(&self, t: u64) -> u64 {
+        t.saturating_add(self.reply_timeout_ns).saturating_add(1)
+    }
+
+    /// No reply within the timeout at `now_ns` (or none ever).
+    fn silent(&self, now_ns: u64) -> bool {
+        self.last_reply.is_none_or(|t| self.expired(t, now_ns))
+    }
+
+    /// The newest sign of life of a stream expected since `since`: the
+    /// later of `since` and the last reply.
+    fn newest(&self, since: u64) -> u64 {
+        self.last_reply.unwrap_or(since).max(since)
+    }
+}
+
 /// The torque-mode MIT backend of one finger: K_p = K_d = 0, t_ff from the
 /// force through the transmission; enter motor mode repeated each cycle
 /// until a reply that answers one (matched to the frames in flight, in
@@ -121,14 +160,10 @@ enum Mode {
 pub struct MitDrive {
     codec: MitCodec,
     trans: DriveTransmission,
-    timeout_ns: u64,
+    timers: Timers,
     max_temp: u8,
     mode: Mode,
     fault: Option<DriveFault>,
-    last_reply_ns: Option<u64>,
-    /// When the last fault reset went out: until a reply stamped after it
-    /// the actuator is not `Ready` (its stamp stays, so its age shows).
-    reset_ns: Option<u64>,
     /// No reply within the feedback timeout as of the last poll (also out
     /// of motor mode, where it is no fault of the backend's: the core's
     /// feedback age is); never `Ready` then.
@@ -164,12 +199,14 @@ impl MitDrive {
         Self {
             codec: MitCodec::new(node_id, cfg.reply_id, ranges),
             trans,
-            timeout_ns: u64::from(cfg.feedback_timeout_ms) * 1_000_000,
+            timers: Timers {
+                reply_timeout_ns: u64::from(cfg.feedback_timeout_ms) * 1_000_000,
+                last_reply: None,
+                reset: None,
+            },
             max_temp: cfg.max_temperature_c,
             mode: Mode::Off,
             fault: None,
-            last_reply_ns: None,
-            reset_ns: None,
             silent: true,
             last: None,
             in_flight: InFlight::new(),
@@ -277,9 +314,19 @@ impl MitDrive {
 }
 
 impl MitDrive {
+    /// Since when replies are expected: in motor mode since the last one,
+    /// entering it since the first enter; `None` out of motor mode.
+    fn waiting_since(&self) -> Option<u64> {
+        match self.mode {
+            Mode::On => self.timers.last_reply,
+            Mode::Entering { since_ns } => Some(since_ns),
+            Mode::Off => None,
+        }
+    }
+
     /// A reply arrived, and after the last fault reset if there was one.
     fn heard_since_reset(&self) -> bool {
-        match (self.last_reply_ns, self.reset_ns) {
+        match (self.timers.last_reply, self.timers.reset) {
             (None, _) => false,
             (Some(_), None) => true,
             (Some(t), Some(r)) => t > r,
@@ -300,10 +347,10 @@ impl DriveBackend for MitDrive {
                     0 => now_ns,
                     t => t,
                 };
-                self.last_reply_ns = Some(stamp);
+                self.timers.last_reply = Some(stamp);
                 // A frame unanswered for the feedback timeout is taken as
                 // lost (an answer that late is stale feedback anyway).
-                let answers = self.in_flight.answer(stamp, self.timeout_ns);
+                let answers = self.in_flight.answer(stamp, self.timers.reply_timeout_ns);
                 if self.impedance_on_drive && self.mode == Mode::On && !self.impedance_inhibited {
                     let force = self.trans.torque_to_force(r.torque);
                     if force.is_nan() || force.abs() > self.force_bound {
@@ -352,20 +399,12 @@ impl DriveBackend for MitDrive {
         }
         if reset_edge && self.fault.is_some() {
             self.fault = None;
-            self.reset_ns = Some(now_ns);
+            self.timers.reset = Some(now_ns);
         }
-        self.silent = self
-            .last_reply_ns
-            .is_none_or(|t| now_ns.saturating_sub(t) > self.timeout_ns);
+        self.silent = self.timers.silent(now_ns);
         // Supervise the reply stream while the actuator should be answering.
-        let waiting_since = match self.mode {
-            Mode::On => self.last_reply_ns,
-            Mode::Entering { since_ns } => Some(since_ns),
-            Mode::Off => None,
-        };
-        if let Some(t) = waiting_since {
-            let newest = self.last_reply_ns.unwrap_or(t).max(t);
-            if now_ns.saturating_sub(newest) > self.timeout_ns {
+        if let Some(t) = self.waiting_since() {
+            if self.timers.expired(self.timers.newest(t), now_ns) {
                 self.latch(DriveFault::new(FaultCause::FeedbackTimeout));
             }
         }
@@ -412,6 +451,16 @@ impl DriveBackend for MitDrive {
         }
     }
 
+    /// While replies are expected, the reply timeout (a fault when it runs
+    /// out); out of motor mode, when the last reply goes stale (`silent`).
+    fn next_deadline(&self) -> Option<u64> {
+        match self.waiting_since() {
+            Some(t) => Some(self.timers.deadline(self.timers.newest(t))),
+            None if !self.silent => self.timers.last_reply.map(|t| self.timers.deadline(t)),
+            None => None,
+        }
+    }
+
     fn feedback(&self) -> DriveFeedback {
         let state = match (self.fault, self.mode) {
             (Some(f), _) => DriveState::Fault(f),
@@ -434,7 +483,7 @@ impl DriveBackend for MitDrive {
             position,
             velocity,
             force,
-            stamp_ns: self.last_reply_ns.unwrap_or(0),
+            stamp_ns: self.timers.last_reply.unwrap_or(0),
             stale: self.silent,
             state,
         }
@@ -463,5 +512,50 @@ mod tests {
             f.sent(1000 + t);
         }
         assert_eq!(f.answer(2000, 1000), Some(1002));
+    }
+    #[test]
+    fn the_next_deadline_is_the_reply_timeout() {
+        let cfg: MitConfig = toml::from_str(
+            "node_ids = [1, 2]\nmodel = \"ak80-9\"\nfeedback_timeout_ms = 20\nmax_temperature_c = 80\n",
+        )
+        .unwrap();
+        let trans = crate::drive::transmission::tests::rack();
+        let mut d = MitDrive::new(1, &cfg, MitRanges::AK80_9, trans);
+        let mut tx = TxFrames::new();
+        assert_eq!(
+            d.next_deadline(),
+            None,
+            "nothing expected before the first enter"
+        );
+        // Entering at 5 ms: a reply is due within 20 ms of the first enter.
+        d.poll(5_000_000, &DriveRequest::force(1.0), &mut tx);
+        assert_eq!(d.next_deadline(), Some(25_000_001));
+        // A reply at 7 ms answers the enter: in motor mode, the next reply
+        // is due 20 ms after it.
+        let reply = MitReply {
+            id: 1,
+            position: 0.0,
+            velocity: 0.0,
+            torque: 0.0,
+            temperature_c: Some(30),
+            error: Some(0),
+        };
+        let f = d.codec().encode_reply(&reply).unwrap();
+        assert!(d.on_frame(7_000_000, &f));
+        assert_eq!(d.next_deadline(), Some(27_000_001));
+        // Not yet run out at the deadline's last instant, a fault from it on.
+        tx.clear();
+        d.poll(27_000_000, &DriveRequest::force(1.0), &mut tx);
+        assert_eq!(d.feedback().state, DriveState::Enabled);
+        d.poll(27_000_001, &DriveRequest::force(1.0), &mut tx);
+        assert!(matches!(
+            d.feedback().state,
+            DriveState::Fault(DriveFault {
+                cause: FaultCause::FeedbackTimeout,
+                ..
+            })
+        ));
+        // Out of motor mode and silent: no timer left.
+        assert_eq!(d.next_deadline(), None);
     }
 }
