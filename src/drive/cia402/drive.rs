@@ -1,0 +1,600 @@
+//! [`Cia402Drive`]: the [`DriveBackend`] tying the CiA 402 objects together.
+//!
+//! One [`poll`](DriveBackend::poll) per cycle runs the objects in
+//! CANopenNode's `CO_process` shape, one process call each: the SDO
+//! client, then the start-up sequence (until operational), or, once
+//! operational, the heartbeat consumer, the TPDO feedback age, the
+//! statusword supervision, the 0x603F read after an EMCY or drive fault,
+//! the fault reset, the power machine and the RPDO (with the master's
+//! heartbeat where the drive consumes it). Their timeouts sit in one
+//! [`Timers`] table; [`DriveBackend::next_deadline`] is its earliest entry,
+//! like CANopenNode's `timerNext`.
+
+use super::nmt::{self, HeartbeatConsumer, HeartbeatStatus, NmtState};
+use super::pdo::Mapping;
+use super::power::{PowerMachine, PowerState, PowerTarget};
+use super::sdo::{self, SdoClient, SdoDone, SdoError};
+use super::startup::{self, Progress, Startup, StartupError, StartupResult};
+use super::{emcy, Cia402Config, Cia402Event};
+use crate::can::Frame;
+use crate::drive::transmission::{permille_to_torque, torque_to_permille, DriveTransmission};
+use crate::drive::{
+    DriveBackend, DriveCommand, DriveFault, DriveFeedback, DriveRequest, DriveState, EventQueue,
+    FaultCause, NotReady, TxFrames,
+};
+use embedded_can::Frame as _;
+
+// Not boxed: a restart (fault reset, retry) runs on the RT thread and must not allocate.
+#[allow(clippy::large_enum_variant)]
+#[derive(Debug, Clone)]
+enum Phase {
+    Startup(Startup),
+    Failed { err: StartupError, since_ns: u64 },
+    Operational(StartupResult),
+}
+
+/// One CiA 402 drive in CST as a [`DriveBackend`].
+#[derive(Debug, Clone)]
+pub struct Cia402Drive {
+    node: u8,
+    cfg: Cia402Config,
+    trans: DriveTransmission,
+    /// Shaft torque of `control.force_limit` [N·m], magnitude.
+    torque_limit_nm: f64,
+    sdo: SdoClient,
+    phase: Phase,
+    hb: HeartbeatConsumer,
+    power: PowerMachine,
+    statusword: Option<u16>,
+    position: i32,
+    velocity: i32,
+    torque_pm: Option<i16>,
+    /// Receive time of TPDO1 and TPDO2 (each maps other objects): the
+    /// feedback is as old as the older of the mapped ones.
+    tpdo_ns: [Option<u64>; 2],
+    /// A mapped TPDO older than `feedback_timeout_ms` as of the last poll.
+    stale: bool,
+    operational_since: u64,
+    fault: Option<DriveFault>,
+    stuck: bool,
+    reset_prev: bool,
+    error_code_pending: bool,
+    last_master_hb: u64,
+    /// A fault reset edge went out; the drive's fault clears when it leaves Fault.
+    reset_done: bool,
+    /// Seen in Operation Enabled under a force request that still holds:
+    /// leaving Operation Enabled now is a fault, not "not ready".
+    armed: bool,
+    /// May arm: no stop was asked for since the drive was last seen out of
+    /// Operation Enabled (after the master's own stop a drive still ramping
+    /// down reports "enabled" until its shutdown completes).
+    may_arm: bool,
+    /// An operational heartbeat arrived since NMT Start.
+    hb_operational: bool,
+    /// A frame the SDO client wants sent (segment request, abort), sent next poll.
+    pending_tx: Option<Frame>,
+    /// Queued events.
+    pub events: EventQueue<Cia402Event>,
+    /// Frames on our COB-IDs that failed to parse.
+    pub bad_frames: u64,
+}
+
+impl Cia402Drive {
+    /// A backend for drive `node` whose daemon commands at most
+    /// `force_limit` [N] (`control.force_limit`: the drive's 0x6072 is
+    /// derived from it); config and transmission validated by the caller.
+    pub fn new(node: u8, cfg: Cia402Config, trans: DriveTransmission, force_limit: f64) -> Self {
+        let torque_limit_nm = trans.force_to_torque(force_limit).abs();
+        Self {
+            node,
+            cfg,
+            trans,
+            torque_limit_nm,
+            sdo: SdoClient::new(node, u64::from(cfg.sdo_timeout_ms) * 1_000_000),
+            phase: Phase::Startup(Startup::new(node, cfg, torque_limit_nm)),
+            hb: HeartbeatConsumer::new(node, 0),
+            power: PowerMachine::new(u64::from(cfg.transition_timeout_ms) * 1_000_000),
+            statusword: None,
+            position: 0,
+            velocity: 0,
+            torque_pm: None,
+            tpdo_ns: [None; 2],
+            stale: false,
+            operational_since: 0,
+            fault: None,
+            stuck: false,
+            reset_prev: false,
+            error_code_pending: false,
+            last_master_hb: 0,
+            reset_done: false,
+            armed: false,
+            may_arm: true,
+            hb_operational: false,
+            pending_tx: None,
+            events: EventQueue::new(),
+            bad_frames: 0,
+        }
+    }
+
+    /// The drive's node ID.
+    pub fn node(&self) -> u8 {
+        self.node
+    }
+
+    /// The start-up error, if the start-up failed.
+    pub fn startup_error(&self) -> Option<StartupError> {
+        match &self.phase {
+            Phase::Failed { err, .. } => Some(*err),
+            _ => None,
+        }
+    }
+
+    /// The mappings and rated torque in effect, once operational.
+    pub fn operational(&self) -> Option<&StartupResult> {
+        match &self.phase {
+            Phase::Operational(r) => Some(r),
+            _ => None,
+        }
+    }
+
+    /// The last statusword, if one arrived.
+    pub fn statusword(&self) -> Option<u16> {
+        self.statusword
+    }
+
+    /// How long after NMT Start a pre-operational heartbeat is taken as one
+    /// queued before the drive acted on it: the heartbeat consumer timeout,
+    /// at least 2 × heartbeat_ms.
+    fn pre_operational_grace_ns(&self) -> u64 {
+        let c = &self.cfg;
+        u64::from(c.heartbeat_timeout_ms).max(2 * u64::from(c.heartbeat_ms)) * 1_000_000
+    }
+
+    fn latch(&mut self, f: DriveFault) {
+        if self.fault.is_none() {
+            self.fault = Some(f);
+            self.events.push(Cia402Event::Fault(f));
+        }
+    }
+
+    fn restart(&mut self) {
+        self.phase = Phase::Startup(Startup::new(self.node, self.cfg, self.torque_limit_nm));
+        self.sdo.cancel();
+        self.hb.reset(0);
+        self.statusword = None;
+        self.tpdo_ns = [None; 2];
+        self.stale = false;
+        self.torque_pm = None;
+        self.stuck = false;
+        self.armed = false;
+        self.may_arm = true;
+        self.hb_operational = false;
+    }
+
+    /// Receive time of the oldest mapped TPDO, `None` while one of them
+    /// has not arrived since the start-up; and which TPDO that is (0, 1).
+    fn oldest_tpdo(&self) -> (Option<u64>, usize) {
+        let Phase::Operational(r) = &self.phase else {
+            return (None, 0);
+        };
+        let mut oldest = (Some(u64::MAX), 0);
+        for (k, map) in [r.tpdo1, r.tpdo2].iter().enumerate() {
+            if map.is_empty() {
+                continue;
+            }
+            match (self.tpdo_ns[k], oldest.0) {
+                (None, _) => return (None, k),
+                (Some(t), Some(o)) if t < o => oldest = (Some(t), k),
+                _ => {}
+            }
+        }
+        oldest
+    }
+
+    fn on_tpdo(&mut self, now_ns: u64, k: usize, map: &Mapping, data: &[u8]) {
+        if data.len() < map.bytes() {
+            self.bad_frames += 1;
+            return;
+        }
+        if let Some(v) = map.read_u64(data, 0x6041) {
+            self.statusword = Some(v as u16);
+        }
+        if let Some(v) = map.read_i64(data, 0x6064) {
+            self.position = v as i32;
+        }
+        if let Some(v) = map.read_i64(data, 0x606C) {
+            self.velocity = v as i32;
+        }
+        if let Some(v) = map.read_i64(data, 0x6077) {
+            self.torque_pm = Some(v as i16);
+        }
+        self.tpdo_ns[k] = Some(now_ns);
+    }
+}
+
+fn push_opt(tx: &mut TxFrames, f: Option<Frame>) {
+    if let Some(f) = f {
+        tx.push(f);
+    }
+}
+
+impl DriveBackend for Cia402Drive {
+    fn on_frame(&mut self, now_ns: u64, frame: &Frame) -> bool {
+        if frame.is_extended() {
+            return false;
+        }
+        let id = frame.raw_id() as u16;
+        let node = u16::from(self.node);
+        let stamp = if frame.timestamp_ns() == 0 {
+            now_ns
+        } else {
+            frame.timestamp_ns()
+        };
+        if id == sdo::tx_cob(self.node) {
+            let mut out = None;
+            if let Some(r) = self.sdo.on_frame(now_ns, frame, &mut out) {
+                self.on_sdo_result(r);
+            }
+            // A segment request or abort the client wants sent goes out with
+            // the next poll; keep it simple: store nothing, the client's
+            // timeout covers a lost frame. Segmented uploads are driven here.
+            if let Some(f) = out {
+                self.pending_tx = Some(f);
+            }
+            return true;
+        }
+        if id == nmt::heartbeat_cob(self.node) {
+            let f = frame.with_timestamp(stamp);
+            match self.hb.on_frame(&f) {
+                Some(NmtState::BootUp) => {
+                    if let Phase::Startup(s) = &mut self.phase {
+                        let ev = &mut self.events;
+                        s.on_boot_up(&mut |e| ev.push(Cia402Event::Startup(e)));
+                    } else if matches!(self.phase, Phase::Operational(_)) {
+                        // The drive rebooted under us.
+                        self.latch(DriveFault::new(FaultCause::HeartbeatLost));
+                    }
+                }
+                Some(_) => {}
+                None => self.bad_frames += 1,
+            }
+            return true;
+        }
+        if id == emcy::cob_id(self.node) {
+            match emcy::Emcy::decode(frame) {
+                Ok(e) => {
+                    self.events.push(Cia402Event::Emergency(e));
+                    if e.code != 0 {
+                        self.latch(DriveFault {
+                            cause: FaultCause::Emergency,
+                            code: u32::from(e.code),
+                        });
+                    }
+                }
+                Err(_) => self.bad_frames += 1,
+            }
+            return true;
+        }
+        if id == 0x180 + node || id == 0x280 + node {
+            if let Phase::Operational(r) = &self.phase {
+                let (k, map) = if id == 0x180 + node {
+                    (0, r.tpdo1)
+                } else {
+                    (1, r.tpdo2)
+                };
+                self.on_tpdo(stamp, k, &map, frame.data());
+            }
+            return true;
+        }
+        false
+    }
+
+    fn poll(&mut self, now_ns: u64, req: &DriveRequest, tx: &mut TxFrames) {
+        if let Some(f) = self.pending_tx.take() {
+            tx.push(f);
+        }
+        let reset_edge = req.fault_reset && !self.reset_prev;
+        self.reset_prev = req.fault_reset;
+        let mut sdo_out = None;
+        if let Some(r) = self.sdo.poll(now_ns, &mut sdo_out) {
+            self.on_sdo_result(r);
+        }
+        push_opt(tx, sdo_out);
+        match &mut self.phase {
+            Phase::Startup(s) => {
+                let mut out = [None, None];
+                let ev = &mut self.events;
+                s.poll(now_ns, &mut self.sdo, &mut out, &mut |e| {
+                    ev.push(Cia402Event::Startup(e))
+                });
+                for f in out {
+                    push_opt(tx, f);
+                }
+                match s.progress() {
+                    Progress::Done(r) => {
+                        self.events.push(Cia402Event::Operational(r));
+                        let hb_timeout = if r.heartbeat {
+                            u64::from(self.cfg.heartbeat_timeout_ms) * 1_000_000
+                        } else {
+                            0
+                        };
+                        self.hb.start(hb_timeout, now_ns);
+                        self.operational_since = now_ns;
+                        self.phase = Phase::Operational(r);
+                    }
+                    Progress::Failed(err) => {
+                        self.events.push(Cia402Event::StartupFailed(err));
+                        self.phase = Phase::Failed {
+                            err,
+                            since_ns: now_ns,
+                        };
+                    }
+                    Progress::Running(_) => {}
+                }
+                return;
+            }
+            Phase::Failed { since_ns, .. } => {
+                let retry = u64::from(self.cfg.retry_ms) * 1_000_000;
+                if reset_edge || (retry > 0 && now_ns.saturating_sub(*since_ns) >= retry) {
+                    self.fault = None;
+                    self.restart();
+                }
+                return;
+            }
+            Phase::Operational(_) => {}
+        }
+        let Phase::Operational(r) = &self.phase else {
+            return;
+        };
+        let r = *r;
+        // Supervision.
+        let hb = self.hb.status(now_ns);
+        // Not enabled while the drive's heartbeat says it is not yet
+        // operational (the grace below): a pre-operational drive acts on no
+        // RPDO, so a stop sent later would not reach it either.
+        let awaiting_operational = matches!(
+            hb,
+            HeartbeatStatus::Alive(NmtState::PreOperational | NmtState::BootUp)
+        );
+        match hb {
+            HeartbeatStatus::Lost => self.latch(DriveFault::new(FaultCause::HeartbeatLost)),
+            HeartbeatStatus::Alive(NmtState::Operational) => self.hb_operational = true,
+            // A heartbeat the drive queued before it acted on NMT Start may
+            // still say pre-operational: not a fault before the first
+            // operational one, for at most the consumer timeout
+            // (heartbeat_timeout_ms, at least 2 × heartbeat_ms; 2 ×
+            // heartbeat_ms alone was too short for a drive that stalls:
+            // seen under TCG at start-up). Only pre-operational (or the boot-up
+            // message before the first heartbeat): Stopped is a fault at once. While it lasts the power
+            // machine is held disabled with zero torque (`target` below),
+            // so nothing is enabled on a drive that may not act on RPDOs.
+            HeartbeatStatus::Alive(NmtState::PreOperational | NmtState::BootUp)
+                if self.hb_operational
+                    || now_ns.saturating_sub(self.operational_since)
+                        > self.pre_operational_grace_ns() =>
+            {
+                self.latch(DriveFault::new(FaultCause::HeartbeatLost))
+            }
+            HeartbeatStatus::Alive(NmtState::PreOperational | NmtState::BootUp) => {}
+            // Stopped: no PDOs either way, a fault at once.
+            HeartbeatStatus::Alive(NmtState::Stopped) => {
+                self.latch(DriveFault::new(FaultCause::HeartbeatLost))
+            }
+            _ => {}
+        }
+        // Every mapped TPDO must keep coming: one that stops while the
+        // other goes on freezes the objects it maps (TPDO1: statusword and
+        // position) behind a fresh-looking stamp. The code names the COB-ID.
+        let fb_timeout = u64::from(self.cfg.feedback_timeout_ms) * 1_000_000;
+        let (oldest, k) = self.oldest_tpdo();
+        self.stale = now_ns.saturating_sub(oldest.unwrap_or(self.operational_since)) > fb_timeout;
+        if self.stale {
+            self.latch(DriveFault {
+                cause: FaultCause::FeedbackTimeout,
+                code: u32::from([0x180u16, 0x280][k] + u16::from(self.node)),
+            });
+        }
+        let pstate = self
+            .statusword
+            .map(PowerState::from_statusword)
+            .unwrap_or(PowerState::NotReadyToSwitchOn);
+        if matches!(pstate, PowerState::Fault | PowerState::FaultReactionActive)
+            && self.fault.is_none()
+        {
+            self.latch(DriveFault::new(FaultCause::DriveReported));
+            self.error_code_pending = true;
+        }
+        // Once enabled under a force request, a drive that leaves Operation
+        // Enabled unasked (STO low, its own quick stop, an internal disable)
+        // is a fault at once: the power machine must not re-enable it by
+        // itself with whatever force the controller built up meanwhile.
+        // Before the first enable (start-up) it stays "not ready".
+        // After the master's own stop, it arms only once the drive was seen
+        // out of Operation Enabled (the stop took effect) and back in it.
+        match (self.fault, req.command, pstate) {
+            (None, DriveCommand::Force(_), PowerState::OperationEnabled) => {
+                self.armed |= self.may_arm
+            }
+            (None, DriveCommand::Force(_), _) if self.armed => {
+                self.armed = false;
+                self.latch(DriveFault {
+                    cause: FaultCause::LeftOperationEnabled,
+                    code: u32::from(self.statusword.unwrap_or(0)),
+                });
+            }
+            (None, DriveCommand::Force(_), _) => self.may_arm = true,
+            _ => {
+                self.armed = false;
+                self.may_arm = false;
+            }
+        }
+        if self.error_code_pending && !self.sdo.busy() {
+            if let Ok(f) = self.sdo.upload(now_ns, 0x603F, 0) {
+                push_opt(tx, f);
+                self.error_code_pending = false;
+            }
+        }
+        if reset_edge {
+            match self.fault.map(|f| f.cause) {
+                // Communication lost: the drive may have rebooted; configure again.
+                Some(
+                    FaultCause::HeartbeatLost
+                    | FaultCause::FeedbackTimeout
+                    | FaultCause::Configuration,
+                ) => {
+                    self.fault = None;
+                    self.restart();
+                    return;
+                }
+                // Nothing to reset in the drive unless it is in Fault: the
+                // operator's clear is what re-arms it.
+                Some(FaultCause::LeftOperationEnabled)
+                    if !matches!(pstate, PowerState::Fault | PowerState::FaultReactionActive) =>
+                {
+                    self.fault = None;
+                }
+                Some(_) => self.power.request_fault_reset(),
+                None => {}
+            }
+        }
+        // A drive-side fault clears once the drive left its fault state.
+        if let Some(f) = self.fault {
+            if matches!(
+                f.cause,
+                FaultCause::DriveReported | FaultCause::Emergency | FaultCause::Unencodable
+            ) && !matches!(pstate, PowerState::Fault | PowerState::FaultReactionActive)
+                && !self.power.resetting()
+                && self.reset_done
+            {
+                self.fault = None;
+                self.reset_done = false;
+            }
+        }
+        let target = match (self.fault, req.command) {
+            (Some(_), _) => PowerTarget::Disabled,
+            (None, DriveCommand::Force(_)) if awaiting_operational => PowerTarget::Disabled,
+            (None, DriveCommand::Force(_)) => PowerTarget::Enabled,
+            // No drive-side hold: its stop (config refuses hold_open).
+            (None, DriveCommand::Disabled | DriveCommand::HoldOpen) => PowerTarget::Disabled,
+            (None, DriveCommand::QuickStop) => PowerTarget::QuickStop,
+        };
+        let was_resetting = self.power.resetting();
+        let step = self.power.step(now_ns, pstate, target);
+        if was_resetting && !self.power.resetting() {
+            self.reset_done = true;
+        }
+        if step.stuck && !self.stuck {
+            self.events.push(Cia402Event::PowerStageStuck(pstate));
+        }
+        self.stuck = step.stuck;
+        let mut torque_pm = 0i16;
+        if let (None, DriveCommand::Force(f), PowerState::OperationEnabled, false) =
+            (self.fault, req.command, pstate, awaiting_operational)
+        {
+            // Beyond the force limit is a fault, not a clamp; within it, the
+            // rounding to ‰ may exceed the rounded-down 0x6072 by 1: clamped.
+            let tau = self.trans.force_to_torque(f);
+            let lim = i16::try_from(r.max_torque_permille).unwrap_or(i16::MAX);
+            match torque_to_permille(tau, r.rated_torque_nm, u16::MAX) {
+                Ok(pm) if tau.abs() <= self.torque_limit_nm * (1.0 + 1e-9) => {
+                    torque_pm = pm.clamp(-lim, lim)
+                }
+                _ => self.latch(DriveFault::new(FaultCause::Unencodable)),
+            }
+        }
+        let mut buf = [0u8; 8];
+        r.rpdo.write(&mut buf, 0x6040, i64::from(step.controlword));
+        r.rpdo.write(&mut buf, 0x6071, i64::from(torque_pm));
+        // Extra objects of a fixed mapping, each with its defined value
+        // (the start-up refused any other).
+        for e in r.rpdo.entries() {
+            if let Some(v) = startup::rpdo_extra(e.index, r.max_torque_permille) {
+                r.rpdo.write(&mut buf, e.index, v);
+            }
+        }
+        push_opt(
+            tx,
+            Frame::new_standard(startup::Pdo::Rpdo1.cob(self.node), &buf[..r.rpdo.bytes()]),
+        );
+        if r.needs_master_heartbeat {
+            let period = u64::from(self.cfg.rpdo_timeout_ms) * 1_000_000 / 3;
+            if now_ns.saturating_sub(self.last_master_hb) >= period {
+                self.last_master_hb = now_ns;
+                push_opt(
+                    tx,
+                    nmt::heartbeat(self.cfg.master_node_id, NmtState::Operational),
+                );
+            }
+        }
+    }
+
+    fn feedback(&self) -> DriveFeedback {
+        let (oldest, _) = self.oldest_tpdo();
+        let state = match (&self.phase, self.fault) {
+            (_, Some(f)) => DriveState::Fault(f),
+            (Phase::Failed { .. }, None) => {
+                DriveState::Fault(DriveFault::new(FaultCause::Configuration))
+            }
+            (Phase::Startup(s), None) => {
+                let (index, _) = s.step().object();
+                if s.step() == startup::Step::ResetCommunication {
+                    DriveState::NotReady(NotReady::NoResponse)
+                } else {
+                    DriveState::NotReady(NotReady::Configuring { index })
+                }
+            }
+            (Phase::Operational(_), None) => {
+                match self.statusword.map(PowerState::from_statusword) {
+                    None => DriveState::NotReady(NotReady::NoResponse),
+                    // Until every mapped TPDO arrived the feedback is incomplete.
+                    Some(_) if oldest.is_none() => DriveState::NotReady(NotReady::NoResponse),
+                    Some(PowerState::OperationEnabled) => DriveState::Enabled,
+                    Some(PowerState::QuickStopActive) => DriveState::QuickStopActive,
+                    Some(_) if self.stuck => DriveState::NotReady(NotReady::PowerStage),
+                    Some(
+                        PowerState::ReadyToSwitchOn
+                        | PowerState::SwitchedOn
+                        | PowerState::SwitchOnDisabled,
+                    ) => DriveState::Ready,
+                    Some(_) => DriveState::NotReady(NotReady::PowerStage),
+                }
+            }
+        };
+        let rated = self.operational().map(|r| r.rated_torque_nm).unwrap_or(0.0);
+        DriveFeedback {
+            position: self.trans.counts_to_position(self.position),
+            velocity: self.trans.drive_velocity_to_velocity(self.velocity),
+            force: self
+                .torque_pm
+                .filter(|_| rated > 0.0)
+                .map(|pm| self.trans.torque_to_force(permille_to_torque(pm, rated))),
+            stamp_ns: oldest.unwrap_or(0),
+            stale: self.stale,
+            state,
+        }
+    }
+}
+
+impl Cia402Drive {
+    fn on_sdo_result(&mut self, r: Result<SdoDone, SdoError>) {
+        match &mut self.phase {
+            Phase::Startup(s) => {
+                let ev = &mut self.events;
+                s.on_sdo(r, &mut |e| ev.push(Cia402Event::Startup(e)));
+            }
+            Phase::Operational(_) => {
+                // The only operational transfer: 0x603F after a drive fault.
+                if let Ok(SdoDone::Uploaded { index: 0x603F, .. }) = r {
+                    let code = r.ok().and_then(|d| d.value_u32()).unwrap_or(0) as u16;
+                    self.events.push(Cia402Event::ErrorCode(code));
+                    if let Some(f) = &mut self.fault {
+                        if f.cause == FaultCause::DriveReported {
+                            f.code = u32::from(code);
+                        }
+                    }
+                }
+            }
+            Phase::Failed { .. } => {}
+        }
+    }
+}
