@@ -33,6 +33,57 @@ enum Phase {
     Operational(StartupResult),
 }
 
+/// The backend's timer table: its timeouts, converted to ns once from
+/// the configuration, and the stamps they run from. The SDO client, the
+/// heartbeat consumer, the start-up sequence and the power machine keep
+/// their own (each reports its `next_deadline`).
+#[derive(Debug, Clone, Copy)]
+struct Timers {
+    /// `feedback_timeout_ms` [ns]: the longest a mapped TPDO may be missing.
+    feedback_ns: u64,
+    /// `heartbeat_timeout_ms` [ns]: the heartbeat consumer's timeout, when
+    /// the drive produces a heartbeat.
+    heartbeat_ns: u64,
+    /// How long after NMT Start a pre-operational heartbeat is taken as one
+    /// queued before the drive acted on it [ns]: the heartbeat consumer
+    /// timeout, at least 2 × `heartbeat_ms`.
+    pre_operational_grace_ns: u64,
+    /// `retry_ms` [ns]; `None`: a failed start-up is retried only on a
+    /// fault reset.
+    retry_ns: Option<u64>,
+    /// The master heartbeat's period where the drive consumes it [ns]: a
+    /// third of `rpdo_timeout_ms`, the drive's consumer time.
+    master_heartbeat_ns: u64,
+    /// Start-up done (NMT Start sent): the TPDO timeout and the
+    /// pre-operational grace run from here.
+    operational_since: Option<u64>,
+    /// Receive time of TPDO1 and TPDO2 (each maps other objects): the
+    /// feedback is as old as the older of the mapped ones.
+    tpdo_ns: [Option<u64>; 2],
+    /// When the next master heartbeat is due.
+    master_heartbeat_due: u64,
+}
+
+impl Timers {
+    fn new(cfg: &Cia402Config) -> Self {
+        const MS: u64 = 1_000_000;
+        let master_heartbeat_ns = u64::from(cfg.rpdo_timeout_ms) * MS / 3;
+        Self {
+            feedback_ns: u64::from(cfg.feedback_timeout_ms) * MS,
+            heartbeat_ns: u64::from(cfg.heartbeat_timeout_ms) * MS,
+            pre_operational_grace_ns: u64::from(cfg.heartbeat_timeout_ms)
+                .max(2 * u64::from(cfg.heartbeat_ms))
+                * MS,
+            retry_ns: (cfg.retry_ms > 0).then(|| u64::from(cfg.retry_ms) * MS),
+            master_heartbeat_ns,
+            operational_since: None,
+            tpdo_ns: [None; 2],
+            // As if one had gone out at time 0.
+            master_heartbeat_due: master_heartbeat_ns,
+        }
+    }
+}
+
 /// One CiA 402 drive in CST as a [`DriveBackend`].
 #[derive(Debug, Clone)]
 pub struct Cia402Drive {
@@ -49,17 +100,13 @@ pub struct Cia402Drive {
     position: i32,
     velocity: i32,
     torque_pm: Option<i16>,
-    /// Receive time of TPDO1 and TPDO2 (each maps other objects): the
-    /// feedback is as old as the older of the mapped ones.
-    tpdo_ns: [Option<u64>; 2],
+    timers: Timers,
     /// A mapped TPDO older than `feedback_timeout_ms` as of the last poll.
     stale: bool,
-    operational_since: u64,
     fault: Option<DriveFault>,
     stuck: bool,
     reset_prev: bool,
     error_code_pending: bool,
-    last_master_hb: u64,
     /// A fault reset edge went out; the drive's fault clears when it leaves Fault.
     reset_done: bool,
     /// Seen in Operation Enabled under a force request that still holds:
@@ -98,14 +145,12 @@ impl Cia402Drive {
             position: 0,
             velocity: 0,
             torque_pm: None,
-            tpdo_ns: [None; 2],
+            timers: Timers::new(&cfg),
             stale: false,
-            operational_since: 0,
             fault: None,
             stuck: false,
             reset_prev: false,
             error_code_pending: false,
-            last_master_hb: 0,
             reset_done: false,
             armed: false,
             may_arm: true,
@@ -142,14 +187,6 @@ impl Cia402Drive {
         self.statusword
     }
 
-    /// How long after NMT Start a pre-operational heartbeat is taken as one
-    /// queued before the drive acted on it: the heartbeat consumer timeout,
-    /// at least 2 × heartbeat_ms.
-    fn pre_operational_grace_ns(&self) -> u64 {
-        let c = &self.cfg;
-        u64::from(c.heartbeat_timeout_ms).max(2 * u64::from(c.heartbeat_ms)) * 1_000_000
-    }
-
     fn latch(&mut self, f: DriveFault) {
         if self.fault.is_none() {
             self.fault = Some(f);
@@ -162,7 +199,8 @@ impl Cia402Drive {
         self.sdo.cancel();
         self.hb.reset(0);
         self.statusword = None;
-        self.tpdo_ns = [None; 2];
+        self.timers.tpdo_ns = [None; 2];
+        self.timers.operational_since = None;
         self.stale = false;
         self.torque_pm = None;
         self.stuck = false;
@@ -182,7 +220,7 @@ impl Cia402Drive {
             if map.is_empty() {
                 continue;
             }
-            match (self.tpdo_ns[k], oldest.0) {
+            match (self.timers.tpdo_ns[k], oldest.0) {
                 (None, _) => return (None, k),
                 (Some(t), Some(o)) if t < o => oldest = (Some(t), k),
                 _ => {}
@@ -208,7 +246,7 @@ impl Cia402Drive {
         if let Some(v) = map.read_i64(data, 0x6077) {
             self.torque_pm = Some(v as i16);
         }
-        self.tpdo_ns[k] = Some(now_ns);
+        self.timers.tpdo_ns[k] = Some(now_ns);
     }
 }
 
@@ -289,243 +327,76 @@ impl DriveBackend for Cia402Drive {
         false
     }
 
+    /// One process call per object, in CANopenNode's `CO_process` order;
+    /// each reads and narrows only its own timers.
     fn poll(&mut self, now_ns: u64, req: &DriveRequest, tx: &mut TxFrames) {
         if let Some(f) = self.pending_tx.take() {
             tx.push(f);
         }
         let reset_edge = req.fault_reset && !self.reset_prev;
         self.reset_prev = req.fault_reset;
-        let mut sdo_out = None;
-        if let Some(r) = self.sdo.poll(now_ns, &mut sdo_out) {
-            self.on_sdo_result(r);
-        }
-        push_opt(tx, sdo_out);
-        match &mut self.phase {
-            Phase::Startup(s) => {
-                let mut out = [None, None];
-                let ev = &mut self.events;
-                s.poll(now_ns, &mut self.sdo, &mut out, &mut |e| {
-                    ev.push(Cia402Event::Startup(e))
-                });
-                for f in out {
-                    push_opt(tx, f);
-                }
-                match s.progress() {
-                    Progress::Done(r) => {
-                        self.events.push(Cia402Event::Operational(r));
-                        let hb_timeout = if r.heartbeat {
-                            u64::from(self.cfg.heartbeat_timeout_ms) * 1_000_000
-                        } else {
-                            0
-                        };
-                        self.hb.start(hb_timeout, now_ns);
-                        self.operational_since = now_ns;
-                        self.phase = Phase::Operational(r);
-                    }
-                    Progress::Failed(err) => {
-                        self.events.push(Cia402Event::StartupFailed(err));
-                        self.phase = Phase::Failed {
-                            err,
-                            since_ns: now_ns,
-                        };
-                    }
-                    Progress::Running(_) => {}
-                }
-                return;
-            }
+        self.process_sdo(now_ns, tx);
+        let r = match &self.phase {
+            Phase::Startup(_) => return self.process_startup(now_ns, tx),
             Phase::Failed { since_ns, .. } => {
-                let retry = u64::from(self.cfg.retry_ms) * 1_000_000;
-                if reset_edge || (retry > 0 && now_ns.saturating_sub(*since_ns) >= retry) {
-                    self.fault = None;
-                    self.restart();
-                }
-                return;
+                return self.process_retry(now_ns, *since_ns, reset_edge)
             }
-            Phase::Operational(_) => {}
-        }
-        let Phase::Operational(r) = &self.phase else {
+            Phase::Operational(r) => *r,
+        };
+        let since = self.timers.operational_since.unwrap_or(now_ns);
+        let awaiting_operational = self.process_heartbeat(now_ns, since);
+        self.process_tpdo(now_ns, since);
+        let pstate = self.process_statusword(req);
+        self.process_error_code(now_ns, tx);
+        if reset_edge && self.process_fault_reset(pstate) {
             return;
+        }
+        let controlword = self.process_power(now_ns, req, pstate, awaiting_operational);
+        self.process_rpdo(&r, req, pstate, awaiting_operational, controlword, tx);
+        self.process_master_heartbeat(now_ns, &r, tx);
+    }
+
+    /// The earliest of: the SDO client's answer timeout; during start-up
+    /// its boot-up timeout; after a failed one its retry; once operational
+    /// (while no fault is latched) the heartbeat consumer's timeout, the
+    /// TPDO feedback timeout and the pre-operational grace, and always the
+    /// power machine's transition timeout and the master heartbeat.
+    fn next_deadline(&self) -> Option<u64> {
+        let t = &self.timers;
+        let phase = match &self.phase {
+            Phase::Startup(s) => [s.next_deadline(), None, None, None, None, None],
+            Phase::Failed { since_ns, .. } => [
+                t.retry_ns.map(|r| since_ns.saturating_add(r)),
+                None,
+                None,
+                None,
+                None,
+                None,
+            ],
+            Phase::Operational(r) => {
+                let since = t.operational_since.unwrap_or(0);
+                let supervised = self.fault.is_none();
+                let (oldest, _) = self.oldest_tpdo();
+                let grace = matches!(
+                    self.hb.last_state(),
+                    Some(NmtState::PreOperational | NmtState::BootUp)
+                ) && !self.hb_operational;
+                [
+                    self.hb.next_deadline().filter(|_| supervised),
+                    (supervised && !self.stale)
+                        .then(|| after(oldest.unwrap_or(since), t.feedback_ns)),
+                    (supervised && grace).then(|| after(since, t.pre_operational_grace_ns)),
+                    self.power.next_deadline(),
+                    r.needs_master_heartbeat.then_some(t.master_heartbeat_due),
+                    None,
+                ]
+            }
         };
-        let r = *r;
-        // Supervision.
-        let hb = self.hb.status(now_ns);
-        // Not enabled while the drive's heartbeat says it is not yet
-        // operational (the grace below): a pre-operational drive acts on no
-        // RPDO, so a stop sent later would not reach it either.
-        let awaiting_operational = matches!(
-            hb,
-            HeartbeatStatus::Alive(NmtState::PreOperational | NmtState::BootUp)
-        );
-        match hb {
-            HeartbeatStatus::Lost => self.latch(DriveFault::new(FaultCause::HeartbeatLost)),
-            HeartbeatStatus::Alive(NmtState::Operational) => self.hb_operational = true,
-            // A heartbeat the drive queued before it acted on NMT Start may
-            // still say pre-operational: not a fault before the first
-            // operational one, for at most the consumer timeout
-            // (heartbeat_timeout_ms, at least 2 × heartbeat_ms; 2 ×
-            // heartbeat_ms alone was too short for a drive that stalls:
-            // seen under TCG at start-up). Only pre-operational (or the boot-up
-            // message before the first heartbeat): Stopped is a fault at once. While it lasts the power
-            // machine is held disabled with zero torque (`target` below),
-            // so nothing is enabled on a drive that may not act on RPDOs.
-            HeartbeatStatus::Alive(NmtState::PreOperational | NmtState::BootUp)
-                if self.hb_operational
-                    || now_ns.saturating_sub(self.operational_since)
-                        > self.pre_operational_grace_ns() =>
-            {
-                self.latch(DriveFault::new(FaultCause::HeartbeatLost))
-            }
-            HeartbeatStatus::Alive(NmtState::PreOperational | NmtState::BootUp) => {}
-            // Stopped: no PDOs either way, a fault at once.
-            HeartbeatStatus::Alive(NmtState::Stopped) => {
-                self.latch(DriveFault::new(FaultCause::HeartbeatLost))
-            }
-            _ => {}
-        }
-        // Every mapped TPDO must keep coming: one that stops while the
-        // other goes on freezes the objects it maps (TPDO1: statusword and
-        // position) behind a fresh-looking stamp. The code names the COB-ID.
-        let fb_timeout = u64::from(self.cfg.feedback_timeout_ms) * 1_000_000;
-        let (oldest, k) = self.oldest_tpdo();
-        self.stale = now_ns.saturating_sub(oldest.unwrap_or(self.operational_since)) > fb_timeout;
-        if self.stale {
-            self.latch(DriveFault {
-                cause: FaultCause::FeedbackTimeout,
-                code: u32::from([0x180u16, 0x280][k] + u16::from(self.node)),
-            });
-        }
-        let pstate = self
-            .statusword
-            .map(PowerState::from_statusword)
-            .unwrap_or(PowerState::NotReadyToSwitchOn);
-        if matches!(pstate, PowerState::Fault | PowerState::FaultReactionActive)
-            && self.fault.is_none()
-        {
-            self.latch(DriveFault::new(FaultCause::DriveReported));
-            self.error_code_pending = true;
-        }
-        // Once enabled under a force request, a drive that leaves Operation
-        // Enabled unasked (STO low, its own quick stop, an internal disable)
-        // is a fault at once: the power machine must not re-enable it by
-        // itself with whatever force the controller built up meanwhile.
-        // Before the first enable (start-up) it stays "not ready".
-        // After the master's own stop, it arms only once the drive was seen
-        // out of Operation Enabled (the stop took effect) and back in it.
-        match (self.fault, req.command, pstate) {
-            (None, DriveCommand::Force(_), PowerState::OperationEnabled) => {
-                self.armed |= self.may_arm
-            }
-            (None, DriveCommand::Force(_), _) if self.armed => {
-                self.armed = false;
-                self.latch(DriveFault {
-                    cause: FaultCause::LeftOperationEnabled,
-                    code: u32::from(self.statusword.unwrap_or(0)),
-                });
-            }
-            (None, DriveCommand::Force(_), _) => self.may_arm = true,
-            _ => {
-                self.armed = false;
-                self.may_arm = false;
-            }
-        }
-        if self.error_code_pending && !self.sdo.busy() {
-            if let Ok(f) = self.sdo.upload(now_ns, 0x603F, 0) {
-                push_opt(tx, f);
-                self.error_code_pending = false;
-            }
-        }
-        if reset_edge {
-            match self.fault.map(|f| f.cause) {
-                // Communication lost: the drive may have rebooted; configure again.
-                Some(
-                    FaultCause::HeartbeatLost
-                    | FaultCause::FeedbackTimeout
-                    | FaultCause::Configuration,
-                ) => {
-                    self.fault = None;
-                    self.restart();
-                    return;
-                }
-                // Nothing to reset in the drive unless it is in Fault: the
-                // operator's clear is what re-arms it.
-                Some(FaultCause::LeftOperationEnabled)
-                    if !matches!(pstate, PowerState::Fault | PowerState::FaultReactionActive) =>
-                {
-                    self.fault = None;
-                }
-                Some(_) => self.power.request_fault_reset(),
-                None => {}
-            }
-        }
-        // A drive-side fault clears once the drive left its fault state.
-        if let Some(f) = self.fault {
-            if matches!(
-                f.cause,
-                FaultCause::DriveReported | FaultCause::Emergency | FaultCause::Unencodable
-            ) && !matches!(pstate, PowerState::Fault | PowerState::FaultReactionActive)
-                && !self.power.resetting()
-                && self.reset_done
-            {
-                self.fault = None;
-                self.reset_done = false;
-            }
-        }
-        let target = match (self.fault, req.command) {
-            (Some(_), _) => PowerTarget::Disabled,
-            (None, DriveCommand::Force(_)) if awaiting_operational => PowerTarget::Disabled,
-            (None, DriveCommand::Force(_)) => PowerTarget::Enabled,
-            // No drive-side hold: its stop (config refuses hold_open).
-            (None, DriveCommand::Disabled | DriveCommand::HoldOpen) => PowerTarget::Disabled,
-            (None, DriveCommand::QuickStop) => PowerTarget::QuickStop,
-        };
-        let was_resetting = self.power.resetting();
-        let step = self.power.step(now_ns, pstate, target);
-        if was_resetting && !self.power.resetting() {
-            self.reset_done = true;
-        }
-        if step.stuck && !self.stuck {
-            self.events.push(Cia402Event::PowerStageStuck(pstate));
-        }
-        self.stuck = step.stuck;
-        let mut torque_pm = 0i16;
-        if let (None, DriveCommand::Force(f), PowerState::OperationEnabled, false) =
-            (self.fault, req.command, pstate, awaiting_operational)
-        {
-            // Beyond the force limit is a fault, not a clamp; within it, the
-            // rounding to ‰ may exceed the rounded-down 0x6072 by 1: clamped.
-            let tau = self.trans.force_to_torque(f);
-            let lim = i16::try_from(r.max_torque_permille).unwrap_or(i16::MAX);
-            match torque_to_permille(tau, r.rated_torque_nm, u16::MAX) {
-                Ok(pm) if tau.abs() <= self.torque_limit_nm * (1.0 + 1e-9) => {
-                    torque_pm = pm.clamp(-lim, lim)
-                }
-                _ => self.latch(DriveFault::new(FaultCause::Unencodable)),
-            }
-        }
-        let mut buf = [0u8; 8];
-        r.rpdo.write(&mut buf, 0x6040, i64::from(step.controlword));
-        r.rpdo.write(&mut buf, 0x6071, i64::from(torque_pm));
-        // Extra objects of a fixed mapping, each with its defined value
-        // (the start-up refused any other).
-        for e in r.rpdo.entries() {
-            if let Some(v) = startup::rpdo_extra(e.index, r.max_torque_permille) {
-                r.rpdo.write(&mut buf, e.index, v);
-            }
-        }
-        push_opt(
-            tx,
-            Frame::new_standard(startup::Pdo::Rpdo1.cob(self.node), &buf[..r.rpdo.bytes()]),
-        );
-        if r.needs_master_heartbeat {
-            let period = u64::from(self.cfg.rpdo_timeout_ms) * 1_000_000 / 3;
-            if now_ns.saturating_sub(self.last_master_hb) >= period {
-                self.last_master_hb = now_ns;
-                push_opt(
-                    tx,
-                    nmt::heartbeat(self.cfg.master_node_id, NmtState::Operational),
-                );
-            }
-        }
+        phase
+            .into_iter()
+            .chain([self.sdo.next_deadline()])
+            .flatten()
+            .min()
     }
 
     fn feedback(&self) -> DriveFeedback {
@@ -575,6 +446,300 @@ impl DriveBackend for Cia402Drive {
     }
 }
 
+/// The first instant at which a timeout of `timeout_ns` started at `since`
+/// has run out (`now − since > timeout`).
+fn after(since: u64, timeout_ns: u64) -> u64 {
+    since.saturating_add(timeout_ns).saturating_add(1)
+}
+
+/// The process calls of [`DriveBackend::poll`], one per object.
+impl Cia402Drive {
+    /// SDO client: its answer timeout (an abort goes out) and the result.
+    fn process_sdo(&mut self, now_ns: u64, tx: &mut TxFrames) {
+        let mut sdo_out = None;
+        if let Some(r) = self.sdo.poll(now_ns, &mut sdo_out) {
+            self.on_sdo_result(r);
+        }
+        push_opt(tx, sdo_out);
+    }
+
+    /// Start-up sequence: its next step; once done, the heartbeat consumer
+    /// and the TPDO supervision start.
+    fn process_startup(&mut self, now_ns: u64, tx: &mut TxFrames) {
+        let Phase::Startup(s) = &mut self.phase else {
+            return;
+        };
+        let mut out = [None, None];
+        let ev = &mut self.events;
+        s.poll(now_ns, &mut self.sdo, &mut out, &mut |e| {
+            ev.push(Cia402Event::Startup(e))
+        });
+        for f in out {
+            push_opt(tx, f);
+        }
+        match s.progress() {
+            Progress::Done(r) => {
+                self.events.push(Cia402Event::Operational(r));
+                let hb_timeout = if r.heartbeat {
+                    self.timers.heartbeat_ns
+                } else {
+                    0
+                };
+                self.hb.start(hb_timeout, now_ns);
+                self.timers.operational_since = Some(now_ns);
+                self.phase = Phase::Operational(r);
+            }
+            Progress::Failed(err) => {
+                self.events.push(Cia402Event::StartupFailed(err));
+                self.phase = Phase::Failed {
+                    err,
+                    since_ns: now_ns,
+                };
+            }
+            Progress::Running(_) => {}
+        }
+    }
+
+    /// A failed start-up: again on a fault reset, or after `retry_ms`.
+    fn process_retry(&mut self, now_ns: u64, since_ns: u64, reset_edge: bool) {
+        let retry_due = self
+            .timers
+            .retry_ns
+            .is_some_and(|r| now_ns.saturating_sub(since_ns) >= r);
+        if reset_edge || retry_due {
+            self.fault = None;
+            self.restart();
+        }
+    }
+
+    /// Heartbeat consumer: a lost or non-operational heartbeat is a fault.
+    /// Returns whether the drive still says it is not yet operational
+    /// (within the grace after NMT Start, counted from `since`): it is held
+    /// disabled then, since a pre-operational drive acts on no RPDO and a
+    /// stop sent later would not reach it either.
+    fn process_heartbeat(&mut self, now_ns: u64, since: u64) -> bool {
+        let hb = self.hb.status(now_ns);
+        let awaiting_operational = matches!(
+            hb,
+            HeartbeatStatus::Alive(NmtState::PreOperational | NmtState::BootUp)
+        );
+        match hb {
+            HeartbeatStatus::Lost => self.latch(DriveFault::new(FaultCause::HeartbeatLost)),
+            HeartbeatStatus::Alive(NmtState::Operational) => self.hb_operational = true,
+            // A heartbeat the drive queued before it acted on NMT Start may
+            // still say pre-operational: not a fault before the first
+            // operational one, for at most the consumer timeout
+            // (heartbeat_timeout_ms, at least 2 × heartbeat_ms: a drive that
+            // stalls at start-up may need longer than two of its periods).
+            // Only pre-operational (or the boot-up message before the first
+            // heartbeat): Stopped is a fault at once. While it lasts the
+            // power machine is held disabled with zero torque, so nothing
+            // is enabled on a drive that may not act on RPDOs.
+            HeartbeatStatus::Alive(NmtState::PreOperational | NmtState::BootUp)
+                if self.hb_operational
+                    || now_ns.saturating_sub(since) > self.timers.pre_operational_grace_ns =>
+            {
+                self.latch(DriveFault::new(FaultCause::HeartbeatLost))
+            }
+            HeartbeatStatus::Alive(NmtState::PreOperational | NmtState::BootUp) => {}
+            // Stopped: no PDOs either way, a fault at once.
+            HeartbeatStatus::Alive(NmtState::Stopped) => {
+                self.latch(DriveFault::new(FaultCause::HeartbeatLost))
+            }
+            _ => {}
+        }
+        awaiting_operational
+    }
+
+    /// TPDO feedback age: every mapped TPDO must keep coming, since one that
+    /// stops while the other goes on freezes the objects it maps (TPDO1:
+    /// statusword and position) behind a fresh-looking stamp. The fault's
+    /// code names the COB-ID.
+    fn process_tpdo(&mut self, now_ns: u64, since: u64) {
+        let (oldest, k) = self.oldest_tpdo();
+        self.stale = now_ns.saturating_sub(oldest.unwrap_or(since)) > self.timers.feedback_ns;
+        if self.stale {
+            self.latch(DriveFault {
+                cause: FaultCause::FeedbackTimeout,
+                code: u32::from([0x180u16, 0x280][k] + u16::from(self.node)),
+            });
+        }
+    }
+
+    /// Statusword supervision: the drive's fault state, and leaving
+    /// Operation Enabled unasked. Returns the power state it reports.
+    fn process_statusword(&mut self, req: &DriveRequest) -> PowerState {
+        let pstate = self
+            .statusword
+            .map(PowerState::from_statusword)
+            .unwrap_or(PowerState::NotReadyToSwitchOn);
+        if matches!(pstate, PowerState::Fault | PowerState::FaultReactionActive)
+            && self.fault.is_none()
+        {
+            self.latch(DriveFault::new(FaultCause::DriveReported));
+            self.error_code_pending = true;
+        }
+        // Once enabled under a force request, a drive that leaves Operation
+        // Enabled unasked (STO low, its own quick stop, an internal disable)
+        // is a fault at once: the power machine must not re-enable it by
+        // itself with whatever force the controller built up meanwhile.
+        // Before the first enable (start-up) it stays "not ready".
+        // After the master's own stop, it arms only once the drive was seen
+        // out of Operation Enabled (the stop took effect) and back in it.
+        match (self.fault, req.command, pstate) {
+            (None, DriveCommand::Force(_), PowerState::OperationEnabled) => {
+                self.armed |= self.may_arm
+            }
+            (None, DriveCommand::Force(_), _) if self.armed => {
+                self.armed = false;
+                self.latch(DriveFault {
+                    cause: FaultCause::LeftOperationEnabled,
+                    code: u32::from(self.statusword.unwrap_or(0)),
+                });
+            }
+            (None, DriveCommand::Force(_), _) => self.may_arm = true,
+            _ => {
+                self.armed = false;
+                self.may_arm = false;
+            }
+        }
+        pstate
+    }
+
+    /// After a drive fault: read its error code 0x603F once the SDO client
+    /// is free.
+    fn process_error_code(&mut self, now_ns: u64, tx: &mut TxFrames) {
+        if self.error_code_pending && !self.sdo.busy() {
+            if let Ok(f) = self.sdo.upload(now_ns, 0x603F, 0) {
+                push_opt(tx, f);
+                self.error_code_pending = false;
+            }
+        }
+    }
+
+    /// The operator's fault reset edge; `true` if it restarted the start-up
+    /// (the rest of this poll is skipped then).
+    fn process_fault_reset(&mut self, pstate: PowerState) -> bool {
+        match self.fault.map(|f| f.cause) {
+            // Communication lost: the drive may have rebooted; configure again.
+            Some(
+                FaultCause::HeartbeatLost | FaultCause::FeedbackTimeout | FaultCause::Configuration,
+            ) => {
+                self.fault = None;
+                self.restart();
+                return true;
+            }
+            // Nothing to reset in the drive unless it is in Fault: the
+            // operator's clear is what re-arms it.
+            Some(FaultCause::LeftOperationEnabled)
+                if !matches!(pstate, PowerState::Fault | PowerState::FaultReactionActive) =>
+            {
+                self.fault = None;
+            }
+            Some(_) => self.power.request_fault_reset(),
+            None => {}
+        }
+        false
+    }
+
+    /// Power machine: a drive-side fault clears once the drive left its
+    /// fault state after a reset; then one hop towards the target.
+    /// Returns the controlword.
+    fn process_power(
+        &mut self,
+        now_ns: u64,
+        req: &DriveRequest,
+        pstate: PowerState,
+        awaiting_operational: bool,
+    ) -> u16 {
+        if let Some(f) = self.fault {
+            if matches!(
+                f.cause,
+                FaultCause::DriveReported | FaultCause::Emergency | FaultCause::Unencodable
+            ) && !matches!(pstate, PowerState::Fault | PowerState::FaultReactionActive)
+                && !self.power.resetting()
+                && self.reset_done
+            {
+                self.fault = None;
+                self.reset_done = false;
+            }
+        }
+        let target = match (self.fault, req.command) {
+            (Some(_), _) => PowerTarget::Disabled,
+            (None, DriveCommand::Force(_)) if awaiting_operational => PowerTarget::Disabled,
+            (None, DriveCommand::Force(_)) => PowerTarget::Enabled,
+            // No drive-side hold: its stop (config refuses hold_open).
+            (None, DriveCommand::Disabled | DriveCommand::HoldOpen) => PowerTarget::Disabled,
+            (None, DriveCommand::QuickStop) => PowerTarget::QuickStop,
+        };
+        let was_resetting = self.power.resetting();
+        let step = self.power.step(now_ns, pstate, target);
+        if was_resetting && !self.power.resetting() {
+            self.reset_done = true;
+        }
+        if step.stuck && !self.stuck {
+            self.events.push(Cia402Event::PowerStageStuck(pstate));
+        }
+        self.stuck = step.stuck;
+        step.controlword
+    }
+
+    /// RPDO1: the controlword and the torque setpoint (zero unless enabled
+    /// under a force request with no fault).
+    fn process_rpdo(
+        &mut self,
+        r: &StartupResult,
+        req: &DriveRequest,
+        pstate: PowerState,
+        awaiting_operational: bool,
+        controlword: u16,
+        tx: &mut TxFrames,
+    ) {
+        let mut torque_pm = 0i16;
+        if let (None, DriveCommand::Force(f), PowerState::OperationEnabled, false) =
+            (self.fault, req.command, pstate, awaiting_operational)
+        {
+            // Beyond the force limit is a fault, not a clamp; within it, the
+            // rounding to ‰ may exceed the rounded-down 0x6072 by 1: clamped.
+            let tau = self.trans.force_to_torque(f);
+            let lim = i16::try_from(r.max_torque_permille).unwrap_or(i16::MAX);
+            match torque_to_permille(tau, r.rated_torque_nm, u16::MAX) {
+                Ok(pm) if tau.abs() <= self.torque_limit_nm * (1.0 + 1e-9) => {
+                    torque_pm = pm.clamp(-lim, lim)
+                }
+                _ => self.latch(DriveFault::new(FaultCause::Unencodable)),
+            }
+        }
+        let mut buf = [0u8; 8];
+        r.rpdo.write(&mut buf, 0x6040, i64::from(controlword));
+        r.rpdo.write(&mut buf, 0x6071, i64::from(torque_pm));
+        // Extra objects of a fixed mapping, each with its defined value
+        // (the start-up refused any other).
+        for e in r.rpdo.entries() {
+            if let Some(v) = startup::rpdo_extra(e.index, r.max_torque_permille) {
+                r.rpdo.write(&mut buf, e.index, v);
+            }
+        }
+        push_opt(
+            tx,
+            Frame::new_standard(startup::Pdo::Rpdo1.cob(self.node), &buf[..r.rpdo.bytes()]),
+        );
+    }
+
+    /// The master's heartbeat, where the drive guards the master by
+    /// consuming it (0x1016) instead of an RPDO timeout.
+    fn process_master_heartbeat(&mut self, now_ns: u64, r: &StartupResult, tx: &mut TxFrames) {
+        if r.needs_master_heartbeat && now_ns >= self.timers.master_heartbeat_due {
+            self.timers.master_heartbeat_due =
+                now_ns.saturating_add(self.timers.master_heartbeat_ns);
+            push_opt(
+                tx,
+                nmt::heartbeat(self.cfg.master_node_id, NmtState::Operational),
+            );
+        }
+    }
+}
+
 impl Cia402Drive {
     fn on_sdo_result(&mut self, r: Result<SdoDone, SdoError>) {
         match &mut self.phase {
@@ -596,5 +761,107 @@ impl Cia402Drive {
             }
             Phase::Failed { .. } => {}
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::drive::cia402::sim::SimDrive;
+    use crate::drive::VelocityUnit;
+
+    const MS: u64 = 1_000_000;
+    const NODE: u8 = 5;
+
+    fn cfg() -> Cia402Config {
+        Cia402Config {
+            node_ids: [NODE, 6],
+            master_node_id: 0x7E,
+            cycle_us: 1000,
+            sdo_timeout_ms: 20,
+            boot_timeout_ms: 200,
+            heartbeat_ms: 10,
+            heartbeat_timeout_ms: 35,
+            // Longer than the heartbeat timeout, so that is the next deadline.
+            feedback_timeout_ms: 200,
+            rpdo_timeout_ms: 20,
+            transition_timeout_ms: 20,
+            rated_torque_min_nm: 0.01,
+            rated_torque_max_nm: 10.0,
+            max_torque_permille: 2000,
+            retry_ms: 500,
+            allow_without_drive_torque_limit: false,
+        }
+    }
+
+    fn trans() -> DriveTransmission {
+        DriveTransmission {
+            pinion_radius_m: Some(0.01),
+            screw_lead_m: None,
+            gear_ratio: 20.0,
+            efficiency: 0.8,
+            direction: 1,
+            open_position_m: 0.0,
+            counts_per_rev: 4096,
+            velocity_unit: VelocityUnit::Rpm,
+        }
+    }
+
+    #[test]
+    fn after_start_up_the_next_deadline_is_the_heartbeat_consumers() {
+        let mut master = Cia402Drive::new(NODE, cfg(), trans(), 50.0);
+        let mut sim = SimDrive::new(NODE, 128);
+        let mut boot = TxFrames::new();
+        sim.power_on(0, &mut boot);
+        let mut now = 0;
+        let mut last_heartbeat = None;
+        let mut ready_for = 0;
+        // Master and simulated drive in virtual time, 1 ms cycles, replies
+        // 0.3 ms after the cycle, until the drive has been ready for more
+        // than a heartbeat period.
+        for _ in 0..1000 {
+            now += MS;
+            let (mut tx, mut back) = (TxFrames::new(), TxFrames::new());
+            let starting = master.operational().is_none();
+            master.poll(now, &DriveRequest::DISABLED, &mut tx);
+            if starting && master.operational().is_some() {
+                // The consumer starts here: earlier heartbeats do not count.
+                last_heartbeat = Some(now);
+            }
+            for f in tx.iter() {
+                sim.on_frame(now, f, &mut back);
+            }
+            sim.on_frame(now, &Frame::new_standard(0x080, &[]).unwrap(), &mut back);
+            sim.poll(now, &mut back);
+            let at = now + 300_000;
+            for f in back.iter() {
+                if f.raw_id() == u32::from(nmt::heartbeat_cob(NODE)) {
+                    last_heartbeat = Some(at);
+                }
+                master.on_frame(at, &f.with_timestamp(at));
+            }
+            if master.feedback().state == DriveState::Ready {
+                ready_for += 1;
+                if ready_for > 15 {
+                    break;
+                }
+            }
+        }
+        assert_eq!(master.feedback().state, DriveState::Ready);
+        let last = last_heartbeat.unwrap();
+        assert!(last % MS != 0, "a heartbeat arrived after the start");
+        // By hand: the last heartbeat's stamp + heartbeat_timeout_ms, the
+        // first nanosecond past it.
+        let due = last + 35 * MS + 1;
+        assert_eq!(master.next_deadline(), Some(due));
+        // The drive falls silent: nothing before the deadline, lost at it.
+        let mut tx = TxFrames::new();
+        master.poll(due - 1, &DriveRequest::DISABLED, &mut tx);
+        assert_eq!(master.feedback().state, DriveState::Ready);
+        master.poll(due, &DriveRequest::DISABLED, &mut tx);
+        assert_eq!(
+            master.feedback().state,
+            DriveState::Fault(DriveFault::new(FaultCause::HeartbeatLost))
+        );
     }
 }

@@ -152,6 +152,20 @@ impl HeartbeatConsumer {
         Some(s)
     }
 
+    /// The first instant at which the heartbeat counts as lost if none
+    /// arrives before; `None` while not supervising.
+    pub fn next_deadline(&self) -> Option<u64> {
+        match (self.timeout_ns, self.last_ns) {
+            (0, _) | (_, None) => None,
+            (t, Some(last)) => Some(last.saturating_add(t).saturating_add(1)),
+        }
+    }
+
+    /// The NMT state of the last heartbeat, if one arrived since the start.
+    pub fn last_state(&self) -> Option<NmtState> {
+        self.state
+    }
+
     /// The status at `now_ns`.
     pub fn status(&self, now_ns: u64) -> HeartbeatStatus {
         match (self.timeout_ns, self.last_ns, self.state) {

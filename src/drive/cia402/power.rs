@@ -239,6 +239,15 @@ impl PowerMachine {
         self.reset_phase = 1;
     }
 
+    /// The first instant at which the pending transition's timeout (it
+    /// reports `stuck` then) or the held fault reset's runs out.
+    pub fn next_deadline(&self) -> Option<u64> {
+        let after = |since: u64| since.saturating_add(self.timeout_ns).saturating_add(1);
+        let transition = self.pending.map(|(_, _, since)| after(since));
+        let reset = (self.reset_phase == 2).then(|| after(self.reset_since));
+        transition.into_iter().chain(reset).min()
+    }
+
     /// A fault reset is in progress.
     pub fn resetting(&self) -> bool {
         self.reset_phase != 0

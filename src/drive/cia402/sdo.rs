@@ -475,6 +475,12 @@ impl SdoClient {
         }
     }
 
+    /// When the running transfer's answer timeout runs out (a poll at or
+    /// after it aborts the transfer); `None` when idle.
+    pub fn next_deadline(&self) -> Option<u64> {
+        self.busy().then_some(self.deadline_ns)
+    }
+
     /// A transfer is running.
     pub fn busy(&self) -> bool {
         self.pending != Pending::Idle

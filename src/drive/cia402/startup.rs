@@ -615,10 +615,7 @@ impl Startup {
             return;
         }
         if self.issued {
-            if self.step == Step::ResetCommunication
-                && now_ns.saturating_sub(self.issued_at)
-                    > u64::from(self.cfg.boot_timeout_ms) * 1_000_000
-            {
+            if self.next_deadline().is_some_and(|d| now_ns >= d) {
                 self.fail(StartupError::NoBootUp { node: self.node });
             }
             return;
@@ -1058,6 +1055,20 @@ impl Startup {
             });
         }
         Ok(())
+    }
+
+    /// While waiting for the boot-up message, the first instant at which
+    /// its timeout (`boot_timeout_ms`) has run out; SDO steps are timed by
+    /// the SDO client.
+    pub fn next_deadline(&self) -> Option<u64> {
+        let waiting = matches!(self.progress, Progress::Running(_))
+            && self.issued
+            && self.step == Step::ResetCommunication;
+        waiting.then(|| {
+            self.issued_at
+                .saturating_add(u64::from(self.cfg.boot_timeout_ms) * 1_000_000)
+                .saturating_add(1)
+        })
     }
 
     /// How long the current step has been waiting [ns].
