@@ -482,48 +482,22 @@ impl Cia402Drive {
 mod tests {
     use super::*;
     use crate::drive::cia402::sim::SimDrive;
-    use crate::drive::VelocityUnit;
 
     const MS: u64 = 1_000_000;
     const NODE: u8 = 5;
 
     fn cfg() -> Cia402Config {
         Cia402Config {
-            node_ids: [NODE, 6],
-            master_node_id: 0x7E,
-            cycle_us: 1000,
-            sdo_timeout_ms: 20,
-            boot_timeout_ms: 200,
-            heartbeat_ms: 10,
-            heartbeat_timeout_ms: 35,
-            // Longer than the heartbeat timeout, so that is the next deadline.
+            // Longer than the heartbeat timeout (35 ms), so that is the next deadline.
             feedback_timeout_ms: 200,
-            rpdo_timeout_ms: 20,
-            transition_timeout_ms: 20,
-            rated_torque_min_nm: 0.01,
-            rated_torque_max_nm: 10.0,
-            max_torque_permille: 2000,
-            retry_ms: 500,
-            allow_without_drive_torque_limit: false,
-        }
-    }
-
-    fn trans() -> DriveTransmission {
-        DriveTransmission {
-            pinion_radius_m: Some(0.01),
-            screw_lead_m: None,
-            gear_ratio: 20.0,
-            efficiency: 0.8,
-            direction: 1,
-            open_position_m: 0.0,
-            counts_per_rev: 4096,
-            velocity_unit: VelocityUnit::Rpm,
+            ..toml::from_str(crate::drive::cia402::tests::TOML).unwrap()
         }
     }
 
     #[test]
     fn after_start_up_the_next_deadline_is_the_heartbeat_consumers() {
-        let mut master = Cia402Drive::new(NODE, cfg(), trans(), 50.0);
+        let trans = crate::drive::transmission::tests::rack();
+        let mut master = Cia402Drive::new(NODE, cfg(), trans, 50.0);
         let mut sim = SimDrive::new(NODE, 128);
         let mut boot = TxFrames::new();
         sim.power_on(0, &mut boot);

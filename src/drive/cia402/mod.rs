@@ -214,10 +214,10 @@ pub enum Cia402Event {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
-    const TOML: &str = "node_ids = [5, 6]\nmaster_node_id = 126\ncycle_us = 1000\n\
+    pub(crate) const TOML: &str = "node_ids = [5, 6]\nmaster_node_id = 126\ncycle_us = 1000\n\
         sdo_timeout_ms = 50\nboot_timeout_ms = 2000\nheartbeat_ms = 10\n\
         heartbeat_timeout_ms = 35\nfeedback_timeout_ms = 10\nrpdo_timeout_ms = 20\n\
         transition_timeout_ms = 50\nrated_torque_min_nm = 0.05\nrated_torque_max_nm = 2.0\n\
