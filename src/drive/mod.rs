@@ -9,6 +9,8 @@
 //! [`DriveBackend::on_frame`], one [`DriveBackend::poll`] per cycle fills a
 //! fixed-capacity [`TxFrames`], and events worth a log line are queued in a
 //! fixed ring ([`EventQueue`]) for a non-RT thread to drain.
+//! Each backend keeps its timeouts in one timer table and reports the
+//! earliest through [`DriveBackend::next_deadline`].
 //!
 //! - [`transmission`]: force ↔ torque ↔ drive units, position ↔ counts.
 //! - [`cia402`]: CANopen CiA 402 drives in cyclic synchronous torque mode

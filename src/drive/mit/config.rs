@@ -104,7 +104,7 @@ pub struct MitConfig {
     /// Temperature above this [°C] → drive fault (models sending byte 6).
     pub max_temperature_c: u8,
     /// Run the stiffness and damping of eq. 5 on the actuator (p_des, K_p,
-    /// K_d, t_ff updated every cycle, [`impedance_command`]) instead of
+    /// K_d, t_ff updated every cycle, [`impedance_command`](super::impedance_command)) instead of
     /// torque mode (K_p = K_d = 0, t_ff from the force; the default).
     #[serde(default)]
     pub impedance_on_drive: bool,
