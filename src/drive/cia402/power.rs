@@ -211,10 +211,19 @@ pub struct PowerMachine {
     /// (state the transition starts from, controlword, since)
     pending: Option<(PowerState, u16, u64)>,
     stuck: bool,
-    /// Fault reset: 0 idle, 1 bit 7 low sent, 2 bit 7 high (held).
-    reset_phase: u8,
-    /// When bit 7 went high [ns].
-    reset_since: u64,
+    reset: Reset,
+}
+
+/// The fault reset's progress (transition 15 as an edge of bit 7).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Reset {
+    Idle,
+    /// Asked for: bit 7 low goes out first.
+    Requested,
+    /// Bit 7 high, held since this time [ns].
+    Held {
+        since_ns: u64,
+    },
 }
 
 impl PowerMachine {
@@ -224,8 +233,7 @@ impl PowerMachine {
             timeout_ns,
             pending: None,
             stuck: false,
-            reset_phase: 0,
-            reset_since: 0,
+            reset: Reset::Idle,
         }
     }
 
@@ -236,7 +244,7 @@ impl PowerMachine {
     /// two RPDOs, so a one-cycle pulse can be missed. A new request during a
     /// reset starts a new edge.
     pub fn request_fault_reset(&mut self) {
-        self.reset_phase = 1;
+        self.reset = Reset::Requested;
     }
 
     /// The first instant at which the pending transition's timeout (it
@@ -244,29 +252,33 @@ impl PowerMachine {
     pub fn next_deadline(&self) -> Option<u64> {
         let after = |since: u64| since.saturating_add(self.timeout_ns).saturating_add(1);
         let transition = self.pending.map(|(_, _, since)| after(since));
-        let reset = (self.reset_phase == 2).then(|| after(self.reset_since));
+        let reset = match self.reset {
+            Reset::Held { since_ns } => Some(after(since_ns)),
+            Reset::Idle | Reset::Requested => None,
+        };
         transition.into_iter().chain(reset).min()
     }
 
     /// A fault reset is in progress.
     pub fn resetting(&self) -> bool {
-        self.reset_phase != 0
+        self.reset != Reset::Idle
     }
 
     /// One cycle: the drive's current state and the target → controlword.
     pub fn step(&mut self, now_ns: u64, state: PowerState, target: PowerTarget) -> PowerStep {
         use PowerState as S;
-        if state == S::Fault && self.reset_phase != 0 {
-            let cw = if self.reset_phase == 1 {
-                self.reset_phase = 2;
-                self.reset_since = now_ns;
-                cw::DISABLE_VOLTAGE
-            } else if now_ns.saturating_sub(self.reset_since) > self.timeout_ns {
-                // The drive stayed in Fault (its cause persists): give up.
-                self.reset_phase = 0;
-                cw::DISABLE_VOLTAGE
-            } else {
-                cw::FAULT_RESET
+        if state == S::Fault && self.resetting() {
+            let cw = match self.reset {
+                Reset::Requested => {
+                    self.reset = Reset::Held { since_ns: now_ns };
+                    cw::DISABLE_VOLTAGE
+                }
+                Reset::Held { since_ns } if now_ns.saturating_sub(since_ns) > self.timeout_ns => {
+                    // The drive stayed in Fault (its cause persists): give up.
+                    self.reset = Reset::Idle;
+                    cw::DISABLE_VOLTAGE
+                }
+                Reset::Held { .. } | Reset::Idle => FAULT_RESET_HOP.controlword,
             };
             return PowerStep {
                 controlword: cw,
@@ -274,7 +286,7 @@ impl PowerMachine {
             };
         }
         if state != S::Fault {
-            self.reset_phase = 0;
+            self.reset = Reset::Idle;
         }
         let hop = hop(state, target);
         let cw = hop.controlword;
@@ -445,9 +457,13 @@ mod tests {
         let mut m = PowerMachine::new(10);
         use PowerState::*;
         m.step(0, ReadyToSwitchOn, PowerTarget::Enabled);
+        // Transition 3 pending since 0: its timeout runs out at 11.
+        assert_eq!(m.next_deadline(), Some(11));
         assert!(!m.step(10, ReadyToSwitchOn, PowerTarget::Enabled).stuck);
         let s = m.step(11, ReadyToSwitchOn, PowerTarget::Enabled);
         assert_eq!((s.controlword, s.stuck), (cw::SWITCH_ON, true));
+        // Retried: the next window ends at 22.
+        assert_eq!(m.next_deadline(), Some(22));
         // STO released: the transition happens, stuck clears.
         assert!(!m.step(12, SwitchedOn, PowerTarget::Enabled).stuck);
     }
