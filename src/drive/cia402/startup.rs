@@ -77,9 +77,9 @@ pub struct Startup {
     /// Shaft torque of `control.force_limit` [N·m] (magnitude).
     torque_limit_nm: f64,
     step: Step,
-    /// The step's request went out (waiting for the answer).
-    issued: bool,
-    issued_at: u64,
+    /// When the step's request went out (waiting for the answer); `None`
+    /// before it is issued.
+    issued_at: Option<u64>,
     /// Value of the download in flight (logged with its step).
     written: u32,
     maps: [Mapping; 3],
@@ -103,8 +103,7 @@ impl Startup {
             cfg,
             torque_limit_nm: torque_limit_nm.abs(),
             step: Step::ResetCommunication,
-            issued: false,
-            issued_at: 0,
+            issued_at: None,
             written: 0,
             maps: [Mapping::default(); 3],
             fixed: [false; 3],
@@ -130,7 +129,7 @@ impl Startup {
 
     /// The boot-up heartbeat arrived (only meaningful while resetting).
     pub fn on_boot_up(&mut self, events: &mut impl FnMut(StartupEvent)) {
-        if self.step == Step::ResetCommunication && self.issued {
+        if self.step == Step::ResetCommunication && self.issued_at.is_some() {
             events(StartupEvent::Done {
                 step: self.step,
                 value: 0,
@@ -141,7 +140,7 @@ impl Startup {
 
     fn advance(&mut self, s: Step) {
         self.step = s;
-        self.issued = false;
+        self.issued_at = None;
         self.progress = Progress::Running(s);
     }
 
@@ -161,14 +160,13 @@ impl Startup {
         if !matches!(self.progress, Progress::Running(_)) {
             return;
         }
-        if self.issued {
+        if self.issued_at.is_some() {
             if self.next_deadline().is_some_and(|d| now_ns >= d) {
                 self.fail(StartupError::NoBootUp { node: self.node });
             }
             return;
         }
-        self.issued = true;
-        self.issued_at = now_ns;
+        self.issued_at = Some(now_ns);
         let (index, sub) = self.step.object();
         let dl = |v: u32, n: usize, sdo: &mut SdoClient| -> Option<Frame> {
             sdo.download(now_ns, index, sub, &v.to_le_bytes()[..n])
@@ -192,8 +190,7 @@ impl Startup {
                 self.advance(Step::DeviceType);
                 // Issue the first SDO in the same cycle.
                 let f = ul_at(sdo, now_ns, Step::DeviceType);
-                self.issued = true;
-                self.issued_at = now_ns;
+                self.issued_at = Some(now_ns);
                 tx[1] = f;
                 return;
             }
@@ -241,7 +238,7 @@ impl Startup {
 
     /// An SDO transfer of the current step finished.
     pub fn on_sdo(&mut self, r: Result<SdoDone, SdoError>, events: &mut impl FnMut(StartupEvent)) {
-        if !matches!(self.progress, Progress::Running(_)) || !self.issued {
+        if !matches!(self.progress, Progress::Running(_)) || self.issued_at.is_none() {
             return;
         }
         let step = self.step;
@@ -608,23 +605,17 @@ impl Startup {
     /// its timeout (`boot_timeout_ms`) has run out; SDO steps are timed by
     /// the SDO client.
     pub fn next_deadline(&self) -> Option<u64> {
-        let waiting = matches!(self.progress, Progress::Running(_))
-            && self.issued
-            && self.step == Step::ResetCommunication;
-        waiting.then(|| {
-            self.issued_at
-                .saturating_add(u64::from(self.cfg.boot_timeout_ms) * 1_000_000)
+        let booting =
+            matches!(self.progress, Progress::Running(_)) && self.step == Step::ResetCommunication;
+        self.issued_at.filter(|_| booting).map(|t| {
+            t.saturating_add(u64::from(self.cfg.boot_timeout_ms) * 1_000_000)
                 .saturating_add(1)
         })
     }
 
     /// How long the current step has been waiting [ns].
     pub fn waiting_ns(&self, now_ns: u64) -> u64 {
-        if self.issued {
-            now_ns.saturating_sub(self.issued_at)
-        } else {
-            0
-        }
+        self.issued_at.map_or(0, |t| now_ns.saturating_sub(t))
     }
 }
 
