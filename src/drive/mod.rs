@@ -9,6 +9,8 @@
 //! [`DriveBackend::on_frame`], one [`DriveBackend::poll`] per cycle fills a
 //! fixed-capacity [`TxFrames`], and events worth a log line are queued in a
 //! fixed ring ([`EventQueue`]) for a non-RT thread to drain.
+//! Each backend keeps its timeouts in one timer table and reports the
+//! earliest through [`DriveBackend::next_deadline`].
 //!
 //! - [`transmission`]: force ↔ torque ↔ drive units, position ↔ counts.
 //! - [`cia402`]: CANopen CiA 402 drives in cyclic synchronous torque mode
@@ -468,6 +470,15 @@ pub trait DriveBackend {
     /// [`poll`](Self::poll); a backend whose checks run on the daemon's
     /// timers (proxgrip) evaluates them against it. Default: ignored.
     fn supervise(&mut self, _now_ns: u64, _sup: &Supervision) {}
+    /// The first instant [ns] at which one of the backend's timeouts runs
+    /// out (a [`poll`](Self::poll) at or after it acts on it), as of the
+    /// last call; `None` if no timer is running. The earliest entry of the
+    /// backend's timer table, like CANopenNode's `timerNext` or
+    /// quinn-proto's `poll_timeout`: a driver may sleep until then, and a
+    /// test may jump there. Default: no timers.
+    fn next_deadline(&self) -> Option<u64> {
+        None
+    }
     /// The force setpoint [N] the last poll put on the wire under a
     /// `Force` request, where it may differ from the request (proxgrip's
     /// re-enable handshake sends 0 every other cycle while the drive reports its trip); `None`: as requested.

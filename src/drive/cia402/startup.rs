@@ -55,472 +55,19 @@
 //!     logged and the master's clamp alone limits the torque. Then NMT
 //!     start → operational.
 
+mod objects;
+mod report;
+
+pub use objects::{
+    object_bits, object_name, rpdo_extra, Missing, Pdo, Step, RPDO_NEEDED, TPDO_NEEDED, TPDO_READ,
+};
+pub use report::{Progress, StartupError, StartupEvent, StartupResult};
+
 use super::nmt::NmtCommand;
-use super::pdo::{MapEntry, Mapping, MappingError};
+use super::pdo::{MapEntry, Mapping};
 use super::sdo::{AbortCode, SdoClient, SdoDone, SdoError};
 use super::Cia402Config;
 use crate::can::Frame;
-
-/// Objects the RPDO must carry.
-pub const RPDO_NEEDED: [u16; 2] = [0x6040, 0x6071];
-/// Objects the TPDOs must carry together (0x6077 is optional).
-pub const TPDO_NEEDED: [u16; 3] = [0x6041, 0x6064, 0x606C];
-
-/// The objects a fixed RPDO mapping may carry besides [`RPDO_NEEDED`], each
-/// with the value the master sends every cycle: modes of operation 0x6060 =
-/// 10 (CST), torque offset 0x60B2 = 0 and max torque 0x6072 = the limit the
-/// start-up derived (`max_torque` [‰]); `None` for any other object (the
-/// master has no safe value for it: a target velocity or position sent as 0
-/// is a command, not "nothing").
-pub fn rpdo_extra(index: u16, max_torque: u16) -> Option<i64> {
-    match index {
-        0x6060 => Some(10),
-        0x60B2 => Some(0),
-        0x6072 => Some(i64::from(max_torque)),
-        _ => None,
-    }
-}
-
-/// Objects the master reads from the TPDOs (0x6077 when mapped).
-pub const TPDO_READ: [u16; 4] = [0x6041, 0x6064, 0x606C, 0x6077];
-
-/// Length [bit] of the data type of an object the master packs into or
-/// unpacks from a PDO (CiA 402: UNSIGNED16 controlword/statusword, INTEGER16
-/// target torque/torque actual/torque offset, UNSIGNED16 max torque,
-/// INTEGER32 position/velocity actual, INTEGER8 modes of operation); `None`
-/// for any other object.
-pub fn object_bits(index: u16) -> Option<u8> {
-    match index {
-        0x6060 => Some(8),
-        0x6040 | 0x6041 | 0x6071 | 0x6072 | 0x6077 | 0x60B2 => Some(16),
-        0x6064 | 0x606C => Some(32),
-        _ => None,
-    }
-}
-
-/// The PDOs configured, in order.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub enum Pdo {
-    /// RPDO1.
-    Rpdo1 = 0,
-    /// TPDO1.
-    Tpdo1 = 1,
-    /// TPDO2.
-    Tpdo2 = 2,
-}
-
-impl Pdo {
-    const ALL: [Pdo; 3] = [Pdo::Rpdo1, Pdo::Tpdo1, Pdo::Tpdo2];
-
-    /// Communication parameter index.
-    pub fn comm_index(self) -> u16 {
-        [0x1400, 0x1800, 0x1801][self as usize]
-    }
-
-    /// Mapping parameter index.
-    pub fn map_index(self) -> u16 {
-        [0x1600, 0x1A00, 0x1A01][self as usize]
-    }
-
-    /// COB-ID for `node` (CiA 301 pre-defined connection set).
-    pub fn cob(self, node: u8) -> u16 {
-        [0x200, 0x180, 0x280][self as usize] + u16::from(node)
-    }
-
-    /// The mapping the master asks for.
-    pub fn wanted(self) -> &'static [MapEntry] {
-        const R: [MapEntry; 2] = [MapEntry::new(0x6040, 0, 16), MapEntry::new(0x6071, 0, 16)];
-        const T1: [MapEntry; 3] = [
-            MapEntry::new(0x6041, 0, 16),
-            MapEntry::new(0x6064, 0, 32),
-            MapEntry::new(0x6077, 0, 16),
-        ];
-        const T2: [MapEntry; 1] = [MapEntry::new(0x606C, 0, 32)];
-        match self {
-            Pdo::Rpdo1 => &R,
-            Pdo::Tpdo1 => &T1,
-            Pdo::Tpdo2 => &T2,
-        }
-    }
-}
-
-/// One step of the sequence.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub enum Step {
-    /// NMT reset communication; wait for boot-up.
-    ResetCommunication,
-    /// NMT enter pre-operational.
-    PreOperational,
-    /// Read 0x1000.
-    DeviceType,
-    /// 0x6040 = 0.
-    ControlwordOff,
-    /// 0x6060 = 10.
-    ModeWrite,
-    /// Read 0x6061.
-    ModeCheck,
-    /// PDO COB-ID invalid.
-    PdoDisable(Pdo),
-    /// Mapping count 0.
-    PdoClear(Pdo),
-    /// Mapping entry i.
-    PdoEntry(Pdo, u8),
-    /// Mapping count n.
-    PdoCount(Pdo),
-    /// Read the drive's mapping count (fixed mapping).
-    PdoReadCount(Pdo),
-    /// Read the drive's mapping entry i (fixed mapping).
-    PdoReadEntry(Pdo, u8),
-    /// Transmission type 1.
-    PdoTxType(Pdo),
-    /// RPDO event timer (deadline monitoring).
-    RpdoTimer,
-    /// Read 0x1400:05 back.
-    RpdoTimerCheck,
-    /// PDO COB-ID valid.
-    PdoEnable(Pdo),
-    /// 0x1016:01 consumer heartbeat on the master (fallback).
-    ConsumerHeartbeat,
-    /// Read 0x1016:01 back.
-    ConsumerHeartbeatCheck,
-    /// 0x6007 = 2.
-    AbortOption,
-    /// Read 0x6007 back.
-    AbortOptionCheck,
-    /// Read 0x605A (only if 0x6007 reads 3, quick stop).
-    QuickStopOptionCheck,
-    /// 0x1006.
-    CommCycle,
-    /// 0x1017.
-    HeartbeatProducer,
-    /// 0x6072.
-    MaxTorque,
-    /// Read 0x6072 back.
-    MaxTorqueCheck,
-    /// Read 0x6076.
-    RatedTorque,
-    /// NMT start.
-    Start,
-}
-
-impl Step {
-    /// Short name, for the log.
-    pub fn name(self) -> &'static str {
-        match self {
-            Step::ResetCommunication => "NMT reset communication",
-            Step::PreOperational => "NMT enter pre-operational",
-            Step::DeviceType => "device type",
-            Step::ControlwordOff => "controlword off (halt clear)",
-            Step::ModeWrite => "modes of operation = CST",
-            Step::ModeCheck => "modes of operation display",
-            Step::PdoDisable(_) => "PDO COB-ID invalid",
-            Step::PdoClear(_) => "PDO mapping count 0",
-            Step::PdoEntry(..) => "PDO mapping entry",
-            Step::PdoCount(_) => "PDO mapping count",
-            Step::PdoReadCount(_) => "read fixed PDO mapping count",
-            Step::PdoReadEntry(..) => "read fixed PDO mapping entry",
-            Step::PdoTxType(_) => "PDO transmission type synchronous",
-            Step::RpdoTimer => "RPDO timeout (event timer)",
-            Step::RpdoTimerCheck => "RPDO timeout (event timer) read-back",
-            Step::PdoEnable(_) => "PDO COB-ID valid",
-            Step::ConsumerHeartbeat => "consumer heartbeat on the master",
-            Step::ConsumerHeartbeatCheck => "consumer heartbeat read-back",
-            Step::AbortOption => "abort connection option = disable voltage",
-            Step::AbortOptionCheck => "abort connection option read-back",
-            Step::QuickStopOptionCheck => "quick stop option code read-back",
-            Step::CommCycle => "communication cycle period",
-            Step::HeartbeatProducer => "producer heartbeat time",
-            Step::MaxTorque => "max torque",
-            Step::MaxTorqueCheck => "max torque read-back",
-            Step::RatedTorque => "rated torque",
-            Step::Start => "NMT start (operational)",
-        }
-    }
-
-    /// Object index and sub-index this step configures (0, 0 for NMT).
-    pub fn object(self) -> (u16, u8) {
-        match self {
-            Step::ResetCommunication | Step::PreOperational | Step::Start => (0, 0),
-            Step::DeviceType => (0x1000, 0),
-            Step::ControlwordOff => (0x6040, 0),
-            Step::ModeWrite => (0x6060, 0),
-            Step::ModeCheck => (0x6061, 0),
-            Step::PdoDisable(p) | Step::PdoEnable(p) => (p.comm_index(), 1),
-            Step::PdoTxType(p) => (p.comm_index(), 2),
-            Step::RpdoTimer | Step::RpdoTimerCheck => (0x1400, 5),
-            Step::PdoClear(p) | Step::PdoCount(p) | Step::PdoReadCount(p) => (p.map_index(), 0),
-            Step::PdoEntry(p, i) | Step::PdoReadEntry(p, i) => (p.map_index(), i + 1),
-            Step::ConsumerHeartbeat | Step::ConsumerHeartbeatCheck => (0x1016, 1),
-            Step::AbortOption | Step::AbortOptionCheck => (0x6007, 0),
-            Step::QuickStopOptionCheck => (0x605A, 0),
-            Step::CommCycle => (0x1006, 0),
-            Step::HeartbeatProducer => (0x1017, 0),
-            Step::MaxTorque | Step::MaxTorqueCheck => (0x6072, 0),
-            Step::RatedTorque => (0x6076, 0),
-        }
-    }
-}
-
-/// Objects missing from a fixed mapping (up to four, `None`-padded).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct Missing(pub [Option<u16>; 4]);
-
-impl core::fmt::Display for Missing {
-    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
-        let mut first = true;
-        for i in self.0.iter().flatten() {
-            if !first {
-                f.write_str(", ")?;
-            }
-            first = false;
-            write!(f, "{i:#06x} ({})", object_name(*i))?;
-        }
-        Ok(())
-    }
-}
-
-/// Name of an object this crate uses.
-pub fn object_name(index: u16) -> &'static str {
-    match index {
-        0x6040 => "controlword",
-        0x6041 => "statusword",
-        0x6064 => "position actual value",
-        0x606C => "velocity actual value",
-        0x6071 => "target torque",
-        0x6077 => "torque actual value",
-        0x6060 => "modes of operation",
-        0x6072 => "max torque",
-        0x60B2 => "torque offset",
-        0x607A => "target position",
-        0x60FF => "target velocity",
-        0x6007 => "abort connection option code",
-        0x605A => "quick stop option code",
-        0x1016 => "consumer heartbeat time",
-        0x1400 => "RPDO1 communication parameter",
-        _ => "object",
-    }
-}
-
-/// Why the start-up failed.
-#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
-pub enum StartupError {
-    /// An SDO transfer failed in a step that has no fallback.
-    #[error("{step}: {err}")]
-    Sdo {
-        /// The step.
-        step: &'static str,
-        /// The transfer error.
-        err: SdoError,
-    },
-    /// No boot-up message after reset communication.
-    #[error("no boot-up message from node {node} within the timeout (wrong node ID, no power, bit rate?)")]
-    NoBootUp {
-        /// Node.
-        node: u8,
-    },
-    /// Not a CiA 402 device.
-    #[error("device type {0:#010x}: not a CiA 402 drive (low 16 bits must be 402)")]
-    WrongProfile(u32),
-    /// 0x6061 does not show CST after 0x6060 = 10.
-    #[error("modes of operation display 0x6061 = {0} after writing 10 (CST not supported?)")]
-    ModeNotAccepted(i8),
-    /// A fixed mapping lacks needed objects.
-    #[error("{pdo:#06x}: the drive's fixed PDO mapping lacks {missing}")]
-    MappingMissing {
-        /// Mapping object (0x1600 or 0x1A00/0x1A01).
-        pdo: u16,
-        /// What is missing.
-        missing: Missing,
-    },
-    /// A fixed mapping carries an object the master uses with another
-    /// length than its data type's: it would be packed/unpacked at that
-    /// length (0x6071 as 8 bits: the torque's low byte, sign flipped).
-    #[error("{pdo:#06x}: the drive's fixed PDO mapping maps {index:#06x} ({}) with {bits} bits, its data type has {expected}; refused", object_name(*index))]
-    MappingLength {
-        /// Mapping object (0x1600, 0x1A00 or 0x1A01).
-        pdo: u16,
-        /// The object.
-        index: u16,
-        /// Its length in the mapping [bit].
-        bits: u8,
-        /// Its data type's length [bit].
-        expected: u8,
-    },
-    /// The drive's mapping cannot be used.
-    #[error("{pdo:#06x}: {err}")]
-    Mapping {
-        /// Mapping object.
-        pdo: u16,
-        /// Why.
-        err: MappingError,
-    },
-    /// 0x6076 outside the plausible range.
-    #[error("rated torque 0x6076 = {mnm} mN·m outside the plausible {min_nm}..={max_nm} N·m")]
-    RatedTorque {
-        /// Value read [mN·m].
-        mnm: u32,
-        /// Configured minimum [N·m].
-        min_nm: f64,
-        /// Configured maximum [N·m].
-        max_nm: f64,
-    },
-    /// A fixed RPDO mapping carries an object the master has no defined value for.
-    #[error("{pdo:#06x}: the drive's fixed RPDO mapping also carries {index:#06x} ({}), which the master has no safe value for (it would be sent as 0); refused", object_name(*index))]
-    MappingExtra {
-        /// Mapping object (0x1600).
-        pdo: u16,
-        /// The object.
-        index: u16,
-    },
-    /// A safety setting read back from the drive is one under which the
-    /// drive would keep its torque if proxgripd died (it acknowledged the
-    /// write but kept another value, or refused it and has this one).
-    #[error("{index:#06x}:{sub:02x} ({}) reads {} from the drive after the master wrote {}: {why}", object_name(*index), value_text(*index, *sub, *value), value_text(*index, *sub, *wrote))]
-    UnsafeReadBack {
-        /// Object index.
-        index: u16,
-        /// Sub-index.
-        sub: u8,
-        /// Value read.
-        value: i64,
-        /// Value the master wrote.
-        wrote: i64,
-        /// What is wrong with it, and what the drive would do then.
-        why: &'static str,
-    },
-    /// `control.force_limit` cannot be carried by 0x6072 at this drive's rated torque.
-    #[error("control.force_limit needs {torque_nm:.6} N·m = {permille:.2} ‰ of the rated torque 0x6076 = {rated_nm} N·m; 0x6072 (max torque) can carry 1..={max} ‰ (drive.cia402.max_torque_permille): the force limit is not representable")]
-    ForceLimit {
-        /// Shaft torque of the force limit [N·m].
-        torque_nm: f64,
-        /// In ‰ of rated.
-        permille: f64,
-        /// Rated torque [N·m].
-        rated_nm: f64,
-        /// Largest allowed 0x6072 [‰].
-        max: u16,
-    },
-    /// 0x6007 reads 3 (quick stop) and 0x605A does not end the quick stop in
-    /// Switch On Disabled (5..=8 stay in Quick Stop Active with the power
-    /// stage on), or 0x605A cannot be read.
-    #[error("0x6007 (abort connection option code) reads {abort_option} (quick stop) and 0x605a (quick stop option code) {}: after a quick stop the drive would not reach Switch On Disabled if proxgripd died (accepted: 0x6007 = 1 or 2, or 3 with 0x605a in 0..=4)", quick_stop_text(*quick_stop))]
-    QuickStopOption {
-        /// 0x6007 as read back (3).
-        abort_option: i16,
-        /// 0x605A as read back; `None` if the drive refused the upload.
-        quick_stop: Option<i16>,
-    },
-    /// 0x6072 was refused or reads back more than the master wrote, and
-    /// `drive.cia402.allow_without_drive_torque_limit` is not set.
-    #[error("0x6072 (max torque): the master wrote {wrote} ‰ and the drive {}: its own torque limit would not carry control.force_limit; set drive.cia402.allow_without_drive_torque_limit = true to run with the master's clamp alone", read_text(*read))]
-    DriveTorqueLimit {
-        /// Value written [‰].
-        wrote: u16,
-        /// Value read back [‰]; `None` if the drive refused the write or the read.
-        read: Option<u16>,
-    },
-    /// Neither the RPDO timeout nor the consumer heartbeat was accepted: the
-    /// drive would keep its torque if the master died.
-    #[error("the drive accepts neither an RPDO timeout (0x1400:05) nor a consumer heartbeat (0x1016:01): it would not stop by itself if proxgripd died")]
-    NoDriveWatchdog,
-}
-
-/// A read-back value for a message: 0x1016:01 decoded as the node it
-/// watches and the consumer time (bits 24..32 shown if set).
-fn value_text(index: u16, sub: u8, v: i64) -> String {
-    if (index, sub) == (0x1016, 1) {
-        let v = v as u32;
-        let (reserved, node, ms) = (v >> 24, (v >> 16) & 0xFF, v & 0xFFFF);
-        if reserved != 0 {
-            return format!("{v:#010x} (reserved {reserved:#04x}, node {node}, {ms} ms)");
-        }
-        return format!("{v:#010x} (node {node}, {ms} ms)");
-    }
-    v.to_string()
-}
-
-fn read_text(r: Option<u16>) -> String {
-    match r {
-        Some(v) => format!("reads back {v} ‰"),
-        None => "refused it".to_string(),
-    }
-}
-
-fn quick_stop_text(q: Option<i16>) -> String {
-    match q {
-        Some(v @ 5..=8) => format!("reads {v} (stays in Quick Stop Active, power stage on)"),
-        Some(v) if v < 0 => format!("reads {v} (manufacturer-specific)"),
-        Some(v) => format!("reads {v} (reserved)"),
-        None => "cannot be read".to_string(),
-    }
-}
-
-/// An event of the start-up, for one log line outside the RT path.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum StartupEvent {
-    /// A step succeeded (value written or read).
-    Done {
-        /// Step.
-        step: Step,
-        /// Value written/read (0 for NMT).
-        value: u32,
-    },
-    /// An optional object was refused; the fallback taken.
-    Refused {
-        /// Step.
-        step: Step,
-        /// The drive's abort code.
-        code: AbortCode,
-        /// What the master does instead.
-        fallback: &'static str,
-    },
-    /// The drive acknowledged a write but reads back another value; the
-    /// fallback taken (only where the configuration allows one).
-    NotKept {
-        /// Step (the read-back).
-        step: Step,
-        /// Value read.
-        value: u32,
-        /// What the master does instead.
-        fallback: &'static str,
-    },
-    /// The drive's mapping is fixed; its own is used.
-    FixedMapping {
-        /// Mapping index.
-        pdo: u16,
-    },
-}
-
-/// What the start-up found out, for the operational phase.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct StartupResult {
-    /// RPDO1 mapping in effect.
-    pub rpdo: Mapping,
-    /// TPDO1 mapping in effect.
-    pub tpdo1: Mapping,
-    /// TPDO2 mapping in effect (may be empty with a fixed mapping).
-    pub tpdo2: Mapping,
-    /// Rated torque [N·m].
-    pub rated_torque_nm: f64,
-    /// The drive produces heartbeats (0x1017 accepted).
-    pub heartbeat: bool,
-    /// The drive watches the master's heartbeat (fallback): the master must produce one.
-    pub needs_master_heartbeat: bool,
-    /// The torque limit in effect [‰ of rated]: 0x6072 as written, which
-    /// the master clamps its own target torque to as well.
-    pub max_torque_permille: u16,
-}
-
-/// Progress of the sequence.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum Progress {
-    /// Working on a step.
-    Running(Step),
-    /// Finished.
-    Done(StartupResult),
-    /// Failed.
-    Failed(StartupError),
-}
 
 /// The start-up step machine of one drive.
 #[derive(Debug, Clone)]
@@ -530,9 +77,9 @@ pub struct Startup {
     /// Shaft torque of `control.force_limit` [N·m] (magnitude).
     torque_limit_nm: f64,
     step: Step,
-    /// The step's request went out (waiting for the answer).
-    issued: bool,
-    issued_at: u64,
+    /// When the step's request went out (waiting for the answer); `None`
+    /// before it is issued.
+    issued_at: Option<u64>,
     /// Value of the download in flight (logged with its step).
     written: u32,
     maps: [Mapping; 3],
@@ -556,8 +103,7 @@ impl Startup {
             cfg,
             torque_limit_nm: torque_limit_nm.abs(),
             step: Step::ResetCommunication,
-            issued: false,
-            issued_at: 0,
+            issued_at: None,
             written: 0,
             maps: [Mapping::default(); 3],
             fixed: [false; 3],
@@ -583,7 +129,7 @@ impl Startup {
 
     /// The boot-up heartbeat arrived (only meaningful while resetting).
     pub fn on_boot_up(&mut self, events: &mut impl FnMut(StartupEvent)) {
-        if self.step == Step::ResetCommunication && self.issued {
+        if self.step == Step::ResetCommunication && self.issued_at.is_some() {
             events(StartupEvent::Done {
                 step: self.step,
                 value: 0,
@@ -594,7 +140,7 @@ impl Startup {
 
     fn advance(&mut self, s: Step) {
         self.step = s;
-        self.issued = false;
+        self.issued_at = None;
         self.progress = Progress::Running(s);
     }
 
@@ -614,17 +160,13 @@ impl Startup {
         if !matches!(self.progress, Progress::Running(_)) {
             return;
         }
-        if self.issued {
-            if self.step == Step::ResetCommunication
-                && now_ns.saturating_sub(self.issued_at)
-                    > u64::from(self.cfg.boot_timeout_ms) * 1_000_000
-            {
+        if self.issued_at.is_some() {
+            if self.next_deadline().is_some_and(|d| now_ns >= d) {
                 self.fail(StartupError::NoBootUp { node: self.node });
             }
             return;
         }
-        self.issued = true;
-        self.issued_at = now_ns;
+        self.issued_at = Some(now_ns);
         let (index, sub) = self.step.object();
         let dl = |v: u32, n: usize, sdo: &mut SdoClient| -> Option<Frame> {
             sdo.download(now_ns, index, sub, &v.to_le_bytes()[..n])
@@ -648,8 +190,7 @@ impl Startup {
                 self.advance(Step::DeviceType);
                 // Issue the first SDO in the same cycle.
                 let f = ul_at(sdo, now_ns, Step::DeviceType);
-                self.issued = true;
-                self.issued_at = now_ns;
+                self.issued_at = Some(now_ns);
                 tx[1] = f;
                 return;
             }
@@ -697,7 +238,7 @@ impl Startup {
 
     /// An SDO transfer of the current step finished.
     pub fn on_sdo(&mut self, r: Result<SdoDone, SdoError>, events: &mut impl FnMut(StartupEvent)) {
-        if !matches!(self.progress, Progress::Running(_)) || !self.issued {
+        if !matches!(self.progress, Progress::Running(_)) || self.issued_at.is_none() {
             return;
         }
         let step = self.step;
@@ -1060,13 +601,21 @@ impl Startup {
         Ok(())
     }
 
+    /// While waiting for the boot-up message, the first instant at which
+    /// its timeout (`boot_timeout_ms`) has run out; SDO steps are timed by
+    /// the SDO client.
+    pub fn next_deadline(&self) -> Option<u64> {
+        let booting =
+            matches!(self.progress, Progress::Running(_)) && self.step == Step::ResetCommunication;
+        self.issued_at.filter(|_| booting).map(|t| {
+            t.saturating_add(u64::from(self.cfg.boot_timeout_ms) * 1_000_000)
+                .saturating_add(1)
+        })
+    }
+
     /// How long the current step has been waiting [ns].
     pub fn waiting_ns(&self, now_ns: u64) -> u64 {
-        if self.issued {
-            now_ns.saturating_sub(self.issued_at)
-        } else {
-            0
-        }
+        self.issued_at.map_or(0, |t| now_ns.saturating_sub(t))
     }
 }
 
