@@ -1,16 +1,15 @@
-//! HIL scenarios shared by `tests/hil.rs` (proxgripd as a process, driven by
-//! `proxgripctl`) and `tests/hil_inproc.rs` (the daemon runtime in the test
+//! HIL scenarios shared by [`crate::daemon`] (proxgripd as a process, driven
+//! by `proxgripctl`) and [`crate::inproc`] (the daemon runtime in the test
 //! process over the same SocketCAN transport): the real-bus counterparts of
 //! `tests/daemon_core.rs`. The simulated gripper is always the separate
 //! `proxgrip-sim run` process.
-
-#![allow(dead_code)]
 
 use super::support::*;
 use proxgrip::can::codec::DaemonState;
 use proxgrip::can::socket::monotonic_now_ns;
 use proxgrip::config::Config;
 use proxgrip::daemon::FaultCode;
+use proxgrip::sim::control::SimReport;
 use proxgrip::sim::node::SimFaults;
 use std::path::Path;
 use std::time::Duration;
@@ -273,8 +272,7 @@ pub fn pair(env: &Env, cfg_path: &Path, cfg: &Config, extra_ids: &[u16]) -> (Pro
 pub fn grasp_to_holding(env: &Env, bus: &Bus, api: &mut dyn Api, what: &str) -> u64 {
     let t0 = monotonic_now_ns();
     // The idle heartbeat goes out before the daemon is ready (all four
-    // streams seen): a grasp refused "not ready" right after it is retried
-    // (seen under TCG: "not ready: waiting for sensor and drive frames").
+    // streams seen): a grasp refused "not ready" right after it is retried.
     let mut refused = String::new();
     wait_for(env.patient(Duration::from_secs(3)), || {
         match api.command(Cmd::Grasp) {
@@ -302,6 +300,15 @@ pub fn grasp_to_holding(env: &Env, bus: &Bus, api: &mut dyn Api, what: &str) -> 
         );
     }
     t
+}
+
+/// Waits up to `timeout` until the simulated drives apply no torque;
+/// the simulator's report then, or `None`.
+pub fn wait_zero_torque(sim: &mut Sim, timeout: Duration) -> Option<SimReport> {
+    wait_for(timeout, || {
+        let r = sim.report();
+        (r.applied == [0.0, 0.0]).then_some(r)
+    })
 }
 
 /// Releases and waits for idle.

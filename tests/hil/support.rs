@@ -1,12 +1,10 @@
-//! Shared helpers of the HIL tests (`tests/hil.rs`, `tests/hil_inproc.rs`):
+//! Shared helpers of the HIL suite (every module of `tests/hil/main.rs`):
 //! the vcan gate, per-test configs, child processes with a kill-on-drop
 //! guard, the simulated gripper process, a bus monitor, and the daemon's
 //! control API behind one trait.
 //!
 //! **Field names of the control API live in [`CtlCli::status`] only**, so
 //! they can be adapted to the merged `proxgripctl` in one place.
-
-#![allow(dead_code)]
 
 use proxgrip::can::codec::{DaemonState, DriveMode, MotorCommand, MotorFeedback};
 use proxgrip::can::socket::monotonic_now_ns;
@@ -97,18 +95,15 @@ pub fn env(test: &'static str) -> Option<Env> {
             slack_ms: 5.0,
             patience: 1.0,
         },
-        // TCG on a loaded 2-core host: the simulator's loop has been seen
-        // to stall for ~150 ms, so the guest bounds are wide; they are still
-        // asserted.
+        // TCG on a loaded 2-core host stalls the guest's loops for a hundred
+        // milliseconds and more, so the guest bounds are wide; they are
+        // still asserted.
         Where::Guest => Bounds {
-            // TCG stalls the guest: the simulator by up to ~145 ms alone, more
-            // when the host is busy; 300 ms keeps 1.5 T within the 500 ms
+            // Above the guest's stalls; 300 ms keeps 1.5 T within the 500 ms
             // delay queue of the fault injector.
             stream_timeout_ms: 300.0,
-            // 450 ms tripped the simulated drives in clean guest runs on a
-            // loaded host (a drive_fault in hil_inproc's clean run; the
-            // systemd scenario measured the same): 1000 ms, the largest
-            // drive watchdog the simulator accepts.
+            // The largest drive watchdog the simulator accepts: a loaded
+            // host's stalls come near half of it.
             watchdog_ms: 1000.0,
             slack_ms: 250.0,
             patience: 4.0,
@@ -231,11 +226,6 @@ impl Proc {
             stdout,
             stderr,
         }
-    }
-
-    /// The process id.
-    pub fn pid(&self) -> i32 {
-        self.child.as_ref().map_or(0, |c| c.id() as i32)
     }
 
     /// Still running.
@@ -460,11 +450,6 @@ impl Bus {
         let f = self.frames.lock().unwrap();
         let from = f.partition_point(|s| s.t_ns < t_ns);
         f[from..].to_vec()
-    }
-
-    /// Frames seen so far.
-    pub fn count(&self) -> usize {
-        self.frames.lock().unwrap().len()
     }
 
     /// Forgets what was seen (long tests).

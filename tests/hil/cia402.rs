@@ -8,22 +8,16 @@
 //! does not answer at start-up.
 //!
 //! In the guest (build on the host first):
-//! `tests/hil/run-cargo-tests --release --test drive_vcan -- --test-threads=1 [NAME]`.
+//! `tests/hil/run-cargo-tests --release --test hil -- --test-threads=1 cia402::[NAME]`.
 
-#[path = "hil/support.rs"]
-mod support;
-
-#[path = "hil/scenarios.rs"]
-mod scenarios;
-
+use crate::scenarios::*;
+use crate::support::*;
 use embedded_can::Frame as _;
 use proxgrip::can::socket::monotonic_now_ns;
 use proxgrip::config::Config;
 use proxgrip::sim::node::SimFaults;
-use scenarios::*;
 use std::path::Path;
 use std::time::{Duration, Instant};
-use support::*;
 
 /// Drive heartbeat producer time 0x1017 of [`cia402_extra`] [ms].
 const HEARTBEAT_MS: u32 = 10;
@@ -93,11 +87,27 @@ fn cia402_extra_is_valid_at_native_and_guest_bounds() {
     }
 }
 
-/// [`pair`] of the HIL scenarios, with the control API required (the
-/// drives' state is only in `status --json`).
-fn cia_pair(env: &Env, cfg_path: &Path, cfg: &Config) -> (Proc, Sim, Bus) {
-    assert!(CtlCli::new(&cfg.api.socket).available(), "proxgripctl");
-    pair(env, cfg_path, cfg, &[0x000])
+/// One CiA 402 scenario: its configuration, `proxgripd`, the simulator,
+/// the bus recorder and the CLI.
+type CiaScene = (Config, Proc, Sim, Bus, CtlCli);
+
+/// [`pair`] of the HIL scenarios with the drives' configuration and `extra`
+/// TOML, and the control API required (the drives' state is only in
+/// `status --json`).
+fn cia_start(env: &Env, extra: &str) -> CiaScene {
+    let (cfg_path, cfg) = env.config(&format!("{}{extra}", cia402_extra(env)));
+    let api = CtlCli::new(&cfg.api.socket);
+    assert!(api.available(), "proxgripctl");
+    let (d, sim, bus) = pair(env, &cfg_path, &cfg, &[0x000]);
+    (cfg, d, sim, bus, api)
+}
+
+/// [`cia_start`], drive `j` ready, and a grasp holding.
+fn cia_holding(env: &Env, j: usize) -> CiaScene {
+    let (cfg, d, mut sim, bus, mut api) = cia_start(env, "");
+    wait_ready(env, &api, j, Duration::from_secs(10), "start-up");
+    cia_grasp(env, &bus, &mut api, &mut sim, &d, "grasp");
+    (cfg, d, sim, bus, api)
 }
 
 /// `status --json` → `drives[j]`, and the whole status.
@@ -228,10 +238,7 @@ fn hil_cia402_grasp_matches_offline() {
     let Some(env) = env("hil_cia402_grasp_matches_offline") else {
         return;
     };
-    let (cfg_path, cfg) = env.config(&cia402_extra(&env));
-    let (mut d, mut sim, bus) = cia_pair(&env, &cfg_path, &cfg);
-    let mut api = CtlCli::new(&cfg.api.socket);
-    assert!(api.available(), "proxgripctl");
+    let (cfg, mut d, mut sim, bus, mut api) = cia_start(&env, "");
     // Ready means both drives answered the SYNCs with TPDOs; a grasp is
     // refused until they are enabled, so retry for a while.
     let hold = 5.0;
@@ -285,9 +292,7 @@ fn hil_cia402_kill9_the_drives_zero_their_torque() {
     let Some(env) = env("hil_cia402_kill9_the_drives_zero_their_torque") else {
         return;
     };
-    let (cfg_path, cfg) = env.config(&cia402_extra(&env));
-    let (mut d, mut sim, bus) = cia_pair(&env, &cfg_path, &cfg);
-    let mut api = CtlCli::new(&cfg.api.socket);
+    let (_, mut d, mut sim, bus, mut api) = cia_start(&env, "");
     cia_grasp(&env, &bus, &mut api, &mut sim, &d, "grasp");
     std::thread::sleep(env.patient(Duration::from_millis(500)));
     let before = sim.report();
@@ -300,10 +305,7 @@ fn hil_cia402_kill9_the_drives_zero_their_torque() {
     let limit = Duration::from_secs_f64(
         (env.bounds.watchdog_ms + env.bounds.slack_ms) * 1e-3 * env.bounds.patience,
     ) + Duration::from_millis(500);
-    let zero = wait_for(limit, || {
-        let r = sim.report();
-        (r.applied == [0.0, 0.0]).then_some(r)
-    });
+    let zero = wait_zero_torque(&mut sim, limit);
     note(
         env.test,
         &format!("zero torque {:?} after kill -9", t_kill.elapsed()),
@@ -317,11 +319,7 @@ fn hil_cia402_emcy_is_a_coded_fault_clear_recovers() {
     let Some(env) = env("hil_cia402_emcy_is_a_coded_fault_clear_recovers") else {
         return;
     };
-    let (cfg_path, cfg) = env.config(&cia402_extra(&env));
-    let (mut d, mut sim, bus) = cia_pair(&env, &cfg_path, &cfg);
-    let mut api = CtlCli::new(&cfg.api.socket);
-    wait_ready(&env, &api, 0, Duration::from_secs(10), "start-up");
-    cia_grasp(&env, &bus, &mut api, &mut sim, &d, "grasp");
+    let (cfg, mut d, mut sim, bus, mut api) = cia_holding(&env, 0);
     // Drive 0 faults (EMCY 0x2310, continuous overcurrent; stays until lifted).
     let t = sim.inject(
         &SimFaults {
@@ -339,10 +337,7 @@ fn hil_cia402_emcy_is_a_coded_fault_clear_recovers() {
     assert_eq!(drive["code"], 0x2310, "{drive}");
     assert_eq!(drive["text"], "continuous overcurrent", "{drive}");
     // Zero torque on both drives (the faulted one by itself, the other by the daemon).
-    let zero = wait_for(env.patient(Duration::from_secs(2)), || {
-        let r = sim.report();
-        (r.applied == [0.0, 0.0]).then_some(())
-    });
+    let zero = wait_zero_torque(&mut sim, env.patient(Duration::from_secs(2)));
     assert!(zero.is_some(), "torque after the fault: {:?}", sim.report());
     // Cause lifted, `clear`: fault reset, ready again, and a grasp holds.
     // (The simulator lifts the cause at its next SYNC: give it a moment.)
@@ -364,11 +359,7 @@ fn hil_cia402_heartbeat_loss_faults_clear_reconfigures() {
     let Some(env) = env("hil_cia402_heartbeat_loss_faults_clear_reconfigures") else {
         return;
     };
-    let (cfg_path, cfg) = env.config(&cia402_extra(&env));
-    let (mut d, mut sim, bus) = cia_pair(&env, &cfg_path, &cfg);
-    let mut api = CtlCli::new(&cfg.api.socket);
-    wait_ready(&env, &api, 1, Duration::from_secs(10), "start-up");
-    cia_grasp(&env, &bus, &mut api, &mut sim, &d, "grasp");
+    let (cfg, mut d, mut sim, bus, mut api) = cia_holding(&env, 1);
     let t = sim.inject(
         &SimFaults {
             drive_heartbeat_silent: [false, true],
@@ -389,9 +380,7 @@ fn hil_cia402_heartbeat_loss_faults_clear_reconfigures() {
         detected >= earliest && detected <= bound,
         "heartbeat loss seen {detected:?}, outside {earliest:?}..={bound:?}"
     );
-    let zero = wait_for(env.patient(Duration::from_secs(2)), || {
-        (sim.report().applied == [0.0, 0.0]).then_some(())
-    });
+    let zero = wait_zero_torque(&mut sim, env.patient(Duration::from_secs(2)));
     assert!(zero.is_some(), "torque after the fault: {:?}", sim.report());
     // Heartbeat back, `clear`: the lost drive is configured again.
     sim.clear();
@@ -429,11 +418,7 @@ fn hil_cia402_one_tpdo_lost_is_a_feedback_timeout() {
     let Some(env) = env("hil_cia402_one_tpdo_lost_is_a_feedback_timeout") else {
         return;
     };
-    let (cfg_path, cfg) = env.config(&cia402_extra(&env));
-    let (mut d, mut sim, bus) = cia_pair(&env, &cfg_path, &cfg);
-    let mut api = CtlCli::new(&cfg.api.socket);
-    wait_ready(&env, &api, 0, Duration::from_secs(10), "start-up");
-    cia_grasp(&env, &bus, &mut api, &mut sim, &d, "grasp");
+    let (cfg, mut d, mut sim, bus, mut api) = cia_holding(&env, 0);
     let t = sim.inject(
         &SimFaults {
             drive_tpdo1_silent: [true, false],
@@ -469,9 +454,7 @@ fn hil_cia402_one_tpdo_lost_is_a_feedback_timeout() {
         detected <= bound,
         "TPDO1 loss seen {detected:?}, bound {bound:?}"
     );
-    let zero = wait_for(env.patient(Duration::from_secs(2)), || {
-        (sim.report().applied == [0.0, 0.0]).then_some(())
-    });
+    let zero = wait_zero_torque(&mut sim, env.patient(Duration::from_secs(2)));
     assert!(zero.is_some(), "torque after the fault: {:?}", sim.report());
     let x = sim.report().x[0];
     let (lo, hi) = (cfg.gripper.travel_min[0], cfg.gripper.travel_max[0]);
@@ -499,13 +482,8 @@ fn hil_cia402_sdo_failure_at_start_up_is_retried() {
         return;
     };
     // Drive 0's SDO server is silent from the simulator's start.
-    let extra = format!(
-        "{}\n[sim.faults]\ndrive_sdo_silent = [true, false]\n",
-        cia402_extra(&env)
-    );
-    let (cfg_path, cfg) = env.config(&extra);
-    let (mut d, mut sim, bus) = cia_pair(&env, &cfg_path, &cfg);
-    let mut api = CtlCli::new(&cfg.api.socket);
+    let (_, mut d, mut sim, bus, mut api) =
+        cia_start(&env, "\n[sim.faults]\ndrive_sdo_silent = [true, false]\n");
     let nmt_resets = |bus: &Bus| {
         bus.since(0)
             .iter()

@@ -3,29 +3,23 @@
 //! the simulated gripper as a separate `proxgrip-sim run` process. Commands
 //! go through the runtime's `ControlHandle` — the path the API server will
 //! use — so the grasp, fault/clear and candump scenarios run today, before
-//! the control API is merged into `proxgripd`. `tests/hil.rs` runs the same
+//! the control API is merged into `proxgripd`. [`crate::daemon`] runs the same
 //! scenarios with proxgripd as a process and `proxgripctl`.
 //!
 //! Run: `tests/hil/run-suite` (docs/hil.md). Plain `cargo test` lists every
 //! test as ignored (needs vcan0); run without vcan0 anyway, a test fails.
 
-#[path = "hil/support.rs"]
-mod support;
-
-#[path = "hil/scenarios.rs"]
-mod scenarios;
-
+use crate::scenarios::*;
+use crate::support::*;
 use proxgrip::can::candump::{decode_log, parse_line, LogEntry};
 use proxgrip::can::socket::monotonic_now_ns;
 use proxgrip::can::{Codec, MessageKind, SocketCanTransport};
 use proxgrip::config::Config;
 use proxgrip::daemon::core::state_name;
-use proxgrip::daemon::runtime::{Daemon, StartOptions, SubmitError};
+use proxgrip::daemon::runtime::{ControlHandle, Daemon, StartOptions, SubmitError};
 use proxgrip::daemon::Command as DCommand;
 use proxgrip::sim::run_grasp;
-use scenarios::*;
 use std::time::{Duration, Instant};
-use support::*;
 
 /// The daemon runtime in this process, as an [`Api`].
 struct InProc {
@@ -33,11 +27,20 @@ struct InProc {
 }
 
 impl InProc {
+    /// The daemon on `env`'s bus with `cfg`, its memory locked as
+    /// proxgripd's is in production, in the guest too (where the scenario
+    /// configuration leaves it unlocked for the proxgripd processes, whose
+    /// every start would pay for it). Unlocked, the loop page-faults each
+    /// code path in the first time it runs, the first grasp's over 9p in
+    /// the guest, and stalls past the stream timeout. The test process pays
+    /// for the lock once: later starts find its pages resident.
     fn start(env: &Env, cfg: &Config) -> InProc {
+        let mut cfg = cfg.clone();
+        cfg.rt.lock_memory = true;
         let codec = Codec::from_config(&cfg.can);
         let ids: Vec<u16> = MessageKind::ALL.iter().map(|k| codec.id(*k)).collect();
         let t = SocketCanTransport::open(&env.iface, &ids).expect("daemon socket");
-        let d = Daemon::start(cfg, t, StartOptions::default()).expect("daemon start");
+        let d = Daemon::start(&cfg, t, StartOptions::default()).expect("daemon start");
         InProc { daemon: Some(d) }
     }
 
@@ -93,6 +96,18 @@ impl Api for InProc {
             .submit(cmd, Duration::from_secs(2))
             .map_err(|e: SubmitError| e.to_string())
     }
+}
+
+/// Whether the daemon's loop still runs: its tick count moves on. The
+/// count is published every ~100 ms; this waits up to a second, times the
+/// environment's patience, for the next one. A loop whose thread ended or
+/// hangs never publishes again.
+fn loop_alive(env: &Env, control: &ControlHandle) -> bool {
+    let ticks = control.loop_stats().ticks;
+    wait_for(env.patient(Duration::from_secs(1)), || {
+        (control.loop_stats().ticks > ticks).then_some(())
+    })
+    .is_some()
 }
 
 /// Daemon first (its socket has no backlog), then the simulator; idle.
@@ -196,8 +211,8 @@ fn hil_inproc_grasp_candump_latency_clean_run() {
     );
     // Counter gaps in candump's log are frames candump missed unless the
     // daemon missed them too (asserted 0 above). Under TCG candump, at normal
-    // priority beside the FIFO loop and simulator on 2 vCPUs, misses frames
-    // (680 counter jumps seen with the daemon's lost 0); natively it keeps up.
+    // priority beside the FIFO loop and simulator on 2 vCPUs, misses frames;
+    // natively it keeps up.
     if matches!(env.at, Where::Native) {
         assert_eq!(
             (d.repeated, d.counter_jump, d.lost),
@@ -293,9 +308,9 @@ fn hil_inproc_faults() {
     let (cfg_path, cfg) = env.config("");
     let (mut api, mut sim, bus) = pair(&env, &cfg_path, &cfg);
     let t0 = Instant::now();
+    let control = api.d().control();
     for case in cases(&env, &cfg) {
-        // In-process: the daemon is up iff its status answers (checked in run_case).
-        let mut alive = || true;
+        let mut alive = || loop_alive(&env, &control);
         run_case(&env, &cfg, &mut sim, &bus, &mut api, &mut alive, &case);
         bus.clear();
     }

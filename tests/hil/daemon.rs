@@ -11,25 +11,17 @@
 //! nothing for `--version`), the steps that need it print
 //! `PENDING (no control API)` and only the bus-level checks run; set
 //! `PROXGRIP_HIL_REQUIRE_API=1` to make that a failure. Once the real CLI is
-//! merged the steps always run. `tests/hil_inproc.rs` runs the API-driven
+//! merged the steps always run. [`crate::inproc`] runs the API-driven
 //! scenarios today with the daemon runtime in the test process.
 
-#[path = "hil/support.rs"]
-mod support;
-
-#[path = "hil/scenarios.rs"]
-mod scenarios;
-
-#[path = "support/hostile.rs"]
-mod hostile;
-
+use crate::hostile;
+use crate::scenarios::*;
+use crate::support::*;
 use proxgrip::can::candump::decode_log;
 use proxgrip::can::socket::monotonic_now_ns;
 use proxgrip::config::Config;
-use scenarios::*;
 use std::process::Command;
 use std::time::{Duration, Instant};
-use support::*;
 
 /// The API client, or `None` after a loud PENDING line.
 fn api_or_pending(env: &Env, cfg: &Config, step: &str) -> Option<CtlCli> {

@@ -7,29 +7,23 @@
 //! timeout (`sim.mit_can_timeout_ms`).
 //!
 //! In the guest (builds on the host first):
-//! `tests/hil/run-cargo-tests --release --test mit_vcan -- --test-threads=1`.
+//! `tests/hil/run-cargo-tests --release --test hil -- --test-threads=1 mit::`.
 
-#[path = "hil/support.rs"]
-mod support;
-
-#[path = "hil/scenarios.rs"]
-mod scenarios;
-
+use crate::scenarios::*;
+use crate::support::*;
 use proxgrip::can::codec::DaemonState;
 use proxgrip::can::socket::monotonic_now_ns;
 use proxgrip::config::Config;
 use proxgrip::daemon::FaultCode;
 use proxgrip::sim::node::SimFaults;
-use scenarios::*;
 use std::path::Path;
 use std::time::{Duration, Instant};
-use support::*;
 
 /// The `[drive]` part of `config/sim-mit.toml` with the environment's
 /// bounds: the backend's feedback timeout = the stream timeout, and the
 /// simulated actuators' CAN timeout = the command watchdog.
 fn mit_extra(env: &Env) -> String {
-    let file = include_str!("../config/sim-mit.toml");
+    let file = include_str!("../../config/sim-mit.toml");
     let drive = &file[file.find("[drive]\n").expect("[drive] in sim-mit.toml")..];
     let t = env.bounds.stream_timeout_ms.round() as u32;
     let drive = drive.replace(
@@ -102,16 +96,24 @@ fn wait_fault(env: &Env, bus: &Bus, t0: u64, code: FaultCode, what: &str) {
     .unwrap_or_else(|| panic!("{what}: no {code:?}; last {:?}", bus.status()));
 }
 
+/// The MIT scenario: its configuration, `proxgripd` and the simulator
+/// ([`pair`]), the bus recorder and the CLI (required: the grasps go
+/// through it).
+fn mit_start(env: &Env) -> (Config, Proc, Sim, Bus, CtlCli) {
+    let (cfg_path, cfg) = env.config(&mit_extra(env));
+    let (d, sim, bus) = pair(env, &cfg_path, &cfg);
+    let api = CtlCli::new(&cfg.api.socket);
+    assert!(api.available(), "proxgripctl");
+    (cfg, d, sim, bus, api)
+}
+
 #[test]
 #[ignore = "needs vcan0 (kernel CAN): tests/hil/run-cargo-tests, see the module docs"]
 fn hil_mit_grasp_matches_offline() {
     let Some(env) = env("hil_mit_grasp_matches_offline") else {
         return;
     };
-    let (cfg_path, cfg) = env.config(&mit_extra(&env));
-    let (mut d, mut sim, bus) = pair(&env, &cfg_path, &cfg);
-    let mut api = CtlCli::new(&cfg.api.socket);
-    assert!(api.available(), "proxgripctl");
+    let (cfg, mut d, mut sim, bus, mut api) = mit_start(&env);
     let hold = 5.0;
     let t0 = Instant::now();
     grasp_to_contact(&env, &bus, &mut api, &d, "grasp");
@@ -139,10 +141,7 @@ fn hil_mit_silent_actuator_and_error_byte_fault() {
     let Some(env) = env("hil_mit_silent_actuator_and_error_byte_fault") else {
         return;
     };
-    let (cfg_path, cfg) = env.config(&mit_extra(&env));
-    let (mut d, mut sim, bus) = pair(&env, &cfg_path, &cfg);
-    let mut api = CtlCli::new(&cfg.api.socket);
-    assert!(api.available(), "proxgripctl");
+    let (cfg, mut d, mut sim, bus, mut api) = mit_start(&env);
     let max = cfg.drive.mit.expect("[drive.mit]").max_temperature_c;
     let hot = max.saturating_add(10);
     assert!(hot > max, "max_temperature_c {max} leaves no room above it");
@@ -176,10 +175,7 @@ fn hil_mit_silent_actuator_and_error_byte_fault() {
         let t0 = sim.inject(&faults, None);
         wait_fault(&env, &bus, t0, code, what);
         // Exit motor mode is sent every cycle while faulted: zero torque.
-        let zero = wait_for(env.patient(Duration::from_secs(1)), || {
-            let r = sim.report();
-            (r.applied == [0.0, 0.0]).then_some(r)
-        });
+        let zero = wait_zero_torque(&mut sim, env.patient(Duration::from_secs(1)));
         assert!(
             zero.is_some(),
             "{what}: torque still applied: {:?}",
@@ -228,9 +224,7 @@ fn hil_mit_kill9_the_actuators_zero_their_torque() {
     let Some(env) = env("hil_mit_kill9_the_actuators_zero_their_torque") else {
         return;
     };
-    let (cfg_path, cfg) = env.config(&mit_extra(&env));
-    let (mut d, mut sim, bus) = pair(&env, &cfg_path, &cfg);
-    let mut api = CtlCli::new(&cfg.api.socket);
+    let (_, mut d, mut sim, bus, mut api) = mit_start(&env);
     grasp_to_contact(&env, &bus, &mut api, &d, "kill -9");
     let before = sim.report();
     assert!(before.applied.iter().all(|f| f.abs() > 0.1), "{before:?}");
@@ -243,10 +237,7 @@ fn hil_mit_kill9_the_actuators_zero_their_torque() {
     let limit = Duration::from_secs_f64(
         (env.bounds.watchdog_ms + env.bounds.slack_ms) * 1e-3 * env.bounds.patience,
     ) + Duration::from_millis(500);
-    let zero = wait_for(limit, || {
-        let r = sim.report();
-        (r.applied == [0.0, 0.0]).then_some(r)
-    });
+    let zero = wait_zero_torque(&mut sim, limit);
     note(
         env.test,
         &format!("zero torque {:?} after kill -9", t_kill.elapsed()),

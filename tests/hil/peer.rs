@@ -4,7 +4,7 @@
 //! agree on the same mistakes; a stack written elsewhere does not.
 //!
 //! Needs vcan0 and `pip install canopen python-can` (scripts/test installs
-//! them): `tests/hil/run cargo test --test drive_peer -- --ignored`.
+//! them): `tests/hil/run-suite -- peer::`.
 
 use proxgrip::can::{CanTransport, SocketCanTransport};
 use proxgrip::drive::cia402::sim::SimDrive;
@@ -41,7 +41,7 @@ fn eds() -> String {
 }
 
 #[test]
-#[ignore = "needs vcan0 and the Python canopen package: tests/hil/run cargo test --test drive_peer -- --ignored"]
+#[ignore = "needs vcan0 and the Python canopen package: tests/hil/run-suite -- peer::"]
 fn python_canopen_master_drives_the_simulated_drive() {
     let iface = iface();
     let mut bus = SocketCanTransport::open(
@@ -85,7 +85,7 @@ fn python_canopen_master_drives_the_simulated_drive() {
 }
 
 #[test]
-#[ignore = "needs vcan0 and the Python canopen package: tests/hil/run cargo test --test drive_peer -- --ignored"]
+#[ignore = "needs vcan0 and the Python canopen package: tests/hil/run-suite -- peer::"]
 fn the_master_brings_up_a_python_canopen_402_slave() {
     let iface = iface();
     let dir = tempfile::tempdir().unwrap();
