@@ -8,6 +8,7 @@
 
 pub mod config;
 pub mod mvdc;
+pub mod params;
 pub mod plausibility;
 pub mod stability;
 pub mod vdyn;
