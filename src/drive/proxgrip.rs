@@ -74,6 +74,18 @@ pub struct ProxgripDrive {
 }
 
 impl ProxgripDrive {
+    /// Takes finger `finger`'s feedback `m`, received at `rx_ns`, already
+    /// E2E-checked and decoded by the daemon core (the frame is on the
+    /// gripper's ID block, so it is decoded once, there); `false` if it is
+    /// another finger's.
+    pub fn accept_feedback(&mut self, finger: Finger, m: MotorFeedback, rx_ns: u64) -> bool {
+        if finger != self.finger {
+            return false;
+        }
+        self.feedback = Some((m, rx_ns));
+        true
+    }
+
     /// Finger `finger`'s drive: IDs from `codec`, the handshake grace
     /// `watchdog_grace_ns`, the enable timeout `enable_timeout_ns`.
     pub fn new(
@@ -180,8 +192,7 @@ impl DriveBackend for ProxgripDrive {
                     0 => now_ns,
                     t => t,
                 };
-                self.feedback = Some((m, rx_ns));
-                true
+                self.accept_feedback(f, m, rx_ns)
             }
             _ => false,
         }

@@ -22,6 +22,7 @@ use super::config::{DriveProtocol, DriveSections};
 use super::mit::{MitDrive, MitEvent};
 use super::proxgrip::ProxgripDrive;
 use super::{DriveBackend, DriveFeedback, DriveRequest, Supervision, TxFrames};
+use crate::can::codec::MotorFeedback;
 use crate::can::{Finger, Frame};
 
 /// One finger's backend, whichever protocol.
@@ -306,6 +307,21 @@ impl DriveSet {
     /// Offers a received frame to both backends; `Some(j)` if finger j's took it.
     pub fn on_frame(&mut self, now_ns: u64, frame: &Frame) -> Option<usize> {
         (0..2).find(|&j| self.drives[j].on_frame(now_ns, frame))
+    }
+
+    /// Finger `finger`'s proxgrip feedback `m`, received at `rx_ns`, as the
+    /// core decoded it; `Some(j)` if finger j's backend speaks proxgrip and
+    /// took it, `None` when the drives speak another protocol.
+    pub fn on_proxgrip_feedback(
+        &mut self,
+        finger: Finger,
+        m: MotorFeedback,
+        rx_ns: u64,
+    ) -> Option<usize> {
+        (0..2).find(|&j| match &mut self.drives[j] {
+            AnyDrive::Proxgrip(d) => d.accept_feedback(finger, m, rx_ns),
+            _ => false,
+        })
     }
 
     /// Hands the daemon's supervision at `now_ns` to finger j's backend.

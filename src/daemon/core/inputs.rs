@@ -32,12 +32,14 @@ impl Core {
                 self.counters.lost_frames += u64::from(d.lost);
                 match d.message {
                     Message::SensorSample(f, s) => self.on_sample(f.index(), s, rx_ns),
-                    Message::MotorFeedback(..) => match self.drives.on_frame(now_ns, frame) {
-                        Some(j) => self.refresh_drive(j, now_ns),
-                        // proxgrip feedback while the drives speak another
-                        // protocol: a misconfigured node; never a sample.
-                        None => self.counters.bad_frames += 1,
-                    },
+                    Message::MotorFeedback(f, m) => {
+                        match self.drives.on_proxgrip_feedback(f, m, rx_ns) {
+                            Some(j) => self.refresh_drive(j, now_ns),
+                            // proxgrip feedback while the drives speak another
+                            // protocol: a misconfigured node; never a sample.
+                            None => self.counters.bad_frames += 1,
+                        }
+                    }
                     Message::MotorCommand(..) | Message::Status(_) => {
                         // Another node speaks with our master IDs: a misconfigured bus.
                         self.counters.foreign_master += 1;
