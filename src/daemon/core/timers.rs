@@ -104,12 +104,12 @@ impl Timers {
 
     /// Finger j's sensor sample received at `rx_ns` was accepted.
     pub(super) fn sensor_heard(&mut self, j: usize, rx_ns: u64) {
-        self.sensor[j] = Some(rx_ns + self.timeouts.sensor + 1);
+        self.sensor[j] = Some(after(rx_ns, self.timeouts.sensor));
     }
 
     /// Finger j's drive feedback now carries `stamp_ns` (`None`: no feedback).
     pub(super) fn feedback_heard(&mut self, j: usize, stamp_ns: Option<u64>) {
-        self.feedback[j] = stamp_ns.map(|t| t + self.timeouts.feedback + 1);
+        self.feedback[j] = stamp_ns.map(|t| after(t, self.timeouts.feedback));
     }
 
     pub(super) fn sensor_expired(&self, j: usize, now_ns: u64) -> bool {
@@ -124,14 +124,14 @@ impl Timers {
     pub(super) fn status_due(&mut self, now_ns: u64) -> bool {
         let due = now_ns >= self.status;
         if due {
-            self.status = now_ns + self.timeouts.status_period;
+            self.status = now_ns.saturating_add(self.timeouts.status_period);
         }
         due
     }
 
     /// A grasp started at `now_ns`: the approach timeout runs, no settling yet.
     pub(super) fn grasp_started(&mut self, now_ns: u64) {
-        self.approach = self.timeouts.approach.map(|t| now_ns + t + 1);
+        self.approach = self.timeouts.approach.map(|t| after(now_ns, t));
         self.settle = None;
     }
 
@@ -156,7 +156,7 @@ impl Timers {
     pub(super) fn settled(&mut self, now_ns: u64, still: bool) -> bool {
         match (still, self.settle) {
             (false, _) => self.settle = None,
-            (true, None) => self.settle = Some(now_ns + self.timeouts.settle),
+            (true, None) => self.settle = Some(now_ns.saturating_add(self.timeouts.settle)),
             (true, Some(t)) => {
                 if now_ns >= t {
                     self.settle = None;
@@ -169,7 +169,7 @@ impl Timers {
 
     /// A clear at `now_ns` gives backend faults the post-clear grace.
     pub(super) fn start_reset_grace(&mut self, now_ns: u64) {
-        self.reset_grace = Some(now_ns + self.timeouts.drive_enable + 1);
+        self.reset_grace = Some(after(now_ns, self.timeouts.drive_enable));
     }
 
     /// Whether the post-clear grace still runs at `now_ns`; drops it once
@@ -185,6 +185,13 @@ impl Timers {
 /// Whether `deadline` is pending and has been reached at `now_ns`.
 fn due(deadline: Option<u64>, now_ns: u64) -> bool {
     deadline.is_some_and(|t| now_ns >= t)
+}
+
+/// The first instant a timeout `t` started at `stamp_ns` has run out: one
+/// ns after `stamp + t`, saturating (a timeout too long to fit never runs
+/// out instead of wrapping to "now").
+fn after(stamp_ns: u64, t: u64) -> u64 {
+    stamp_ns.saturating_add(t).saturating_add(1)
 }
 
 #[cfg(test)]
@@ -213,5 +220,25 @@ mod tests {
         let end = 40 + t.timeouts.drive_enable + 1;
         assert!(t.reset_grace(end - 1) && !t.reset_grace(end));
         assert_eq!(t.reset_grace, None, "dropped once run out");
+    }
+
+    /// A timeout too long for the ns clock never runs out (it saturates
+    /// instead of wrapping to "now"): approach and settle accept any finite
+    /// value.
+    #[test]
+    fn a_huge_timeout_never_runs_out() {
+        let mut cfg = Config::default();
+        cfg.safety.approach_timeout_ms = 1e300;
+        cfg.safety.settle_time_ms = 1e300;
+        let mut t = Timers::new(&cfg);
+        let now = 5_000_000_000;
+        t.grasp_started(now);
+        assert_eq!(t.approach, Some(u64::MAX));
+        assert!(!t.approach_expired(now + 1));
+        assert!(!t.settled(now, true) && !t.settled(now + 1_000_000_000, true));
+        t.sensor_heard(0, u64::MAX);
+        assert_eq!(t.sensor[0], Some(u64::MAX));
+        t.start_reset_grace(u64::MAX - 1);
+        assert!(t.reset_grace(u64::MAX - 1));
     }
 }
