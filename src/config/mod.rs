@@ -969,6 +969,14 @@ mod tests {
             }
             other => panic!("{other:?}"),
         }
+        // Below the loop's least period: refused against the key written,
+        // not the derived `rt.period_ns`.
+        match Config::from_toml_str("[control]\nperiod = 2e-5\n", "p.toml") {
+            Err(ConfigError::Invalid { key, line, .. }) => {
+                assert_eq!((key.as_str(), line), ("control.period", 2))
+            }
+            other => panic!("{other:?}"),
+        }
     }
 
     #[test]

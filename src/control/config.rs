@@ -207,8 +207,11 @@ impl ControlConfig {
         use Rule::*;
         let k = self;
         c.num("period", k.period, Positive);
-        if k.period.is_finite() && !(1e-5..=0.1).contains(&k.period) {
-            c.fail("period", k.period, "between 1e-5 and 0.1 s");
+        // The loop runs at this period: the loop's own bounds start at
+        // 50 µs (`rt::config::MIN_PERIOD_NS`), so a shorter one is refused
+        // here, against the key the user wrote.
+        if k.period.is_finite() && !(5e-5..=0.1).contains(&k.period) {
+            c.fail("period", k.period, "between 5e-5 and 0.1 s");
         }
         c.num("force_limit", k.force_limit, Positive);
         if k.force_limit.is_finite() && k.force_limit > crate::can::spec::CMD_FORCE.max() {
