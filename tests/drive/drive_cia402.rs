@@ -101,7 +101,7 @@ impl Rig {
         }
     }
 
-    fn run(&mut self, n: usize, req: DriveRequest) {
+    pub(crate) fn run(&mut self, n: usize, req: DriveRequest) {
         for _ in 0..n {
             self.cycle(req);
         }

@@ -6,7 +6,7 @@
 use std::collections::HashMap;
 
 use proxgrip::drive::cia402::sim::{eds, FixedMapping, SimPitfalls};
-use proxgrip::drive::DriveRequest;
+use proxgrip::drive::{DriveRequest, TxFrames};
 
 use crate::drive_cia402::{enabled, Rig, NODE};
 
@@ -43,11 +43,20 @@ fn expedited_size(cmd: u8) -> Option<usize> {
     (cmd & 0b11 == 0b11).then(|| 4 - usize::from((cmd >> 2) & 0b11))
 }
 
-/// A bring-up to Operation Enabled, and every SDO initiate the master sent
-/// to node [`NODE`] in it (for uploads with the size the drive answered).
-fn startup(p: SimPitfalls) -> (Rig, Vec<Access>) {
+/// A bring-up to Operation Enabled (then, with `fault`, a drive fault whose
+/// EMCY is lost, which the master answers by reading the error code), and every SDO initiate the
+/// master sent to node [`NODE`] in it (for uploads with the size the drive
+/// answered).
+fn startup(p: SimPitfalls, fault: bool) -> (Rig, Vec<Access>) {
     let mut rig = Rig::new(p);
     rig.run_until(300, DriveRequest::force(1.0), enabled);
+    if fault {
+        // Its EMCY lost on the bus: the master learns of the fault from the
+        // statusword and reads the error code.
+        let mut lost_emcy = TxFrames::new();
+        rig.sim.inject_fault(0x2310, &mut lost_emcy);
+        rig.run(20, DriveRequest::force(1.0));
+    }
     let node = u32::from(NODE);
     let mut upload_sizes = HashMap::new();
     for f in &rig.received {
@@ -145,16 +154,21 @@ fn shipped_eds_describes_every_object_the_startup_accesses() {
     let shipped = std::fs::read_to_string(PATH).expect("read EDS");
     let eds = sections(&shipped);
     let variants = [
-        SimPitfalls::default(),
+        (SimPitfalls::default(), false),
         // Fixed mappings: the master reads them back instead of writing.
-        SimPitfalls {
-            fixed_mapping: Some(FixedMapping::Usable),
-            ..SimPitfalls::default()
-        },
+        (
+            SimPitfalls {
+                fixed_mapping: Some(FixedMapping::Usable),
+                ..SimPitfalls::default()
+            },
+            false,
+        ),
+        // A drive fault: the master reads the error code (0x603F).
+        (SimPitfalls::default(), true),
     ];
     let mut seen = Vec::new();
-    for p in variants {
-        let (rig, accesses) = startup(p);
+    for (p, fault) in variants {
+        let (rig, accesses) = startup(p, fault);
         for a in accesses {
             let what = format!(
                 "{:04X}sub{} ({})",
@@ -207,7 +221,7 @@ fn shipped_eds_describes_every_object_the_startup_accesses() {
         writes >= 10 && reads >= 3,
         "{writes} writes, {reads} reads: {seen:?}"
     );
-    for idx in [0x6060u16, 0x1600, 0x1A00, 0x1400, 0x1017, 0x6072] {
+    for idx in [0x6060u16, 0x1600, 0x1A00, 0x1400, 0x1017, 0x6072, 0x603F] {
         assert!(
             seen.iter().any(|a| a.index == idx),
             "{idx:04X} never accessed: {seen:?}"
