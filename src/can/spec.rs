@@ -1,7 +1,7 @@
 //! The signal and message tables of `docs/can/proxgrip.dbc`, as Rust data.
 //!
 //! The codec packs and unpacks through these tables only, and
-//! `tests/can_dbc.rs` parses the DBC and compares every message and signal
+//! `tests/can/can_dbc.rs` parses the DBC and compares every message and signal
 //! against them, so the two cannot drift apart. All signals are Intel
 //! (little-endian) byte order; `start` is the DBC start bit (the LSB).
 

@@ -158,7 +158,7 @@ pub struct SafetyConfig {
     /// paper's setup (K_i floor 1 N/m) stops responding monotonically: above
     /// ~1600 N·s a soft object drives K_i to the floor mid-grasp, the grip
     /// lets go and re-closes, and the outcome is no longer ordered by D_pd
-    /// (docs/tuning.md, `tests/paper.rs`).
+    /// (docs/tuning.md, `tests/control/paper.rs`).
     pub d_pd_max: f64,
     /// Stiffness of the open/hold position loop used in idle and releasing [N/m].
     pub hold_kp: f64,

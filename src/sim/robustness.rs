@@ -6,7 +6,7 @@
 //! (`control.xi_floor`, "no light"); ξ at that floor for 5, 20 or 100 ms; the
 //! O-ToF out of range (invalid) for 100 ms. Each starts 1, 5, 20 or 100 ms
 //! after the clean run's gate opened. Regenerate the table with
-//! `cargo test --release --test robustness -- --ignored --nocapture print_table`.
+//! `cargo test --release --test control robustness::print_table -- --ignored --nocapture`.
 
 use super::{run_grasp_with, Row, Summary};
 use crate::config::Config;

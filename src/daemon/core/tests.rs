@@ -2,7 +2,7 @@
 //! the core hands over as [`Supervision`] (the re-enable grace restarted
 //! at the end of the start policy "disabled", the enable timer kept by a
 //! clear in the hold-open safe state), the E2E window, and the timer table.
-//! The rest of the proxgrip behaviour is specified by `tests/daemon_core.rs`.
+//! The rest of the proxgrip behaviour is specified by `tests/daemon/daemon_core.rs`.
 use super::*;
 use crate::config::{SafeState, StartPolicy};
 use crate::drive::FaultCause;

@@ -8,7 +8,7 @@
 //!   sends its frames ([`task`]). It talks to the rest only through lock-free
 //!   SPSC rings (`rings`): commands in, replies / telemetry records /
 //!   snapshots out. It never allocates, locks, blocks or logs
-//!   (`tests/daemon_no_alloc.rs`).
+//!   (`tests/noalloc/daemon_no_alloc.rs`).
 //! - `proxgrip-hk` (normal priority, [`housekeeping`]): drains telemetry into
 //!   the CSV file and the MCAP recording / live view ([`crate::telemetry`]),
 //!   keeps the latest snapshot for the API, logs state and fault changes
