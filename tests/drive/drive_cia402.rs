@@ -101,6 +101,21 @@ impl Rig {
         }
     }
 
+    /// A rig whose drive the master brought up to Operation Enabled.
+    pub(crate) fn enabled(p: SimPitfalls) -> Self {
+        let mut rig = Rig::new(p);
+        rig.run_until(300, DriveRequest::force(1.0), enabled);
+        rig
+    }
+
+    /// A rig whose start-up failed within `periods`, and its error.
+    fn start_fails(p: SimPitfalls, periods: usize) -> (Self, StartupError) {
+        let mut rig = Rig::new(p);
+        rig.run(periods, DriveRequest::force(1.0));
+        let err = rig.master.startup_error().expect("start-up must fail");
+        (rig, err)
+    }
+
     pub(crate) fn run(&mut self, n: usize, req: DriveRequest) {
         for _ in 0..n {
             self.cycle(req);
@@ -213,8 +228,7 @@ fn bring_up_configures_every_object_and_reaches_operation_enabled() {
 
 #[test]
 fn power_states_advance_one_transition_per_cycle() {
-    let mut rig = Rig::new(SimPitfalls::default());
-    rig.run_until(300, DriveRequest::force(1.0), enabled);
+    let rig = Rig::enabled(SimPitfalls::default());
     let cws = rig.controlwords();
     let mut distinct: Vec<u16> = cws.clone();
     distinct.dedup();
@@ -225,8 +239,7 @@ fn power_states_advance_one_transition_per_cycle() {
 
 #[test]
 fn force_becomes_target_torque_in_permille_and_feedback_is_in_metres() {
-    let mut rig = Rig::new(SimPitfalls::default());
-    rig.run_until(300, DriveRequest::force(1.0), enabled);
+    let mut rig = Rig::enabled(SimPitfalls::default());
     rig.run(3, DriveRequest::force(2.0));
     // 2 N · (10 mm / 20) / 0.8 = 1.25 mN·m = 9.77 ‰ of 128 mN·m → 10 ‰.
     assert_eq!(rig.sim.get(0x6071, 0) as u16 as i16, 10);
@@ -245,8 +258,7 @@ fn force_becomes_target_torque_in_permille_and_feedback_is_in_metres() {
 
 #[test]
 fn a_force_beyond_the_torque_limit_faults_instead_of_clamping() {
-    let mut rig = Rig::new(SimPitfalls::default());
-    rig.run_until(300, DriveRequest::force(1.0), enabled);
+    let mut rig = Rig::enabled(SimPitfalls::default());
     // 2000 ‰ of 128 mN·m = 256 mN·m ≈ 410 N at the fingertip.
     rig.run(2, DriveRequest::force(500.0));
     let DriveState::Fault(f) = rig.state() else {
@@ -259,8 +271,7 @@ fn a_force_beyond_the_torque_limit_faults_instead_of_clamping() {
 
 #[test]
 fn quick_stop_reaches_quick_stop_active_with_zero_torque() {
-    let mut rig = Rig::new(SimPitfalls::default());
-    rig.run_until(300, DriveRequest::force(1.0), enabled);
+    let mut rig = Rig::enabled(SimPitfalls::default());
     rig.run(3, DriveRequest::new(DriveCommand::QuickStop));
     assert_eq!(rig.sim.power_state(), PowerState::QuickStopActive);
     assert_eq!(rig.state(), DriveState::QuickStopActive);
@@ -271,11 +282,10 @@ fn quick_stop_reaches_quick_stop_active_with_zero_torque() {
 
 #[test]
 fn fixed_usable_mapping_is_read_back_and_used() {
-    let mut rig = Rig::new(SimPitfalls {
+    let mut rig = Rig::enabled(SimPitfalls {
         fixed_mapping: Some(FixedMapping::Usable),
         ..Default::default()
     });
-    rig.run_until(300, DriveRequest::force(1.0), enabled);
     let fixed: Vec<u16> = rig
         .events
         .iter()
@@ -299,12 +309,13 @@ fn fixed_usable_mapping_is_read_back_and_used() {
 
 #[test]
 fn fixed_mapping_without_velocity_is_refused_naming_the_object() {
-    let mut rig = Rig::new(SimPitfalls {
-        fixed_mapping: Some(FixedMapping::LacksVelocity),
-        ..Default::default()
-    });
-    rig.run(200, DriveRequest::force(1.0));
-    let err = rig.master.startup_error().expect("start-up must fail");
+    let (rig, err) = Rig::start_fails(
+        SimPitfalls {
+            fixed_mapping: Some(FixedMapping::LacksVelocity),
+            ..Default::default()
+        },
+        200,
+    );
     assert!(
         matches!(err, StartupError::MappingMissing { .. }),
         "{err:?}"
@@ -368,15 +379,16 @@ fn a_fixed_mapping_entry_of_the_wrong_length_is_refused_naming_pdo_object_and_le
         }
     }
     // A 16-bit target torque mapped as 8 bits: the sign would flip.
-    let mut rig = Rig::new(SimPitfalls {
-        fixed_mapping: Some(FixedMapping::MappedAs {
-            index: 0x6071,
-            bits: 8,
-        }),
-        ..Default::default()
-    });
-    rig.run(300, DriveRequest::force(1.0));
-    let err = rig.master.startup_error().expect("refused");
+    let (_, err) = Rig::start_fails(
+        SimPitfalls {
+            fixed_mapping: Some(FixedMapping::MappedAs {
+                index: 0x6071,
+                bits: 8,
+            }),
+            ..Default::default()
+        },
+        300,
+    );
     assert_eq!(
         err,
         StartupError::MappingLength {
@@ -394,11 +406,10 @@ fn a_fixed_mapping_entry_of_the_wrong_length_is_refused_naming_pdo_object_and_le
 
 #[test]
 fn refused_heartbeat_producer_is_logged_and_guarded_by_tpdo_timeout() {
-    let mut rig = Rig::new(SimPitfalls {
+    let mut rig = Rig::enabled(SimPitfalls {
         refuse_heartbeat_producer: true,
         ..Default::default()
     });
-    rig.run_until(300, DriveRequest::force(1.0), enabled);
     assert_eq!(rig.refused(), [(0x1017, 0, AbortCode::NO_OBJECT)]);
     assert!(!rig.master.operational().unwrap().heartbeat);
     // Guarding falls to the TPDO timeout: drop all TPDOs.
@@ -412,11 +423,10 @@ fn refused_heartbeat_producer_is_logged_and_guarded_by_tpdo_timeout() {
 
 #[test]
 fn refused_rpdo_timer_falls_back_to_the_drives_heartbeat_consumer() {
-    let mut rig = Rig::new(SimPitfalls {
+    let mut rig = Rig::enabled(SimPitfalls {
         refuse_rpdo_timer: true,
         ..Default::default()
     });
-    rig.run_until(300, DriveRequest::force(1.0), enabled);
     assert_eq!(rig.refused(), [(0x1400, 5, AbortCode::NO_SUBINDEX)]);
     assert_eq!(rig.sim.get(0x1016, 1), 0x7E << 16 | 20);
     assert!(rig.master.operational().unwrap().needs_master_heartbeat);
@@ -447,8 +457,7 @@ fn no_drive_watchdog_at_all_refuses_to_start() {
 
 #[test]
 fn master_death_lets_the_drives_rpdo_timeout_zero_the_torque() {
-    let mut rig = Rig::new(SimPitfalls::default());
-    rig.run_until(300, DriveRequest::force(1.0), enabled);
+    let mut rig = Rig::enabled(SimPitfalls::default());
     rig.run(5, DriveRequest::force(2.0));
     assert!(rig.sim.torque() > 0.0);
     rig.master_dead = true;
@@ -564,11 +573,10 @@ fn implausible_rated_torque_and_missing_cst_refuse_to_start() {
 
 #[test]
 fn emcy_faults_with_its_code_and_fault_reset_recovers() {
-    let mut rig = Rig::new(SimPitfalls {
+    let mut rig = Rig::enabled(SimPitfalls {
         persistent_fault: true,
         ..Default::default()
     });
-    rig.run_until(300, DriveRequest::force(1.0), enabled);
     let mut tx = TxFrames::new();
     rig.sim.inject_fault(0x2310, &mut tx);
     let at = rig.now + 100_000;
@@ -598,8 +606,7 @@ fn emcy_faults_with_its_code_and_fault_reset_recovers() {
 
 #[test]
 fn a_fault_reset_the_drive_misses_once_still_resets_it() {
-    let mut rig = Rig::new(SimPitfalls::default());
-    rig.run_until(300, DriveRequest::force(1.0), enabled);
+    let mut rig = Rig::enabled(SimPitfalls::default());
     let mut tx = TxFrames::new();
     rig.sim.inject_fault(0x2310, &mut tx);
     let at = rig.now + 100_000;
@@ -619,8 +626,7 @@ fn a_fault_reset_the_drive_misses_once_still_resets_it() {
 
 #[test]
 fn a_statusword_fault_without_emcy_reads_0x603f() {
-    let mut rig = Rig::new(SimPitfalls::default());
-    rig.run_until(300, DriveRequest::force(1.0), enabled);
+    let mut rig = Rig::enabled(SimPitfalls::default());
     rig.drop_from_drive = |f| f.raw_id() == 0x85;
     let mut tx = TxFrames::new();
     rig.sim.inject_fault(0x4310, &mut tx);
@@ -634,8 +640,7 @@ fn a_statusword_fault_without_emcy_reads_0x603f() {
 
 #[test]
 fn heartbeat_loss_is_a_fault_and_clear_reconfigures() {
-    let mut rig = Rig::new(SimPitfalls::default());
-    rig.run_until(300, DriveRequest::force(1.0), enabled);
+    let mut rig = Rig::enabled(SimPitfalls::default());
     rig.run(50, DriveRequest::force(1.0));
     assert_eq!(rig.state(), DriveState::Enabled);
     rig.drop_from_drive = |f| f.raw_id() == 0x705;
@@ -663,8 +668,7 @@ fn heartbeat_loss_is_a_fault_and_clear_reconfigures() {
 
 #[test]
 fn a_drive_reboot_in_operation_is_noticed() {
-    let mut rig = Rig::new(SimPitfalls::default());
-    rig.run_until(300, DriveRequest::force(1.0), enabled);
+    let mut rig = Rig::enabled(SimPitfalls::default());
     let mut tx = TxFrames::new();
     rig.sim.power_on(rig.now, &mut tx);
     let at = rig.now + 100_000;
@@ -893,8 +897,7 @@ fn a_pre_operational_heartbeat_right_after_nmt_start_is_no_fault() {
 /// not a fault; the power machine enables it again.
 #[test]
 fn leaving_operation_enabled_after_the_masters_own_stop_is_no_fault() {
-    let mut rig = Rig::new(SimPitfalls::default());
-    rig.run_until(300, DriveRequest::force(1.0), enabled);
+    let mut rig = Rig::enabled(SimPitfalls::default());
     rig.run(5, DriveRequest::force(1.0));
     let r = *rig.master.operational().unwrap();
     let tpdo = |rig: &mut Rig, state: PowerState| {
@@ -966,8 +969,7 @@ fn done_order(rig: &Rig, objects: &[(u16, u8)]) -> Vec<usize> {
 
 #[test]
 fn safety_settings_are_read_back_and_the_master_writes_before_it_reads() {
-    let mut rig = Rig::new(SimPitfalls::default());
-    rig.run_until(300, DriveRequest::force(1.0), enabled);
+    let rig = Rig::enabled(SimPitfalls::default());
     // Each safety object is written, then read back (two Done events each).
     for o in [(0x1400u16, 5u8), (0x6007, 0)] {
         let n = rig
@@ -1034,21 +1036,19 @@ fn a_safety_setting_the_drive_acknowledges_but_keeps_refuses_the_start() {
         );
     }
     // A drive that keeps a value that does stop it (fault, 1) starts.
-    let mut rig = Rig::new(SimPitfalls {
+    Rig::enabled(SimPitfalls {
         keep_value: Some((0x6007, 0, 1)),
         ..Default::default()
     });
-    rig.run_until(300, DriveRequest::force(1.0), enabled);
 }
 
 #[test]
 fn a_refused_0x6007_write_is_read_back_too() {
     // Read-only 0x6007 holding "fault" (1): logged, and the start goes on.
-    let mut rig = Rig::new(SimPitfalls {
+    let rig = Rig::enabled(SimPitfalls {
         abort_option_read_only: true,
         ..Default::default()
     });
-    rig.run_until(300, DriveRequest::force(1.0), enabled);
     assert_eq!(rig.refused(), [(0x6007, 0, AbortCode::READ_ONLY)]);
     // Read-only and holding "no action": refused, naming the value.
     let mut rig = Rig::new(SimPitfalls {
@@ -1164,11 +1164,10 @@ fn max_torque_is_derived_from_the_force_limit_and_refused_when_not_representable
 
 #[test]
 fn a_fixed_rpdo_mapping_with_modes_of_operation_gets_cst_sent_there() {
-    let mut rig = Rig::new(SimPitfalls {
+    let mut rig = Rig::enabled(SimPitfalls {
         fixed_mapping: Some(FixedMapping::RpdoWithMode),
         ..Default::default()
     });
-    rig.run_until(300, DriveRequest::force(1.0), enabled);
     rig.run(5, DriveRequest::force(2.0));
     assert_eq!(rig.sim.get(0x6061, 0), 10, "the drive stays in CST");
     assert_eq!(rig.sim.get(0x6071, 0) as u16 as i16, 10);
@@ -1186,12 +1185,13 @@ fn a_fixed_rpdo_mapping_with_modes_of_operation_gets_cst_sent_there() {
 
 #[test]
 fn a_fixed_rpdo_mapping_with_an_object_without_a_safe_value_is_refused_by_name() {
-    let mut rig = Rig::new(SimPitfalls {
-        fixed_mapping: Some(FixedMapping::RpdoWithTargetVelocity),
-        ..Default::default()
-    });
-    rig.run(300, DriveRequest::force(1.0));
-    let err = rig.master.startup_error().expect("refused");
+    let (rig, err) = Rig::start_fails(
+        SimPitfalls {
+            fixed_mapping: Some(FixedMapping::RpdoWithTargetVelocity),
+            ..Default::default()
+        },
+        300,
+    );
     assert_eq!(
         err,
         StartupError::MappingExtra {
@@ -1251,11 +1251,10 @@ fn abort_option_quick_stop_is_accepted_only_with_a_quick_stop_option_ending_disa
         );
     }
     // 0x6007 = 2 (the value written) does not need 0x605A.
-    let mut rig = Rig::new(SimPitfalls {
+    let rig = Rig::enabled(SimPitfalls {
         quick_stop_option: Some(6),
         ..Default::default()
     });
-    rig.run_until(300, DriveRequest::force(1.0), enabled);
     assert!(!rig.events.iter().any(|e| matches!(e,
         Cia402Event::Startup(StartupEvent::Done { step, .. }) if step.object() == (0x605A, 0))));
 }
@@ -1336,14 +1335,12 @@ fn max_torque_is_read_back_and_a_drive_without_it_needs_the_opt_in() {
         assert_eq!(rig.sim.get(0x6071, 0) as u16 as i16, 244);
     }
     // A drive keeping a lower limit than written starts (its limit is tighter).
-    let mut rig = Rig::new(SimPitfalls {
+    Rig::enabled(SimPitfalls {
         keep_value: Some((0x6072, 0, 200)),
         ..Default::default()
     });
-    rig.run_until(300, DriveRequest::force(1.0), enabled);
     // The default drive: 0x6072 written and read back.
-    let mut rig = Rig::new(SimPitfalls::default());
-    rig.run_until(300, DriveRequest::force(1.0), enabled);
+    let rig = Rig::enabled(SimPitfalls::default());
     let n = rig
         .events
         .iter()
@@ -1377,12 +1374,11 @@ fn the_consumer_heartbeat_read_back_checks_the_whole_node_byte_and_the_reserved_
             "{err:?}"
         );
     }
-    let mut rig = Rig::new(SimPitfalls {
+    Rig::enabled(SimPitfalls {
         refuse_rpdo_timer: true,
         keep_value: Some((0x1016, 1, ok)),
         ..Default::default()
     });
-    rig.run_until(300, DriveRequest::force(1.0), enabled);
 }
 
 #[test]

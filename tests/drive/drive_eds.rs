@@ -8,7 +8,7 @@ use std::collections::HashMap;
 use proxgrip::drive::cia402::sim::{eds, FixedMapping, SimPitfalls};
 use proxgrip::drive::{DriveRequest, TxFrames};
 
-use crate::drive_cia402::{enabled, Rig, NODE};
+use crate::drive_cia402::{Rig, NODE};
 
 const PATH: &str = concat!(
     env!("CARGO_MANIFEST_DIR"),
@@ -48,8 +48,7 @@ fn expedited_size(cmd: u8) -> Option<usize> {
 /// master sent to node [`NODE`] in it (for uploads with the size the drive
 /// answered).
 fn startup(p: SimPitfalls, fault: bool) -> (Rig, Vec<Access>) {
-    let mut rig = Rig::new(p);
-    rig.run_until(300, DriveRequest::force(1.0), enabled);
+    let mut rig = Rig::enabled(p);
     if fault {
         // Its EMCY lost on the bus: the master learns of the fault from the
         // statusword and reads the error code.

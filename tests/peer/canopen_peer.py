@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Independent CANopen peer for tests/drive_peer.rs, built on the Python
+"""Independent CANopen peer for tests/hil/peer.rs, built on the Python
 `canopen` package (not written here), on a SocketCAN interface.
 
   canopen_peer.py master IFACE EDS   Python master against proxgrip's simulated drive
@@ -40,9 +40,19 @@ def master(iface, eds):
     node = canopen.RemoteNode(NODE, eds)
     net.add_node(node)
     node.sdo.RESPONSE_TIMEOUT = 2.0
+    # Listen for the boot-up before asking for it: canopen's
+    # wait_for_bootup() only sees a boot-up that arrives after it starts
+    # waiting, and the simulated drive answers within a millisecond.
+    booted = threading.Event()
+
+    def on_bootup(can_id, data, timestamp):
+        if len(data) == 1 and data[0] == 0:
+            booted.set()
+
+    net.subscribe(0x700 + NODE, on_bootup)
     node.nmt.send_command(0x82)
-    node.nmt.wait_for_bootup(10)
-    check(True, "boot-up after NMT reset communication")
+    check(booted.wait(10), "boot-up after NMT reset communication")
+    net.unsubscribe(0x700 + NODE, on_bootup)
     check(node.sdo[0x1000].raw & 0xFFFF == 402, "0x1000 device type is CiA 402")
     check(node.sdo[0x1008].raw == "proxgrip-sim-402", "0x1008 by segmented upload")
     node.sdo[0x6060].raw = 10
