@@ -315,7 +315,14 @@ impl SimGripper {
             Ok(d) => {
                 if let Message::MotorCommand(f, c) = d.message {
                     let j = f.index();
-                    self.command[j] = Some((c, now_ns));
+                    // The watchdog runs from the frame's arrival, as a real
+                    // drive's does: a tick that reads its clock and then
+                    // receives the frame must not date it before the bus did.
+                    let at = match frame.timestamp_ns() {
+                        0 => now_ns,
+                        t => t,
+                    };
+                    self.command[j] = Some((c, at));
                     // A tripped drive resumes only on an Enable 0 → 1 edge
                     // (docs/can-protocol.md), never on a stale enabled stream.
                     if self.tripped[j] {
